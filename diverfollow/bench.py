@@ -1,8 +1,9 @@
 """``python -m diverfollow.bench``: speed figures of the environment and the onboard camera.
 
 Prints a table and writes ``--out FILE`` (JSON): ``env_steps_per_s`` maps each available
-perception mode to env steps per second without rendering, and ``<mode>_render`` to the
-same with the onboard camera rendered every step; ``render_fps`` is the onboard frame
+perception mode (oracle, synthetic, noise) to env steps per second without rendering,
+and ``oracle_render`` to the same with the onboard camera rendered every step (no mode
+uses the frame yet, so rendering costs the same in each); ``render_fps`` is the onboard frame
 rate (MuJoCo render + water model) at the scenario's resolution; ``reset_ms`` the time of
 one reset (a new diver model is compiled); ``lifter_ms_per_frame`` the VideoPose5CH
 lifter at the paper's size on one thread, streaming vs recomputing the window. Step figures time ``step`` alone, resets are
@@ -22,12 +23,12 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 
 import diverfollow  # noqa: F401  (registers the environments)
 from diverfollow.cli import option, parse_options, write_json
 from diverfollow.config import PRESET_NAMES
 from diverfollow.envs.perception_modes import AVAILABLE_MODES
+from diverfollow.policies.scripted import ScriptedFollower
 
 
 @dataclass
@@ -45,25 +46,28 @@ class BenchOptions:
 
 
 def _timed_rollout(env: gym.Env, steps: int, seed: int, render: bool) -> float:
-    """Env steps per second of a rollout with a fixed pseudo-random policy.
+    """Env steps per second of a rollout under the scripted follower.
 
-    Only ``step`` (and ``render``) calls are timed: an episode that ends is reset outside
-    the clock, so the figure does not depend on how often this policy loses the diver.
+    The follower keeps the diver in view, so the perception modes do their whole work
+    every camera frame. Only ``step`` (and ``render``) calls are timed: the policy and
+    the resets of episodes that end are outside the clock.
     """
-    rng = np.random.default_rng(seed)
-    actions = rng.uniform(-0.3, 0.3, size=(steps, 4)).astype(np.float32)
-    env.reset(seed=seed)
+    policy = ScriptedFollower.from_scenario(env.unwrapped.scenario)  # type: ignore[attr-defined]
+    observation, _ = env.reset(seed=seed)
+    policy.reset()
     if render:
         env.render()  # builds the GL context outside the timed part
     elapsed = 0.0
     for i in range(steps):
+        action = policy(observation)
         started = time.perf_counter()
-        _, _, terminated, truncated, _ = env.step(actions[i])
+        observation, _, terminated, truncated, _ = env.step(action)
         if render:
             env.render()
         elapsed += time.perf_counter() - started
         if terminated or truncated:
-            env.reset(seed=seed + i + 1)
+            observation, _ = env.reset(seed=seed + i + 1)
+            policy.reset()
     return steps / elapsed
 
 
@@ -95,9 +99,9 @@ def run(options: BenchOptions) -> dict[str, Any]:
         _timed_rollout(env, min(200, options.steps), options.seed, render=False)  # warm-up (JIT, caches)
         runs = [_timed_rollout(env, options.steps, options.seed + r, render=False) for r in range(options.repeats)]
         figures["env_steps_per_s"][mode] = statistics.median(runs)
-        runs = [_timed_rollout(env, options.render_steps, options.seed + r, render=True) for r in range(options.repeats)]
-        figures["env_steps_per_s"][f"{mode}_render"] = statistics.median(runs)
         if mode == "oracle":
+            runs = [_timed_rollout(env, options.render_steps, options.seed + r, render=True) for r in range(options.repeats)]
+            figures["env_steps_per_s"]["oracle_render"] = statistics.median(runs)
             figures["reset_ms"] = _reset_ms(env, options.seed, 5 * options.repeats)
             scenario = env.unwrapped.scenario  # type: ignore[attr-defined]
             fps = [_render_fps(env, options.render_steps, options.seed) for _ in range(options.repeats)]

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
 
 FloatArray = NDArray[np.float64]
 
@@ -118,6 +119,21 @@ def rotation_angle(R_a: ArrayLike, R_b: ArrayLike) -> float:
     """Geodesic angle (rad) between two rotations: arccos((tr(R_a R_bᵀ) − 1) / 2)."""
     c = (float(np.vdot(np.asarray(R_a, dtype=np.float64), np.asarray(R_b, dtype=np.float64))) - 1.0) / 2.0  # tr(R_a R_bᵀ) is the sum of the elementwise product
     return float(math.acos(max(-1.0, min(1.0, c))))
+
+
+def mat_from_rotvec(phi: ArrayLike) -> FloatArray:
+    """Rotation matrix exp([φ]×) of a rotation vector φ (rad), by Rodrigues' formula."""
+    x, y, z = np.asarray(phi, dtype=np.float64).tolist()
+    angle = math.sqrt(x * x + y * y + z * z)
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    if angle < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + (math.sin(angle) / angle) * K + ((1.0 - math.cos(angle)) / angle**2) * K @ K
+
+
+def rotvec_from_mat(R: ArrayLike) -> FloatArray:
+    """Rotation vector (rad, norm ≤ π) of a rotation matrix, the inverse of :func:`mat_from_rotvec`; robust near π."""
+    return np.asarray(Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec(), dtype=np.float64)
 
 
 def cross3(a: ArrayLike, b: ArrayLike) -> FloatArray:

@@ -14,7 +14,7 @@ from diverfollow.geometry import FloatArray, rotation_angle
 from diverfollow.skeleton import SPINE
 from diverfollow.world.world import CHASE_CAMERA, CHASE_SIZE, ONBOARD_CAMERA, World
 from diverfollow.envs.observation import OBSERVATION_HIGH, OBSERVATION_LOW, OBSERVATION_SIZE, build_observation
-from diverfollow.envs.perception_modes import DiverEstimate, make_perception
+from diverfollow.envs.perception_modes import DiverEstimate, PerceptionMode, make_perception, relative_velocity_camera
 from diverfollow.envs.reward import RewardWeights, follow_reward
 
 
@@ -37,8 +37,11 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     ``follow.standoff_m`` from a procedurally animated scuba diver, keep it centred in the
     forward camera and hold ``follow.vertical_offset_m`` above it. What the agent knows of
     the diver comes from the perception mode: ``oracle`` is the true relative pose of what
-    the camera can see (≥ 8 joints in the image); later modes put the VideoPose5CH stack in
-    the loop. Ground truth and estimation errors go to ``info`` only.
+    the camera can see (≥ 8 joints in the image); ``synthetic`` runs the VideoPose5CH stack
+    (streaming lifter, scale correction, torso frame, RANSAC PnP, Kalman filter) on the
+    true 2D joints through a detector-noise model; ``noise`` draws the stack's errors from
+    a model fitted to measured ``synthetic`` errors (:mod:`diverfollow.envs.perception_modes`).
+    The estimate is refreshed once per camera frame (``info["camera_frame"]``). Ground truth and estimation errors go to ``info`` only.
 
     ## Action space
     ``Box(-1, 1, (4,), float32)``: normalised body command (surge, sway, heave, yaw),
@@ -71,7 +74,9 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     ``gymnasium.make`` when you change ``episode.duration_s`` or ``episode.control_hz``).
 
     ## Arguments
-    ``perception`` ("oracle"), ``scenario`` (a preset name or a :class:`Scenario`),
+    ``perception`` ("oracle", "synthetic", "noise", or a configured
+    :class:`~diverfollow.envs.perception_modes.PerceptionMode` such as
+    ``SyntheticPerception(weights=...)``), ``scenario`` (a preset name or a :class:`Scenario`),
     ``render_mode`` (None or "rgb_array": the onboard camera with the water model),
     ``reward_weights`` (:class:`RewardWeights`), and any scenario key with its dots
     written as double underscores or passed in ``overrides``
@@ -85,7 +90,7 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def __init__(
         self,
-        perception: str = "oracle",
+        perception: str | PerceptionMode = "oracle",
         scenario: str | Scenario = "default",
         render_mode: str | None = None,
         reward_weights: RewardWeights = RewardWeights(),
@@ -100,8 +105,13 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
             self.scenario = with_overrides(scenario, merged)
         else:
             self.scenario = make_scenario(scenario, merged)
-        self.perception_mode = perception
-        self.perception = make_perception(perception)
+        if isinstance(perception, str):
+            self.perception: PerceptionMode = make_perception(perception)
+        elif all(hasattr(perception, a) for a in ("name", "needs_frame", "reset", "update")):
+            self.perception = perception
+        else:
+            raise ValueError(f"perception must be a mode name or a PerceptionMode, got {type(perception).__name__}")
+        self.perception_mode = self.perception.name
         self.render_mode = render_mode
         self.reward_weights = reward_weights
         self.metadata = dict(self.metadata, render_fps=int(round(self.scenario.camera.rate_hz)))
@@ -127,13 +137,16 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
         self._steps = 0
         self._estimate = self.perception.update(self.world, self._frame_for_perception())
         truth = self._truth()
-        return self._get_obs(self._estimate), self._info(truth, {}, False, None)
+        info = self._info(truth, {}, False, None)
+        info["camera_frame"] = True
+        return self._get_obs(self._estimate), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         command, action_invalid = self._sanitise(action)
         self.world.step(command)
         self._steps += 1
-        if self._steps % self._frames_per_image == 0:
+        camera_frame = self._steps % self._frames_per_image == 0
+        if camera_frame:
             self._estimate = self.perception.update(self.world, self._frame_for_perception())
         else:
             assert self._estimate is not None
@@ -146,6 +159,7 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
         terminated = collision is not None or lost
         info = self._info(truth, terms, action_invalid, collision)
         info["lost"] = lost
+        info["camera_frame"] = camera_frame
         return observation, reward, terminated, False, info
 
     def render(self) -> np.ndarray | None:
@@ -241,10 +255,12 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
             "in_view": truth.joints_in_image >= 8,
             "true_diver_position_camera": truth.diver_position_camera,
             "true_diver_rotation_camera": truth.diver_rotation_camera,
+            "true_diver_velocity_camera": relative_velocity_camera(self.world),
             "estimate_valid": estimate.valid,
             "estimate_age_s": estimate.age_s,
             "estimate_position_camera": estimate.position.copy(),  # held estimates share arrays
             "estimate_rotation_camera": estimate.rotation.copy(),
+            "estimate_velocity_camera": estimate.velocity.copy(),
             "estimate_position_error_m": math.hypot(*(estimate.position - truth.diver_position_camera).tolist()),
             "estimate_rotation_error_rad": rotation_angle(estimate.rotation, truth.diver_rotation_camera),
             "collision": collision,

@@ -1,22 +1,38 @@
 """The perception seam of the environments: what turns the world into a diver estimate.
 
-Modes (DESIGN.md, "The observation an agent sees"): ``oracle`` gives the true relative
-pose of what the camera can see; ``noise``, ``synthetic`` and ``full`` put the
-VideoPose5CH stack (or its calibrated error model) in the loop and arrive with it.
+Modes (DESIGN.md, "The observation an agent sees"):
+
+* ``oracle`` — the true relative pose of what the camera can see;
+* ``synthetic`` — the true 2D joints through a detector-noise model, then the whole
+  VideoPose5CH stack (streaming lifter → scale → torso frame → RANSAC PnP → Kalman);
+* ``noise`` — the true pose corrupted by an error model fitted to measured ``synthetic``
+  errors (:mod:`diverfollow.perception.error_model`): the stack's statistics at the cost
+  of the oracle;
+* ``full`` — rendered frames through the 2D detector; it arrives with the detector.
+
 Every mode returns the same :class:`DiverEstimate`, so one policy runs in all of them.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import NamedTuple, Protocol
 
 import numpy as np
+from diverfollow.perception.datasets import DetectorNoiseModel
+from diverfollow.perception.error_model import DEFAULT_ERROR_MODEL, PerceptionErrorModel
+from diverfollow.perception.kalman import FilterConfig
+from diverfollow.perception.pipeline import (
+    DEFAULT_LIFTER_WEIGHTS,
+    PerceptionPipeline,
+    PipelineStep,
+)
 
-from diverfollow.geometry import FloatArray
+from diverfollow.geometry import FloatArray, cross3
 from diverfollow.world.world import World
 
 PERCEPTION_MODES: tuple[str, ...] = ("oracle", "noise", "synthetic", "full")
-AVAILABLE_MODES: tuple[str, ...] = ("oracle",)
+AVAILABLE_MODES: tuple[str, ...] = ("oracle", "noise", "synthetic")
 #: The oracle sees the diver when at least this many joints project inside the image.
 MIN_VISIBLE_JOINTS = 8
 
@@ -78,12 +94,149 @@ class OraclePerception:
         return self._last._replace(valid=False, age_s=age)
 
 
+def camera_angular_velocity(world: World) -> FloatArray:
+    """The onboard camera's angular velocity in camera axes (rad/s), from the vehicle's gyro."""
+    _, w_body = world.auv_velocity_body()
+    return world.camera_mount().rotation.T @ w_body
+
+
+class SyntheticPerception:
+    """The VideoPose5CH stack on the true 2D joints corrupted by a detector-noise model.
+
+    Per camera frame: the world's projections of the 16 joints (with its in-image and
+    ray-cast occlusion flags) go through a :class:`~diverfollow.perception.datasets.DetectorNoiseStream`
+    (jitter, swaps, outliers, dropouts; joints outside the image or occluded are missing),
+    then through :class:`~diverfollow.perception.pipeline.PerceptionPipeline` with the
+    diver's known limb lengths. The estimate is the Kalman filter's: ``valid`` when this
+    frame's PnP solution was accepted, otherwise the filter's prediction with ``age_s``
+    since the last accepted one (the last pose is held once the filter gives up).
+
+    The filter's velocity is d/dt of the position in the rotating camera frame; the
+    estimate's ``velocity`` adds ω_cam × p with ω_cam from the vehicle's own gyro, giving
+    the diver's velocity relative to the camera in camera axes, as the oracle's is.
+
+    Args:
+        weights: lifter weights file (default: the shipped one); its training rate must
+            equal the scenario's camera rate.
+        detector_noise: the detector-noise model (default: the one the lifter was trained on).
+        filter_config: Kalman parameters (default: :class:`~diverfollow.perception.kalman.FilterConfig`).
+        points_2d: "refined" (the lifter's refined 2D, the paper's) or "detector" for PnP.
+    """
+
+    name = "synthetic"
+    needs_frame = False
+
+    def __init__(
+        self,
+        weights: str | Path | None = None,
+        detector_noise: DetectorNoiseModel | None = None,
+        filter_config: FilterConfig | None = None,
+        points_2d: str = "refined",
+    ) -> None:
+        self.weights = Path(weights) if weights is not None else DEFAULT_LIFTER_WEIGHTS
+        self.detector_noise = detector_noise if detector_noise is not None else DetectorNoiseModel()
+        self.filter_config = filter_config
+        self.points_2d = points_2d
+        self.pipeline: PerceptionPipeline | None = None
+        self.last_step: PipelineStep | None = None
+        self._noise = self.detector_noise.stream(np.random.default_rng(0))
+        self._last: DiverEstimate | None = None
+        self._reset_time = 0.0
+        self._period = 0.0
+
+    def reset(self, world: World, rng: np.random.Generator) -> None:
+        camera = world.scenario.camera
+        self._period = 1.0 / camera.rate_hz
+        if self.pipeline is None or self.pipeline.intrinsics != world.intrinsics:
+            self.pipeline = PerceptionPipeline.from_weights(
+                world.intrinsics, world.diver_limb_lengths(), camera.rate_hz, self.weights,
+                filter_config=self.filter_config, points_2d=self.points_2d,
+            )  # fmt: skip
+        self.pipeline.reset(world.diver_limb_lengths())
+        self._noise = self.detector_noise.stream(rng)
+        self._last = None
+        self.last_step = None
+        self._reset_time = world.time
+
+    def update(self, world: World, frame: np.ndarray | None) -> DiverEstimate:
+        assert self.pipeline is not None, "reset() first"
+        truth = world.diver_keypoints_2d()
+        intrinsics = world.intrinsics
+        detected = self._noise(truth.pixels, (intrinsics.width, intrinsics.height), truth.occluded)
+        step = self.pipeline.push(detected, self._period)
+        self.last_step = step
+        f = step.filtered
+        if not f.valid:
+            age = world.time - self._reset_time if self._last is None else self._last.age_s + self._period
+            if self._last is None:
+                return DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, age)
+            self._last = self._last._replace(valid=False, age_s=age)
+            return self._last
+        velocity = f.velocity + cross3(camera_angular_velocity(world), f.translation)
+        self._last = DiverEstimate(f.translation.copy(), f.rotation.copy(), velocity, f.accepted, f.age_s)
+        return self._last
+
+
+class NoisePerception:
+    """The true pose corrupted by a :class:`~diverfollow.perception.error_model.PerceptionErrorModel`.
+
+    Sees the diver when the oracle does (≥ 8 joints in the image); then the fitted model
+    decides whether this frame has an estimate and how wrong it is (position and
+    velocity errors growing with depth, a body-frame orientation error, each drifting as
+    an AR(1) process, and Markov-chained missed frames). Without an estimate the last
+    one is held with its age, as in the other modes.
+
+    Args:
+        model: a fitted model or the path of its JSON file (default: the shipped one,
+            fitted to the shipped lifter); its camera rate must equal the scenario's.
+    """
+
+    name = "noise"
+    needs_frame = False
+
+    def __init__(self, model: PerceptionErrorModel | str | Path | None = None) -> None:
+        if model is None:
+            model = DEFAULT_ERROR_MODEL
+        self.model = model if isinstance(model, PerceptionErrorModel) else PerceptionErrorModel.load(model)
+        self._stream = self.model.stream(np.random.default_rng(0))
+        self._last: DiverEstimate | None = None
+        self._last_time = 0.0
+
+    def reset(self, world: World, rng: np.random.Generator) -> None:
+        rate = world.scenario.camera.rate_hz
+        if not np.isclose(rate, self.model.camera_rate_hz):
+            raise ValueError(
+                f"the perception error model was fitted at {self.model.camera_rate_hz:g} Hz but camera.rate_hz is "
+                f"{rate:g}; refit it at this rate (python -m diverfollow.eval --perception synthetic --fit-error-model)"
+            )
+        self._stream = self.model.stream(rng)
+        self._last = None
+        self._last_time = world.time
+
+    def update(self, world: World, frame: np.ndarray | None) -> DiverEstimate:
+        if int(np.count_nonzero(world.diver_projection().in_image)) >= MIN_VISIBLE_JOINTS:
+            pose = world.diver_pose_camera()
+            noisy = self._stream(pose.translation, pose.rotation, relative_velocity_camera(world))
+            if noisy.measured:
+                self._last = DiverEstimate(noisy.position, noisy.rotation, noisy.velocity, True, 0.0)
+                self._last_time = world.time
+                return self._last
+        age = world.time - self._last_time
+        if self._last is None:
+            return DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, age)
+        return self._last._replace(valid=False, age_s=age)
+
+
 def make_perception(mode: str) -> PerceptionMode:
     """The perception module for ``mode``; a clear error for modes not built yet."""
     if mode not in PERCEPTION_MODES:
         raise ValueError(f"perception must be one of {{{', '.join(PERCEPTION_MODES)}}}, got {mode!r}")
     if mode == "oracle":
         return OraclePerception()
+    if mode == "synthetic":
+        return SyntheticPerception()
+    if mode == "noise":
+        return NoisePerception()
     raise NotImplementedError(
         f"perception mode {mode!r} is not available yet: it arrives with the VideoPose5CH perception stack; "
         f"available now: {', '.join(AVAILABLE_MODES)}"

@@ -39,7 +39,12 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.signal import lfilter  # type: ignore[import-untyped]
 from torch.utils.data import Dataset
 
-from diverfollow.camera import CameraIntrinsics, PinholeCamera, _project, normalise_pixels
+from diverfollow.camera import (
+    CameraIntrinsics,
+    PinholeCamera,
+    _project,
+    normalise_pixels,
+)
 from diverfollow.geometry import FloatArray, quat_to_mat
 from diverfollow.skeleton import FLIP_PERMUTATION, HIP, JOINT_NAMES, LIMBS, NUM_JOINTS
 from diverfollow.world.diver import (
@@ -57,6 +62,7 @@ __all__ = [
     "H36M_32_TO_17",
     "CameraSequence",
     "DetectorNoiseModel",
+    "DetectorNoiseStream",
     "DiverSequence",
     "H36MCamera",
     "LifterWindows",
@@ -200,9 +206,14 @@ class DetectorNoiseModel:
     4. **Gross outliers.** With probability ``outlier_probability`` per joint and frame the
        joint lands uniformly in a disc of radius ``outlier_radius_limbs`` · L_t around its
        true position.
-    5. **Missing joints** are NaN: joints behind the camera or outside the image, joints
-       marked ``occluded`` by the caller, and each joint with probability
-       ``dropout_probability`` per frame (a low-confidence detection that is discarded).
+    5. **Missing joints** are NaN: joints behind the camera or outside the image, and each
+       joint with probability ``dropout_probability`` per frame (a low-confidence
+       detection that is discarded).
+    6. **Occluded joints** (a mask from the caller, e.g. the world's ray casts, which flag
+       joints hidden by the diver's own body or tank too) are still found, as a heatmap
+       detector infers a hidden joint from the rest of the body, but with σ ×
+       ``occluded_sigma_factor``, and they are dropped with probability
+       ``occluded_dropout_probability`` (1 makes every occluded joint missing).
 
     The defaults are placeholders of the right order for HRNet-class detectors on a
     ~100 px person (≈2–3 px jitter); the detector's calibration replaces them.
@@ -218,13 +229,15 @@ class DetectorNoiseModel:
     outlier_probability: float = 0.005
     outlier_radius_limbs: float = 2.0
     dropout_probability: float = 0.01
+    occluded_sigma_factor: float = 2.0
+    occluded_dropout_probability: float = 0.25
 
     def __post_init__(self) -> None:
-        for name in ("sigma0_px", "sigma_limb_fraction", "outlier_radius_limbs"):
+        for name in ("sigma0_px", "sigma_limb_fraction", "outlier_radius_limbs", "occluded_sigma_factor"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"DetectorNoiseModel.{name} must be finite and >= 0, got {value!r}")
-        for name in ("swap_probability", "outlier_probability", "dropout_probability"):
+        for name in ("swap_probability", "outlier_probability", "dropout_probability", "occluded_dropout_probability"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 1.0):
                 raise ValueError(f"DetectorNoiseModel.{name} must be a probability in [0, 1], got {value!r}")
@@ -237,7 +250,10 @@ class DetectorNoiseModel:
     @classmethod
     def noiseless(cls) -> DetectorNoiseModel:
         """A model that returns the true 2D (still NaN outside the image)."""
-        return cls(0.0, 0.0, (1.0,) * NUM_JOINTS, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return cls(
+            sigma0_px=0.0, sigma_limb_fraction=0.0, joint_sigma_factors=(1.0,) * NUM_JOINTS, ar_coefficient=0.0,
+            swap_probability=0.0, outlier_probability=0.0, dropout_probability=0.0, occluded_dropout_probability=0.0,
+        )  # fmt: skip
 
     def apparent_size_px(self, keypoints_2d: ArrayLike) -> FloatArray:
         """(T,) mean 2D length (px) of the 8 limbs of each frame (NaN limbs ignored; 0 if none)."""
@@ -268,19 +284,32 @@ class DetectorNoiseModel:
             rng: the source of every draw.
             image_size: (width, height) px; joints whose true position lies outside the
                 image are NaN in the output. None: no image bounds.
-            occluded: optional (T, 16) bool mask of joints hidden from the detector (NaN).
+            occluded: optional (T, 16) bool mask of occluded joints (step 6).
         """
         k = _check_joints("keypoints_2d", keypoints_2d, 2)
         T = k.shape[0]
+        occ = _check_mask("occluded", occluded, (T, NUM_JOINTS))
         sigma = self.sigma_px(k)
+        if occ is not None:
+            sigma = np.where(occ, self.occluded_sigma_factor * sigma, sigma)
         xi = rng.standard_normal((T, NUM_JOINTS, 2))
         rho = self.ar_coefficient
         innovation = math.sqrt(1.0 - rho * rho)
         drive = innovation * sigma[..., None] * xi
         drive[0] = sigma[0, :, None] * xi[0]  # start in the stationary distribution
         error = lfilter([1.0], [1.0, -rho], drive, axis=0)  # e_t = ρ·e_{t−1} + drive_t
-        out = k + error
+        return self._corrupt(k, k + error, rng, image_size, occ)
 
+    def _corrupt(
+        self,
+        k: FloatArray,
+        out: FloatArray,
+        rng: np.random.Generator,
+        image_size: tuple[int, int] | None,
+        occluded: np.ndarray | None,
+    ) -> FloatArray:
+        """Steps 3–6 (swaps, outliers, missing joints) on ``out`` = true 2D ``k`` + jitter, (T, 16, 2)."""
+        T = k.shape[0]
         swap = rng.random(T) < self.swap_probability
         out[swap] = out[swap][:, list(FLIP_PERMUTATION)]
 
@@ -298,12 +327,68 @@ class DetectorNoiseModel:
                 inside = (k[..., 0] >= -0.5) & (k[..., 0] <= w - 0.5) & (k[..., 1] >= -0.5) & (k[..., 1] <= h - 0.5)
             missing |= ~inside
         if occluded is not None:
-            occ = np.asarray(occluded, dtype=bool)
-            if occ.shape != (T, NUM_JOINTS):
-                raise ValueError(f"occluded must have shape ({T}, {NUM_JOINTS}), got {occ.shape}")
-            missing |= occ
+            missing |= occluded & (rng.random((T, NUM_JOINTS)) < self.occluded_dropout_probability)
         out[missing] = np.nan
         return out
+
+    def stream(self, rng: np.random.Generator) -> DetectorNoiseStream:
+        """The same model applied online, one frame at a time (see :class:`DetectorNoiseStream`)."""
+        return DetectorNoiseStream(self, rng)
+
+
+class DetectorNoiseStream:
+    """:class:`DetectorNoiseModel` one frame at a time, for a detector in the loop.
+
+    Keeps the AR(1) jitter state between calls, so a stream of frames has the same
+    statistics as :meth:`DetectorNoiseModel.apply` on the whole sequence: per-frame std σ,
+    lag-1 autocorrelation ρ, the same swap, outlier and dropout rates (tested). The draws
+    come in another order, so the two forms are equal in distribution, not bit for bit.
+    :meth:`reset` starts a new track (the next error is drawn from the stationary law).
+    """
+
+    def __init__(self, model: DetectorNoiseModel, rng: np.random.Generator) -> None:
+        self.model = model
+        self.rng = rng
+        self._error: FloatArray | None = None
+
+    def reset(self) -> None:
+        self._error = None
+
+    def __call__(
+        self,
+        keypoints_2d: ArrayLike,
+        image_size: tuple[int, int] | None = None,
+        occluded: ArrayLike | None = None,
+    ) -> FloatArray:
+        """The detector's output (16, 2) px for this frame's true 2D joints (16, 2) px.
+
+        Arguments as :meth:`DetectorNoiseModel.apply` for one frame; ``occluded`` is (16,) bool.
+        """
+        k = np.asarray(keypoints_2d, dtype=np.float64)
+        if k.shape != (NUM_JOINTS, 2):
+            raise ValueError(f"keypoints_2d must have shape ({NUM_JOINTS}, 2) px, got {k.shape}")
+        k = k[None]
+        occ = _check_mask("occluded", occluded, (NUM_JOINTS,))
+        sigma = self.model.sigma_px(k)[0][:, None]
+        if occ is not None:
+            sigma = np.where(occ[:, None], self.model.occluded_sigma_factor * sigma, sigma)
+        xi = self.rng.standard_normal((NUM_JOINTS, 2))
+        if self._error is None:
+            error = sigma * xi
+        else:
+            rho = self.model.ar_coefficient
+            error = rho * self._error + math.sqrt(1.0 - rho * rho) * sigma * xi
+        self._error = error
+        return self.model._corrupt(k, k + error[None], self.rng, image_size, None if occ is None else occ[None])[0]
+
+
+def _check_mask(name: str, mask: ArrayLike | None, shape: tuple[int, ...]) -> np.ndarray | None:
+    if mask is None:
+        return None
+    arr = np.asarray(mask, dtype=bool)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    return arr
 
 
 # --------------------------------------------------------------------------- virtual camera

@@ -75,10 +75,9 @@ from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 from filterpy.kalman import rts_smoother as _filterpy_rts_smoother
 from numpy.typing import ArrayLike
-from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from diverfollow.geometry import FloatArray
+from diverfollow.geometry import FloatArray, mat_from_rotvec, rotvec_from_mat
 
 __all__ = [
     "DiverPoseFilter",
@@ -189,21 +188,6 @@ class FilterConfig:
 
 
 # --------------------------------------------------------------------------- SO(3) helpers
-
-
-def _so3_exp(phi: FloatArray) -> FloatArray:
-    """Rotation matrix of a rotation vector (Rodrigues), rad."""
-    angle = math.sqrt(float(phi @ phi))
-    x, y, z = phi
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    if angle < 1e-8:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + (math.sin(angle) / angle) * K + ((1.0 - math.cos(angle)) / angle**2) * K @ K
-
-
-def _so3_log(R: FloatArray) -> FloatArray:
-    """Rotation vector (rad, norm ≤ π) of a rotation matrix; robust near π."""
-    return np.asarray(Rotation.from_matrix(R).as_rotvec(), dtype=np.float64)
 
 
 def _orthonormalise(R: FloatArray) -> FloatArray:
@@ -392,7 +376,7 @@ class DiverPoseFilter:
         # (δθ = 0, ω) it yields δθ' = ω·dt, which is then folded into the nominal rotation.
         omega = self._orientation.x[3:, 0]
         F_rot = _cv_transition(dt)
-        F_rot[0:3, 0:3] = _so3_exp(omega * dt).T
+        F_rot[0:3, 0:3] = mat_from_rotvec(omega * dt).T
         Q_rot = Q_continuous_white_noise(2, dt=dt, spectral_density=cfg.angular_accel_psd, block_size=3, order_by_dim=False)
         self._orientation.predict(F=F_rot, Q=Q_rot)
         self._fold_rotation_error()
@@ -400,7 +384,7 @@ class DiverPoseFilter:
 
     def _fold_rotation_error(self) -> None:
         delta = self._orientation.x[0:3, 0]
-        self._R_nominal = _orthonormalise(self._R_nominal @ _so3_exp(delta))
+        self._R_nominal = _orthonormalise(self._R_nominal @ mat_from_rotvec(delta))
         self._orientation.x[0:3, 0] = 0.0
 
     def _correct(self, m: PoseMeasurement) -> bool:
@@ -408,7 +392,7 @@ class DiverPoseFilter:
         y_pos = m.translation - self._position.x[0:3, 0]
         S_pos = self._position.P[0:3, 0:3] + R_pos
         R_rot = self.config.rotation_noise_rad**2 * np.eye(3)
-        y_rot = _so3_log(self._R_nominal.T @ m.rotation)
+        y_rot = rotvec_from_mat(self._R_nominal.T @ m.rotation)
         S_rot = self._orientation.P[0:3, 0:3] + R_rot
         d2_pos = float(y_pos @ np.linalg.solve(S_pos, y_pos))
         d2_rot = float(y_rot @ np.linalg.solve(S_rot, y_rot))
@@ -503,9 +487,9 @@ def _smooth_segment(seg: list[_StepRecord]) -> list[FilteredPose]:
         nxt = seg[k + 1]
         P_pred = nxt.F_rot @ seg[k].P_rot @ nxt.F_rot.T + nxt.Q_rot
         G = seg[k].P_rot @ nxt.F_rot.T @ np.linalg.inv(P_pred)
-        d = np.concatenate([_so3_log(nxt.R_predicted.T @ R_s[k + 1]), w_s[k + 1] - nxt.omega_predicted])
+        d = np.concatenate([rotvec_from_mat(nxt.R_predicted.T @ R_s[k + 1]), w_s[k + 1] - nxt.omega_predicted])
         delta = G @ d
-        R_s[k] = _orthonormalise(seg[k].R_nominal @ _so3_exp(delta[0:3]))
+        R_s[k] = _orthonormalise(seg[k].R_nominal @ mat_from_rotvec(delta[0:3]))
         w_s[k] = seg[k].omega + delta[3:6]
         P_s[k] = seg[k].P_rot + G @ (P_s[k + 1] - P_pred) @ G.T
 

@@ -16,6 +16,15 @@ Layers, for filter widths (k0, k1, …, kn) and C channels::
              conv1d(C → C, 1)                             + BN + ReLU + Dropout
              + residual (the block's input, sliced to the valid length)
     shrink:  conv1d(C → J_out·out_features, 1)  (with bias; every other conv has none)
+    refined 2D (``residual_2d``): output channels 3:5 + the output frame's own 2D input
+
+With ``residual_2d`` (the default) the refined-2D channels are predicted as a correction
+to the output frame's input 2D rather than from scratch: a parameter-free skip that this
+project adds to the paper's architecture. Without it the refined 2D starts far from the
+input and, under the paper's loss (whose smooth-L1 term is quadratic and tiny for errors
+of a few pixels), a CPU-length training run left it 4× worse than the detector input it
+was meant to refine (11.8 px against 2.9 px, `perception/weights` history). It needs
+J_in = J_out and in_features = 2; parameter counts are unchanged.
 
 All convolutions are valid (unpadded), so the receptive field is the product of the
 filter widths: 243 frames for the default (3, 3, 3, 3, 3). In the **causal** model the
@@ -41,6 +50,7 @@ from __future__ import annotations
 import math
 import statistics
 import time
+from collections import deque
 from collections.abc import Sequence
 from typing import NamedTuple, cast
 
@@ -109,6 +119,7 @@ class TemporalLifter(nn.Module):
         channels: int = 1024,
         dropout: float = 0.25,
         causal: bool = True,
+        residual_2d: bool = True,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -135,6 +146,12 @@ class TemporalLifter(nn.Module):
         self.causal = bool(causal)
         self.receptive_field: int = math.prod(self.filter_widths)
         self.dilations: tuple[int, ...] = tuple(math.prod(self.filter_widths[: i + 1]) for i in range(len(widths) - 1))
+        self.residual_2d = bool(residual_2d) and self.out_features == 5
+        if self.residual_2d and (self.num_joints_in != self.num_joints_out or self.in_features != 2):
+            raise ValueError(
+                "lifter.residual_2d needs num_joints_in == num_joints_out and in_features == 2, "
+                f"got {self.num_joints_in} → {self.num_joints_out} joints, in_features {self.in_features}"
+            )
 
         C = self.channels
         self.drop = nn.Dropout(dropout)
@@ -150,6 +167,13 @@ class TemporalLifter(nn.Module):
             self.layers_conv.append(nn.Conv1d(C, C, 1, bias=False))
             self.layers_bn.append(nn.BatchNorm1d(C, momentum=BN_MOMENTUM))
         self.shrink = nn.Conv1d(C, self.num_joints_out * self.out_features, 1)
+        if self.residual_2d:
+            # The refined 2D starts as the input itself: zero the 2D rows of the output layer.
+            rows = torch.arange(self.num_joints_out * self.out_features).reshape(self.num_joints_out, -1)[:, 3:5]
+            with torch.no_grad():
+                self.shrink.weight[rows.reshape(-1)] = 0.0
+                assert self.shrink.bias is not None
+                self.shrink.bias[rows.reshape(-1)] = 0.0
 
     @property
     def output_lag(self) -> int:
@@ -194,10 +218,14 @@ class TemporalLifter(nn.Module):
         x = self.drop(F.relu(bn(conv(x))))
         return residual + x
 
-    def _shrink(self, x: torch.Tensor) -> torch.Tensor:
+    def _shrink(self, x: torch.Tensor, own_2d: torch.Tensor) -> torch.Tensor:
+        """The output layer; ``own_2d`` (B, T', J, 2) is each output frame's 2D input."""
         batch, _, frames = x.shape
         out = self.shrink(x)  # (B, J·F, T')
-        return out.permute(0, 2, 1).reshape(batch, frames, self.num_joints_out, self.out_features)
+        out = out.permute(0, 2, 1).reshape(batch, frames, self.num_joints_out, self.out_features)
+        if self.residual_2d:
+            out = torch.cat([out[..., 0:3], out[..., 3:5] + own_2d], dim=-1)
+        return out
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Full-sequence form: one output per window of receptive_field frames.
@@ -218,7 +246,8 @@ class TemporalLifter(nn.Module):
             # Causal: the residual keeps the last frames (start 2·pad); centre: the middle.
             start = 2 * pad if self.causal else pad
             h = self._block(h, i, k, stride=1, dilation=d, residual_start=start)
-        return self._shrink(h)
+        first = self.receptive_field - 1 - self.output_lag
+        return self._shrink(h, x[:, first : first + h.shape[2]])
 
     def forward_strided(self, x: torch.Tensor) -> torch.Tensor:
         """Single-output training form: windows of exactly receptive_field frames.
@@ -241,7 +270,8 @@ class TemporalLifter(nn.Module):
             # Of each group of k frames the residual keeps the last (causal) or the middle.
             start = k - 1 if self.causal else k // 2
             h = self._block(h, i, k, stride=k, dilation=1, residual_start=start)
-        return self._shrink(h)
+        own = self.receptive_field - 1 - self.output_lag
+        return self._shrink(h, x[:, own : own + 1])
 
 
 def pad_edges(keypoints: torch.Tensor, receptive_field: int, causal: bool = True) -> torch.Tensor:
@@ -395,6 +425,8 @@ class StreamingLifter:
         self.receptive_field = model.receptive_field
         self.causal = model.causal
         self.output_lag = model.output_lag
+        self.residual_2d = model.residual_2d
+        self._inputs: deque[torch.Tensor] = deque(maxlen=self.output_lag + 1)
         with torch.no_grad():
             w, b = _fold_bn(model.expand_conv.weight.detach().float().cpu(), model.expand_bn)
             self._expand = _RingLayer(w, b, model.filter_widths[0], 1)
@@ -441,7 +473,18 @@ class StreamingLifter:
             feed(dilated, h)
             residual = dilated.window()[residual_index]
             h = residual + torch.relu(torch.addmv(point_b, point_w, torch.relu(dilated.apply())))
-        return torch.addmv(self._shrink_b, self._shrink_w, h)
+        out = torch.addmv(self._shrink_b, self._shrink_w, h)
+        if self.residual_2d:
+            # The output frame's own input is output_lag pushes old (the newest when causal).
+            if fill:
+                self._inputs.clear()
+                self._inputs.extend([x] * (self.output_lag + 1))
+            else:
+                self._inputs.append(x)
+            out = out.view(self.num_joints_out, self.out_features)
+            out[:, 3:5] += self._inputs[0].view(self.num_joints_out, 2)
+            out = out.view(-1)
+        return out
 
     def push(self, keypoints_2d_normalised: ArrayLike | None) -> StreamingOutput:
         """Feed one camera frame; get the lifted pose for it (or ``output_lag`` frames back).

@@ -159,19 +159,23 @@ def add_metric(
     return np.linalg.norm(moved, axis=-1).mean(axis=-1)
 
 
-def add_accuracy(add: ArrayLike, body_height: float, fraction: float = 0.5) -> float:
+def add_accuracy(add: ArrayLike, body_height: ArrayLike, fraction: float = 0.5) -> float:
     """ADD(0.5): share of frames whose ADD is below ``fraction`` × the diver's body height.
 
-    ``add`` (N,) in m, ``body_height`` in m; strict inequality, as "below" in the paper.
+    ``add`` (N,) in m; ``body_height`` in m, one for all frames or (N,) per frame (frames
+    of several divers); strict inequality, as "below" in the paper.
     """
     a = np.asarray(add, dtype=np.float64).reshape(-1)
     if a.size == 0:
         raise ValueError("add must hold at least one frame")
-    if not (math.isfinite(body_height) and body_height > 0):
-        raise ValueError(f"body_height must be a finite length > 0 in metres, got {body_height!r}")
+    h = np.asarray(body_height, dtype=np.float64)
+    if h.ndim > 1 or (h.ndim == 1 and h.shape != a.shape) or not (np.all(np.isfinite(h)) and np.all(h > 0)):
+        raise ValueError(
+            f"body_height must be a finite length > 0 in metres, one or one per frame ({a.size}), got {body_height!r}"
+        )
     if not (0 < fraction):
         raise ValueError(f"fraction must be > 0, got {fraction!r}")
-    return float(np.mean(a < fraction * body_height))
+    return float(np.mean(a < fraction * h))
 
 
 def mpjpe(pred: ArrayLike, target: ArrayLike) -> float:
@@ -219,12 +223,13 @@ def pose_error_table(
     R_est: ArrayLike,
     t_est: ArrayLike,
     joints_body: ArrayLike,
-    body_height: float,
+    body_height: ArrayLike,
 ) -> dict[str, dict[str, float]]:
     """Pose errors in the layout of the paper's Table 2, per range band and overall.
 
     Inputs: N frames of true and estimated poses, (N, 3, 3) and (N, 3), camera frame, m;
-    the diver's joints in his body frame, (16, 3) or (N, 16, 3), m; his body height, m.
+    the diver's joints in his body frame, (16, 3) or (N, 16, 3), m; his body height, m,
+    one or (N,) per frame.
     Frames with no estimate must be left out by the caller (ADD(0.5) then describes the
     frames that had one).
 
@@ -265,7 +270,8 @@ def pose_error_table(
             table[band] = {key: math.nan for key in TABLE2_KEYS}
             continue
         row = {key: float(np.mean(values[mask])) for key, values in per_frame.items()}
-        row["add_0_5"] = add_accuracy(add[mask], body_height)
+        heights = np.asarray(body_height, dtype=np.float64)
+        row["add_0_5"] = add_accuracy(add[mask], heights[mask] if heights.ndim == 1 else heights)
         table[band] = {key: row[key] for key in TABLE2_KEYS}
     return table
 
@@ -304,11 +310,13 @@ def format_table(
     columns = list(ours)
     keys = [k for k in TABLE2_KEYS if any(k in ours[c] for c in columns)]
     label_w = max(len(_ROW_LABELS.get(k, k)) for k in keys)
-    header = " " * label_w + "".join(f" | {c:>8} {'paper':>8}" for c in columns)
+    width = {c: max(8, len(c)) for c in columns}
+    header = " " * label_w + "".join(f" | {c:>{width[c]}} {'paper':>8}" for c in columns)
     lines = [title, header, "-" * len(header)]
     for key in keys:
         cells = "".join(
-            f" | {_cell(key, ours[c].get(key)):>8} {_cell(key, reference.get(c, {}).get(key)):>8}" for c in columns
+            f" | {_cell(key, ours[c].get(key)):>{width[c]}} {_cell(key, reference.get(c, {}).get(key)):>8}"
+            for c in columns
         )
         lines.append(f"{_ROW_LABELS.get(key, key):<{label_w}}{cells}")
     return "\n".join(lines)

@@ -8,7 +8,9 @@ Per camera frame (paper steps 2–5, then the smoother):
 2. the 3D pose is scaled by the diver's known limb lengths (eqs 4–5) and re-expressed in
    its torso frame (eqs 6–13);
 3. RANSAC PnP on (refined 2D, body-frame 3D) gives the torso pose in the camera frame,
-   seeded with the previous valid solution;
+   seeded with the previous valid solution (``points_2d="detector"`` uses the detector's
+   own 2D instead, joints it missed left out: the VideoPose3D arm of the paper's Table 7,
+   and the only choice for a 3D-only lifter);
 4. the Kalman smoother turns valid solutions into a filtered pose and predicts through
    frames without one.
 
@@ -19,20 +21,41 @@ frame of ``intrinsics``; the torso pose is R_cam_diver with its origin at the Sp
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import NamedTuple, Protocol
 
 import numpy as np
+from diverfollow.perception.kalman import (
+    DiverPoseFilter,
+    FilterConfig,
+    FilteredPose,
+    PoseMeasurement,
+)
+from diverfollow.perception.lifter import (
+    StreamingLifter,
+    StreamingOutput,
+    denormalise_keypoints,
+    normalise_keypoints,
+)
+from diverfollow.perception.pose_solver import (
+    DiverPoseSolution,
+    PnPResult,
+    PoseSolver,
+    solve_diver_pose,
+)
+from diverfollow.perception.train_lifter import load_lifter
 from numpy.typing import ArrayLike
 
 from diverfollow.camera import CameraIntrinsics
 from diverfollow.geometry import FloatArray
-from diverfollow.perception.kalman import DiverPoseFilter, FilterConfig, FilteredPose, PoseMeasurement
-from diverfollow.perception.lifter import StreamingOutput, denormalise_keypoints, normalise_keypoints
-from diverfollow.perception.pose_solver import DiverPoseSolution, PnPResult, PoseSolver, solve_diver_pose
 from diverfollow.skeleton import LIMBS, NUM_JOINTS
 
 #: Fewer detected joints than this and the frame is treated as having no detection.
 MIN_DETECTED_JOINTS = 8
+#: The lifter weights shipped with the package (card: ``perception/weights/README.md``).
+DEFAULT_LIFTER_WEIGHTS = Path(__file__).resolve().parent / "weights" / "videopose5ch_c256_w33333_10hz.pt"
+#: Which 2D joints PnP takes: the lifter's refined 2D (the paper's) or the detector's.
+POINTS_2D = ("refined", "detector")
 
 
 class FrameLifter(Protocol):
@@ -66,7 +89,14 @@ class PerceptionPipeline:
         limb_lengths_m: ArrayLike,
         solver: PoseSolver | None = None,
         filter_config: FilterConfig | None = None,
+        points_2d: str = "refined",
     ) -> None:
+        if points_2d not in POINTS_2D:
+            raise ValueError(f"points_2d must be one of {POINTS_2D}, got {points_2d!r}")
+        if points_2d == "refined" and getattr(lifter, "out_features", 5) < 5:
+            raise ValueError("points_2d='refined' needs a lifter with refined-2D outputs (out_features = 5); "
+                             "a 3D-only lifter runs with points_2d='detector'")
+        self.points_2d = points_2d
         self.lifter = lifter
         self.intrinsics = intrinsics
         self.solver = solver if solver is not None else PoseSolver(intrinsics)
@@ -74,6 +104,24 @@ class PerceptionPipeline:
         self.limb_lengths_m = self._check_limbs(limb_lengths_m)
         self._last_seen = np.full((NUM_JOINTS, 2), np.nan)
         self._previous: PnPResult | None = None
+
+    @classmethod
+    def from_weights(
+        cls,
+        intrinsics: CameraIntrinsics,
+        limb_lengths_m: ArrayLike,
+        camera_rate_hz: float,
+        weights: str | Path = DEFAULT_LIFTER_WEIGHTS,
+        filter_config: FilterConfig | None = None,
+        points_2d: str = "refined",
+    ) -> PerceptionPipeline:
+        """A pipeline around the streaming form of a trained lifter weights file.
+
+        Raises ValueError naming the file when it is missing, corrupt or was trained at
+        another camera rate (see :func:`~diverfollow.perception.train_lifter.load_lifter`).
+        """
+        lifter = StreamingLifter(load_lifter(weights, camera_rate_hz=camera_rate_hz))
+        return cls(lifter, intrinsics, limb_lengths_m, filter_config=filter_config, points_2d=points_2d)
 
     @staticmethod
     def _check_limbs(limb_lengths_m: ArrayLike) -> FloatArray:
@@ -110,9 +158,12 @@ class PerceptionPipeline:
         unseen = ~np.all(np.isfinite(filled), axis=1)
         filled[unseen] = filled[~unseen].mean(axis=0)
         lifted = self.lifter.push(normalise_keypoints(filled, self.intrinsics)).pose
-        refined_px = denormalise_keypoints(lifted[:, 3:5], self.intrinsics)
+        if self.points_2d == "refined":
+            points_px = denormalise_keypoints(lifted[:, 3:5], self.intrinsics)
+        else:
+            points_px = detected  # NaN rows (missed joints) are left out of PnP
         solution = solve_diver_pose(
-            self.solver, lifted[:, 0:3], refined_px, self.limb_lengths_m, previous=self._previous
+            self.solver, lifted[:, 0:3], points_px, self.limb_lengths_m, previous=self._previous
         )
         measurement = None
         if solution.pnp.valid:

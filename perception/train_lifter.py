@@ -54,7 +54,7 @@ from diverfollow.perception.datasets import (
     generate_terrestrial_sequences,
     make_camera_sequences,
 )
-from diverfollow.perception.lifter import TemporalLifter, lifter_loss, normalise_keypoints, pad_edges
+from diverfollow.perception.lifter import TemporalLifter, lifter_loss, mpjpe, normalise_keypoints, pad_edges
 from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
@@ -83,13 +83,25 @@ MIN_JOINT_DEPTH_M = 0.3
 VIEWS_PER_ACTION = 4
 MODEL_CONFIG_KEYS = (
     "num_joints_in", "in_features", "num_joints_out", "out_features", "filter_widths", "channels", "dropout", "causal",
+    "residual_2d",
 )  # fmt: skip
+#: model_config keys that files written before them lack, with the value those files mean.
+MODEL_CONFIG_DEFAULTS = {"residual_2d": False}
+
+
+#: Lifter variants: output channels per joint.
+ARCHITECTURES = ("videopose5ch", "videopose3d")
+OUT_FEATURES = {"videopose5ch": 5, "videopose3d": 3}
 
 
 @dataclass
 class TrainLifterOptions:
     """Options of ``python -m diverfollow.perception.train_lifter``."""
 
+    architecture: str = option(
+        "videopose5ch", "videopose5ch (3D + refined 2D, the paper's) or videopose3d (3D only, the Table 7 baseline)",
+        choices=ARCHITECTURES,
+    )
     channels: int = option(1024, "hidden width C of every conv layer (the paper's 1024)")
     filter_widths: str = option("3,3,3,3,3", "comma-separated odd kernel widths; receptive field = their product")
     dropout: float = option(0.25, "dropout probability after every ReLU")
@@ -141,6 +153,8 @@ class TrainLifterOptions:
             raise ValueError(f"--beta must be > 0, got {self.beta!r}")
         if not (0.0 <= self.terrestrial_fraction <= 1.0):
             raise ValueError(f"--terrestrial-fraction must be in [0, 1], got {self.terrestrial_fraction!r}")
+        if self.architecture not in ARCHITECTURES:
+            raise ValueError(f"--architecture must be one of {', '.join(ARCHITECTURES)}, got {self.architecture!r}")
         if self.augment not in ("none", "depth", "depth_angle"):
             raise ValueError(f"--augment must be one of none, depth, depth_angle, got {self.augment!r}")
         if not (math.isfinite(self.camera_rate_hz) and 0.5 <= self.camera_rate_hz <= 240.0):
@@ -296,8 +310,9 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
                 for i, v in enumerate(group):
                     errors_3d.append(np.linalg.norm(out[i, ..., :3] - v.joints_3d_root_relative, axis=-1).ravel())
                     true_px = v.keypoints_2d_true
-                    refined_px = out[i, ..., 3:5] * f[i] + c[i]
-                    errors_2d.append(np.linalg.norm(refined_px - true_px, axis=-1).ravel())
+                    if model.out_features == 5:
+                        refined_px = out[i, ..., 3:5] * f[i] + c[i]
+                        errors_2d.append(np.linalg.norm(refined_px - true_px, axis=-1).ravel())
                     det = np.linalg.norm(v.keypoints_2d - true_px, axis=-1).ravel()
                     errors_det.append(det[np.isfinite(det)])
     finally:
@@ -305,7 +320,7 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
     e3 = np.concatenate(errors_3d)
     return ValidationResult(
         float(1e3 * e3.mean()),
-        float(np.concatenate(errors_2d).mean()),
+        float(np.concatenate(errors_2d).mean()) if errors_2d else math.nan,
         float(np.concatenate(errors_det).mean()),
         int(sum(v.frames for v in views)),
     )
@@ -322,6 +337,7 @@ def _model_config(model: TemporalLifter, dropout: float) -> dict[str, Any]:
         "channels": model.channels,
         "dropout": dropout,
         "causal": model.causal,
+        "residual_2d": model.residual_2d,
     }
 
 
@@ -377,6 +393,8 @@ def load_lifter(path: str | Path, camera_rate_hz: float | None = None) -> Tempor
         if key not in payload:
             raise ValueError(f"lifter weights {str(path)!r}: missing field {key!r}")
     config = payload["model_config"]
+    if isinstance(config, dict):
+        config = {**MODEL_CONFIG_DEFAULTS, **config}
     missing_config = [k for k in MODEL_CONFIG_KEYS if not isinstance(config, dict) or k not in config]
     if missing_config:
         raise ValueError(f"lifter weights {str(path)!r}: model_config lacks {missing_config}")
@@ -482,13 +500,28 @@ def _model_card(
         if stopped_early
         else ""
     )
-    return f"""# VideoPose5CH lifter weights — `{weights_name}`
+    loss_text = (
+        f"L = λ·MPJPE(3D) + (1 − λ)·SmoothL1_β(2D), λ = {opts.lambda_3d:g}, β = {opts.beta:g} (2D in normalised "
+        "image coordinates)"
+        if opts.architecture == "videopose5ch"
+        else "MPJPE(3D)"
+    )
+    title, outputs = {
+        "videopose5ch": ("VideoPose5CH", "16 root-relative 3D joints (m,\nOpenCV camera axes) and 16 refined 2D joints"),
+        "videopose3d": ("VideoPose3D (3D-only baseline)", "16 root-relative 3D joints (m,\nOpenCV camera axes)"),
+    }[opts.architecture]
+    skip_note = (
+        "\nThe refined 2D is predicted as a correction to the frame's own input 2D (`residual_2d`, a\n"
+        "parameter-free skip this project adds; see `diverfollow.perception.lifter`).\n"
+        if opts.architecture == "videopose5ch"
+        else ""
+    )
+    return f"""# {title} lifter weights — `{weights_name}`
 
 Written by `python -m diverfollow.perception.train_lifter` at the end of training; do not edit by hand.
 
 A causal dilated temporal convolution lifter (Wang et al., Sensors 2026, after VideoPose3D):
-2D joints of the current camera frame and the {rf - 1} before it → 16 root-relative 3D joints (m,
-OpenCV camera axes) and 16 refined 2D joints. Load with
+2D joints of the current camera frame and the {rf - 1} before it → {outputs}.{skip_note} Load with
 `diverfollow.perception.train_lifter.load_lifter(path, camera_rate_hz=...)` (eval mode, file checked).
 
 | | |
@@ -547,8 +580,7 @@ Seed {opts.seed}. Wall time {wall_seconds / 60:.1f} min ({wall_seconds:.0f} s), 
 
 ## Training
 
-Adam, lr {opts.lr:g}, ×{opts.lr_decay:g} per epoch; loss L = λ·MPJPE(3D) + (1 − λ)·SmoothL1_β(2D),
-λ = {opts.lambda_3d:g}, β = {opts.beta:g}; dropout {opts.dropout:g}; single-output strided form on
+Adam, lr {opts.lr:g}, ×{opts.lr_decay:g} per epoch; loss {loss_text}; dropout {opts.dropout:g}; single-output strided form on
 {rf}-frame windows.
 
 ## Machine
@@ -585,7 +617,10 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
     windows = LifterWindows(train_views, rf, causal=True, frame_stride=opts.frame_stride)
 
     torch.manual_seed(int(_split_rng(opts.seed, 2).integers(2**62)))
-    model = TemporalLifter(filter_widths=opts.widths, channels=opts.channels, dropout=opts.dropout, causal=True)
+    model = TemporalLifter(
+        filter_widths=opts.widths, channels=opts.channels, dropout=opts.dropout, causal=True,
+        out_features=OUT_FEATURES[opts.architecture],
+    )  # fmt: skip
     parameters = sum(p.numel() for p in model.parameters())
     config = _model_config(model, opts.dropout)
     optimiser = torch.optim.Adam(model.parameters(), lr=opts.lr)
@@ -608,7 +643,10 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         bar = tqdm(loader, desc=f"epoch {epoch}/{opts.epochs}", unit="batch", disable=opts.quiet, leave=False)
         for inputs, target_3d, target_2d in bar:
             pred = model.forward_strided(inputs)[:, 0]
-            loss = lifter_loss(pred, target_3d, target_2d, opts.lambda_3d, opts.beta)
+            if model.out_features == 5:
+                loss = lifter_loss(pred, target_3d, target_2d, opts.lambda_3d, opts.beta)
+            else:  # the VideoPose3D baseline: 3D only
+                loss = mpjpe(pred, target_3d)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -649,7 +687,7 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
             break
     assert best is not None and best_state is not None
     wall = time.monotonic() - start
-    weights_path = out_dir / f"videopose5ch_{opts.config_name}.pt"
+    weights_path = out_dir / f"{opts.architecture}_{opts.config_name}.pt"
     summary = {
         "command": command,
         "seed": opts.seed,

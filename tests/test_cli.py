@@ -61,7 +61,7 @@ def test_bench_prints_and_writes_figures(tmp_path, capsys):
     assert bench.main(["--steps", "50", "--render-steps", "3", "--repeats", "1", "--cores", "0", "--lifter-frames", "3",
                        "--out", str(out)]) == 0
     figures = json.loads(out.read_text())
-    assert set(figures["env_steps_per_s"]) == {"oracle", "oracle_render"}
+    assert set(figures["env_steps_per_s"]) == {"oracle", "oracle_render", "synthetic", "noise"}
     assert figures["render_fps"] > 0 and figures["env_steps_per_s"]["oracle"] > 0
     assert set(figures["lifter_ms_per_frame"]) == {"stream", "window"}
     assert "render_fps" in capsys.readouterr().out

@@ -4,6 +4,8 @@ parameters, correct window cutting, and a Human3.6M loader with the right joint 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -166,6 +168,40 @@ def test_noise_statistics_match_the_parameters() -> None:
     assert sigma[3] == pytest.approx(1.5 * sigma[0])  # ankles are noisier than the hip
 
 
+def test_noise_stream_has_the_statistics_of_the_batch_form() -> None:
+    clean = _still_pose(5000)
+    model = DetectorNoiseModel(sigma0_px=1.5, sigma_limb_fraction=0.02, ar_coefficient=0.7,
+                               swap_probability=0.05, outlier_probability=0.0, dropout_probability=0.03)  # fmt: skip
+    stream = model.stream(np.random.default_rng(7))
+    online = np.stack([stream(frame, image_size=(640, 480)) for frame in clean])
+    batch = model.apply(clean, np.random.default_rng(8), image_size=(640, 480))
+    for noisy in (online, batch):
+        swapped = np.all(np.abs(noisy[:, 10] - clean[0, FLIP_PERMUTATION[10]]) < 15.0, axis=-1)
+        assert swapped.mean() == pytest.approx(0.05 * 0.97, abs=0.012)
+        assert np.isnan(noisy[..., 0]).mean() == pytest.approx(0.03, abs=0.006)
+    sigma = model.sigma_px(clean)[0]
+    keep = ~np.any(np.abs(online - clean) > 15.0, axis=(1, 2))  # frames without a swap
+    error = (online - clean)[keep]
+    finite = np.isfinite(error).all(axis=(1, 2))
+    np.testing.assert_allclose(np.nanstd(error, axis=0), np.stack([sigma, sigma], -1), rtol=0.12)
+    lag1 = np.nanmean([np.corrcoef(error[1:, j, a][finite[1:] & finite[:-1]], error[:-1, j, a][finite[1:] & finite[:-1]])[0, 1]
+                       for j in range(16) for a in range(2)])  # fmt: skip
+    assert lag1 == pytest.approx(0.7, abs=0.05)
+    stream.reset()
+    occluded = np.zeros(16, dtype=bool)
+    occluded[HEAD] = True
+    plain = DetectorNoiseModel(swap_probability=0.0, outlier_probability=0.0, dropout_probability=0.0)
+    stream = plain.stream(np.random.default_rng(9))
+    hidden = np.stack([stream(frame, occluded=occluded) for frame in clean[:3000]]) - clean[:3000]
+    assert np.isnan(hidden[:, HEAD, 0]).mean() == pytest.approx(plain.occluded_dropout_probability, abs=0.03)
+    assert not np.isnan(hidden[:, HIP]).any()
+    ratio = np.nanstd(hidden[:, HEAD]) / np.nanstd(hidden[:, HIP])
+    sigma = plain.sigma_px(clean[:1])[0]
+    assert ratio == pytest.approx(plain.occluded_sigma_factor * sigma[HEAD] / sigma[HIP], rel=0.1)
+    with pytest.raises(ValueError, match="keypoints_2d must have shape"):
+        stream(clean[:2])
+
+
 def test_noise_swaps_outliers_and_missing_joints() -> None:
     clean = _still_pose(4000)
     clean[:, 1, 0] = 800.0  # RHip outside a 640-wide image
@@ -190,7 +226,8 @@ def test_noise_swaps_outliers_and_missing_joints() -> None:
     assert outlier.sum() / seen.sum() == pytest.approx(0.02, abs=0.005)
     occluded = np.zeros((4000, 16), dtype=bool)
     occluded[:, HEAD] = True
-    assert np.isnan(model.apply(clean, np.random.default_rng(5), occluded=occluded)[:, HEAD]).all()
+    hidden = dataclasses.replace(model, occluded_dropout_probability=1.0)
+    assert np.isnan(hidden.apply(clean, np.random.default_rng(5), occluded=occluded)[:, HEAD]).all()
     exact = DetectorNoiseModel.noiseless().apply(clean, np.random.default_rng(6))
     np.testing.assert_array_equal(exact, clean)
 

@@ -83,7 +83,9 @@ def test_nan_action_is_flagged_not_fatal_and_bad_shape_is_an_error():
 
 def test_bad_arguments_give_clear_errors():
     with pytest.raises(NotImplementedError, match="not available yet"):
-        gym.make("diverfollow/Follow-v0", perception="synthetic")
+        gym.make("diverfollow/Follow-v0", perception="full")
+    with pytest.raises(ValueError, match="perception must be a mode name or a PerceptionMode"):
+        gym.make("diverfollow/Follow-v0", perception=3)
     with pytest.raises(ValueError, match="perception must be one of"):
         gym.make("diverfollow/Follow-v0", perception="telepathy")
     with pytest.raises(ValueError, match=r"diver.height_m must be in \[1.55, 1.95\], got 2.5"):

@@ -288,3 +288,19 @@ def test_lifter_loss_hand_computed() -> None:
     assert math.isclose(mpjpe(pred[..., :3], target_3d).item(), 0.5 / 16, rel_tol=1e-6)
     with pytest.raises(ValueError, match="B, J, 5"):
         lifter_loss(torch.zeros(1, 16, 3), target_3d, target_2d)
+
+
+@pytest.mark.parametrize("causal", [True, False])
+def test_refined_2d_starts_as_the_output_frames_own_input(causal: bool) -> None:
+    model = TemporalLifter(channels=16, filter_widths=(3, 3, 3), causal=causal).eval()
+    x = torch.randn(1, 40, 16, 2)
+    first = model.receptive_field - 1 - model.output_lag
+    out = model(x)
+    torch.testing.assert_close(out[0, :, :, 3:5], x[0, first : first + out.shape[1]])
+    torch.testing.assert_close(model.forward_strided(x[:, :27])[0, 0, :, 3:5], x[0, first])
+    stream = StreamingLifter(model)
+    poses = [stream.push(x[0, t].numpy()).pose for t in range(40)]
+    np.testing.assert_allclose(poses[-1][:, 3:5], x[0, 39 - model.output_lag].numpy(), atol=1e-6)
+    assert not TemporalLifter(channels=16, filter_widths=(3,), out_features=3).residual_2d
+    with pytest.raises(ValueError, match="residual_2d needs num_joints_in == num_joints_out"):
+        TemporalLifter(channels=16, filter_widths=(3,), num_joints_out=17)

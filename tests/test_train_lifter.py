@@ -1,5 +1,7 @@
 """Tiny-budget tests of the lifter training command and of the weights loader."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -146,3 +148,35 @@ def test_shipped_weights_load_stream_and_have_their_card():
         stream = StreamingLifter(model)
         pose = stream.push(np.zeros((16, 2), dtype=np.float32)).pose
         assert pose.shape == (16, 5) and np.all(np.isfinite(pose))
+
+
+def test_videopose3d_baseline_trains_and_loads(tmp_path):
+    assert train_lifter.main([*TINY, "--epochs", "1", "--architecture", "videopose3d", "--out", str(tmp_path)]) == 0
+    model = load_lifter(tmp_path / "videopose3d_c16_w33_10hz.pt", camera_rate_hz=10.0)
+    assert model.out_features == 3 and not model.residual_2d
+    assert "VideoPose3D (3D-only baseline)" in (tmp_path / "README.md").read_text()
+
+
+def test_files_written_before_the_2d_skip_load_without_it(tiny_run, tmp_path):
+    payload = torch.load(tiny_run / "videopose5ch_c16_w33_10hz.pt", weights_only=False)
+    del payload["model_config"]["residual_2d"]
+    torch.save(payload, tmp_path / "old.pt")
+    assert not load_lifter(tmp_path / "old.pt").residual_2d
+    assert load_lifter(tiny_run / "videopose5ch_c16_w33_10hz.pt").residual_2d
+
+
+def test_ablation_command_trains_scores_and_tabulates_every_arm(tmp_path):
+    import json
+
+    from diverfollow.perception import ablation
+
+    out = tmp_path / "abl"
+    assert ablation.main(["--table", "7", "--channels", "8", "--filter-widths", "3,3", "--minutes-per-arm", "0.2",
+                          "--epochs", "1", "--train-sequences", "4", "--frames", "40", "--samples-per-epoch", "200",
+                          "--episodes", "1", "--episode-s", "2", "--threads", "1", "--quiet", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert [arm["arm"] for arm in report["arms"]] == ["detector2d_videopose3d", "refined2d_videopose5ch"]
+    for arm in report["arms"]:
+        assert arm["perception"]["frames"] > 0 and Path(arm["weights"]).is_file()
+    readme = (out / "README.md").read_text()
+    assert "Table 7: ours | paper" in readme and "67.49" in readme  # the paper's VideoPose3D translation error

@@ -1,0 +1,251 @@
+"""An error model of the synthetic perception stack, fitted to its measured errors.
+
+The ``noise`` perception mode corrupts the true diver pose with this model instead of
+running the lifter, PnP and the filter: the statistics of the ``synthetic`` stack at
+the cost of the oracle (for fast policy training). What it reproduces, per camera frame
+while the diver is in view:
+
+* **position** (camera frame, m): e = z·(b + s·η) per axis, z the true depth — errors
+  of a monocular pose grow with range — with η a unit-variance AR(1) process per axis
+  (lag-1 coefficient ρ at the camera rate): the filtered errors drift slowly;
+* **orientation**: R̂ = R·exp([b + s·η]×), a body-frame rotation-vector error with the
+  same per-axis form, not scaled by depth;
+* **relative velocity** (camera axes, m/s): e = z·(b + s·η) as for position;
+* **missed estimates**: a two-state Markov chain over camera frames with the measured
+  chances that an estimate is missing after a present one and present after a missing
+  one (gated, failed or coasting frames of the filter).
+
+:func:`fit_error_model` estimates every b, s and ρ from paired true and estimated poses
+of whole episodes (``python -m diverfollow.eval --perception synthetic
+--fit-error-model PATH``); :class:`ErrorModelStream` draws from a fitted model, one
+frame at a time. Files are JSON, written atomically and validated on load.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from diverfollow.cli import write_json
+from diverfollow.geometry import FloatArray, mat_from_rotvec, rotvec_from_mat
+
+__all__ = [
+    "DEFAULT_ERROR_MODEL",
+    "ERROR_MODEL_FORMAT",
+    "ChannelError",
+    "EpisodeErrors",
+    "ErrorModelStream",
+    "PerceptionErrorModel",
+    "fit_error_model",
+]
+
+ERROR_MODEL_FORMAT = "diverfollow.perception_error_model/1"
+#: The error model shipped with the package, fitted to the shipped lifter.
+DEFAULT_ERROR_MODEL = Path(__file__).resolve().parent / "weights" / "error_model.json"
+#: Depths below this use it in the depth scaling (m): the stack is not used closer.
+MIN_DEPTH_M = 0.5
+
+
+@dataclass(frozen=True)
+class ChannelError:
+    """One 3-axis error channel: e = scale·(bias + std·η), η unit AR(1) with coefficient ``ar``."""
+
+    bias: tuple[float, float, float]
+    std: tuple[float, float, float]
+    ar: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        for name in ("bias", "std", "ar"):
+            values = getattr(self, name)
+            if len(values) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+                raise ValueError(f"error channel {name} must be three finite numbers, got {values!r}")
+        if min(self.std) < 0.0:
+            raise ValueError(f"error channel std must be >= 0, got {self.std!r}")
+        if not all(0.0 <= a < 1.0 for a in self.ar):
+            raise ValueError(f"error channel ar must be in [0, 1), got {self.ar!r}")
+
+
+@dataclass(frozen=True)
+class PerceptionErrorModel:
+    """The fitted error model (see the module docstring); ``source`` says what it was fitted to."""
+
+    position_per_m: ChannelError
+    rotation_rad: ChannelError
+    velocity_per_m: ChannelError
+    miss_after_hit: float
+    hit_after_miss: float
+    camera_rate_hz: float
+    source: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("miss_after_hit", "hit_after_miss"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+                raise ValueError(f"error model {name} must be a probability in [0, 1], got {value!r}")
+        if self.hit_after_miss == 0.0:
+            raise ValueError("error model hit_after_miss must be > 0 (an estimate that never returns)")
+        if not (math.isfinite(self.camera_rate_hz) and self.camera_rate_hz > 0.0):
+            raise ValueError(f"error model camera_rate_hz must be > 0, got {self.camera_rate_hz!r}")
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> None:
+        """Write the model as JSON, atomically."""
+        write_json(Path(path), {"format": ERROR_MODEL_FORMAT, **asdict(self)})
+
+    @classmethod
+    def load(cls, path: str | Path) -> PerceptionErrorModel:
+        """Read a model written by :meth:`save`; ValueError naming the file and the problem."""
+        where = str(path)
+        try:
+            payload = json.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ValueError(f"error model {where!r}: no such file") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"error model {where!r}: not a readable JSON file ({exc})") from None
+        if not isinstance(payload, dict) or payload.get("format") != ERROR_MODEL_FORMAT:
+            found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+            raise ValueError(f"error model {where!r}: expected format {ERROR_MODEL_FORMAT!r}, found {found!r}")
+        try:
+            channels = {
+                name: ChannelError(**{k: tuple(v) for k, v in payload[name].items()})
+                for name in ("position_per_m", "rotation_rad", "velocity_per_m")
+            }
+            return cls(
+                **channels,
+                miss_after_hit=float(payload["miss_after_hit"]),
+                hit_after_miss=float(payload["hit_after_miss"]),
+                camera_rate_hz=float(payload["camera_rate_hz"]),
+                source=dict(payload.get("source", {})),
+            )
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"error model {where!r}: missing or malformed field ({exc!r})") from None
+        except ValueError as exc:
+            raise ValueError(f"error model {where!r}: {exc}") from None
+
+    def stream(self, rng: np.random.Generator) -> ErrorModelStream:
+        return ErrorModelStream(self, rng)
+
+
+class NoisyPose(NamedTuple):
+    """One frame of the error model: the corrupted pose, or ``measured=False`` (no estimate)."""
+
+    position: FloatArray
+    rotation: FloatArray
+    velocity: FloatArray
+    measured: bool
+
+
+class ErrorModelStream:
+    """Draws from a :class:`PerceptionErrorModel` one camera frame at a time (AR and miss state kept)."""
+
+    def __init__(self, model: PerceptionErrorModel, rng: np.random.Generator) -> None:
+        self.model = model
+        self.rng = rng
+        channels = (model.position_per_m, model.rotation_rad, model.velocity_per_m)
+        self._bias = np.array([c.bias for c in channels])
+        self._std = np.array([c.std for c in channels])
+        self._ar = np.array([c.ar for c in channels])
+        self._innovation = np.sqrt(1.0 - self._ar**2)
+        self.reset()
+
+    def reset(self) -> None:
+        """A new track: AR states from their stationary law, the estimate present."""
+        self._eta = self.rng.standard_normal((3, 3))
+        self._missing = False
+
+    def __call__(self, position: FloatArray, rotation: FloatArray, velocity: FloatArray) -> NoisyPose:
+        """Corrupt one frame's true pose (camera frame: Spine position m, R_cam_diver, velocity m/s)."""
+        self._eta = self._ar * self._eta + self._innovation * self.rng.standard_normal((3, 3))
+        draw = float(self.rng.random())
+        if self._missing:
+            self._missing = draw >= self.model.hit_after_miss
+        else:
+            self._missing = draw < self.model.miss_after_hit
+        error = self._bias + self._std * self._eta
+        depth = max(float(position[2]), MIN_DEPTH_M)
+        return NoisyPose(
+            position + depth * error[0],
+            rotation @ mat_from_rotvec(error[1]),
+            velocity + depth * error[2],
+            not self._missing,
+        )
+
+
+class EpisodeErrors(NamedTuple):
+    """Paired truth and estimate of one episode, one row per camera frame with the diver in view.
+
+    ``measured`` marks frames with a fresh estimate; the other rows' estimates are ignored.
+    """
+
+    true_position: FloatArray  # (N, 3) m
+    true_rotation: FloatArray  # (N, 3, 3)
+    true_velocity: FloatArray  # (N, 3) m/s
+    est_position: FloatArray
+    est_rotation: FloatArray
+    est_velocity: FloatArray
+    measured: np.ndarray  # (N,) bool
+
+
+def _fit_channel(errors: list[FloatArray], measured: list[np.ndarray]) -> ChannelError:
+    """Bias, std and lag-1 coefficient per axis from per-episode (N, 3) normalised errors."""
+    pooled = np.concatenate([e[m] for e, m in zip(errors, measured)])
+    bias = pooled.mean(axis=0)
+    std = pooled.std(axis=0)
+    products, count = np.zeros(3), 0
+    for e, m in zip(errors, measured):
+        pair = m[1:] & m[:-1]
+        centred = (e - bias) / np.where(std > 0, std, 1.0)
+        products += (centred[1:][pair] * centred[:-1][pair]).sum(axis=0)
+        count += int(pair.sum())
+    ar = np.clip(products / max(count, 1), 0.0, 0.999)
+    return ChannelError(tuple(bias.tolist()), tuple(std.tolist()), tuple(ar.tolist()))  # type: ignore[arg-type]
+
+
+def fit_error_model(
+    episodes: Sequence[EpisodeErrors], camera_rate_hz: float, source: dict[str, Any] | None = None
+) -> PerceptionErrorModel:
+    """Fit every parameter of :class:`PerceptionErrorModel` to measured episodes.
+
+    Raises:
+        ValueError: with fewer than 50 measured frames in all, or inconsistent shapes.
+    """
+    if not episodes:
+        raise ValueError("fit_error_model needs at least one episode")
+    for i, ep in enumerate(episodes):
+        n = len(ep.measured)
+        shapes = (ep.true_position.shape, ep.est_position.shape, ep.true_velocity.shape, ep.est_velocity.shape)
+        if any(s != (n, 3) for s in shapes) or ep.true_rotation.shape != (n, 3, 3) or ep.est_rotation.shape != (n, 3, 3):
+            raise ValueError(f"episode {i}: every array must have {n} rows ((N, 3) or (N, 3, 3))")
+    measured = [np.asarray(ep.measured, dtype=bool) for ep in episodes]
+    total = int(sum(m.sum() for m in measured))
+    if total < 50:
+        raise ValueError(f"fit_error_model needs at least 50 measured frames, got {total}")
+    depth = [np.maximum(ep.true_position[:, 2:3], MIN_DEPTH_M) for ep in episodes]
+    position = [(ep.est_position - ep.true_position) / z for ep, z in zip(episodes, depth)]
+    velocity = [(ep.est_velocity - ep.true_velocity) / z for ep, z in zip(episodes, depth)]
+    rotation = [
+        np.array([rotvec_from_mat(R.T @ R_hat) for R, R_hat in zip(ep.true_rotation, ep.est_rotation)]).reshape(-1, 3)
+        for ep in episodes
+    ]
+    hits = misses = hit_to_miss = miss_to_hit = 0
+    for m in measured:
+        before, after = m[:-1], m[1:]
+        hits += int(before.sum())
+        misses += int((~before).sum())
+        hit_to_miss += int((before & ~after).sum())
+        miss_to_hit += int((~before & after).sum())
+    return PerceptionErrorModel(
+        position_per_m=_fit_channel(position, measured),
+        rotation_rad=_fit_channel(rotation, measured),
+        velocity_per_m=_fit_channel(velocity, measured),
+        miss_after_hit=hit_to_miss / max(hits, 1),
+        hit_after_miss=miss_to_hit / misses if misses else 1.0,
+        camera_rate_hz=float(camera_rate_hz),
+        source={**(source or {}), "measured_frames": total, "frames": int(sum(len(m) for m in measured))},
+    )

@@ -1,0 +1,97 @@
+"""The noise mode's error model: fitting recovers known parameters, files round-trip, bad files fail clearly."""
+
+import json
+
+import numpy as np
+import pytest
+
+from diverfollow.geometry import mat_from_euler, rotation_angle
+from diverfollow.perception.error_model import (
+    DEFAULT_ERROR_MODEL,
+    ChannelError,
+    EpisodeErrors,
+    PerceptionErrorModel,
+    fit_error_model,
+)
+
+TRUE_MODEL = PerceptionErrorModel(
+    position_per_m=ChannelError((0.01, -0.005, 0.03), (0.01, 0.008, 0.05), (0.9, 0.85, 0.95)),
+    rotation_rad=ChannelError((0.0, 0.02, 0.0), (0.08, 0.05, 0.12), (0.7, 0.6, 0.8)),
+    velocity_per_m=ChannelError((0.0, 0.0, 0.0), (0.02, 0.02, 0.06), (0.5, 0.5, 0.5)),
+    miss_after_hit=0.05,
+    hit_after_miss=0.4,
+    camera_rate_hz=10.0,
+)
+
+
+def simulate(model, episodes=6, frames=2000, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(episodes):
+        stream = model.stream(rng)
+        depth = rng.uniform(2.0, 11.0)
+        t = np.column_stack([rng.normal(0, 0.3, frames), rng.normal(0, 0.3, frames), np.full(frames, depth)])
+        R = np.array([mat_from_euler(*rng.uniform(-np.pi, np.pi, 3)) for _ in range(frames)])
+        v = rng.normal(0, 0.3, (frames, 3))
+        draws = [stream(t[i], R[i], v[i]) for i in range(frames)]
+        out.append(EpisodeErrors(
+            t, R, v,
+            np.array([d.position for d in draws]), np.array([d.rotation for d in draws]),
+            np.array([d.velocity for d in draws]), np.array([d.measured for d in draws]),
+        ))  # fmt: skip
+    return out
+
+
+def test_fitting_recovers_the_parameters_of_simulated_errors():
+    fitted = fit_error_model(simulate(TRUE_MODEL), camera_rate_hz=10.0)
+    for name in ("position_per_m", "rotation_rad", "velocity_per_m"):
+        true, got = getattr(TRUE_MODEL, name), getattr(fitted, name)
+        np.testing.assert_allclose(got.std, true.std, rtol=0.15, err_msg=name)
+        np.testing.assert_allclose(got.ar, true.ar, atol=0.06, err_msg=name)
+        np.testing.assert_allclose(got.bias, true.bias, atol=0.5 * max(true.std), err_msg=name)
+    assert fitted.miss_after_hit == pytest.approx(0.05, abs=0.01)
+    assert fitted.hit_after_miss == pytest.approx(0.4, abs=0.06)
+    assert fitted.source["measured_frames"] > 10_000
+
+
+def test_errors_grow_with_depth_and_rotations_stay_rotations():
+    near, far = simulate(TRUE_MODEL, episodes=1, frames=3000, seed=1)[0], None
+    stream = TRUE_MODEL.stream(np.random.default_rng(2))
+    far_errors = []
+    for _ in range(3000):
+        d = stream(np.array([0.0, 0.0, 10.0]), np.eye(3), np.zeros(3))
+        far_errors.append(d.position[2] - 10.0)
+        assert np.allclose(d.rotation @ d.rotation.T, np.eye(3), atol=1e-9)
+    near_stream = TRUE_MODEL.stream(np.random.default_rng(3))
+    near_errors = [near_stream(np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3)).position[2] - 2.0 for _ in range(3000)]
+    assert np.std(far_errors) == pytest.approx(5.0 * np.std(near_errors), rel=0.25)
+    assert rotation_angle(near.est_rotation[0], near.true_rotation[0]) < 1.0
+
+
+def test_files_round_trip_and_bad_files_fail_clearly(tmp_path):
+    path = tmp_path / "model.json"
+    TRUE_MODEL.save(path)
+    assert PerceptionErrorModel.load(path) == TRUE_MODEL
+    (tmp_path / "junk.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not a readable JSON file"):
+        PerceptionErrorModel.load(tmp_path / "junk.json")
+    payload = json.loads(path.read_text())
+    payload["format"] = "something/else"
+    (tmp_path / "other.json").write_text(json.dumps(payload))
+    with pytest.raises(ValueError, match="expected format"):
+        PerceptionErrorModel.load(tmp_path / "other.json")
+    payload = json.loads(path.read_text())
+    payload["rotation_rad"]["ar"] = [0.5, 1.5, 0.5]
+    (tmp_path / "bad.json").write_text(json.dumps(payload))
+    with pytest.raises(ValueError, match=r"bad.json.*ar must be in \[0, 1\)"):
+        PerceptionErrorModel.load(tmp_path / "bad.json")
+    with pytest.raises(ValueError, match="no such file"):
+        PerceptionErrorModel.load(tmp_path / "missing.json")
+    with pytest.raises(ValueError, match="at least 50 measured frames"):
+        fit_error_model(simulate(TRUE_MODEL, episodes=1, frames=20), camera_rate_hz=10.0)
+
+
+def test_the_shipped_model_loads_and_names_its_lifter():
+    model = PerceptionErrorModel.load(DEFAULT_ERROR_MODEL)
+    assert model.camera_rate_hz == 10.0
+    assert model.source["lifter_weights"].endswith(".pt") and model.source["measured_frames"] >= 1000

@@ -1,0 +1,100 @@
+"""The synthetic and noise perception modes in the Follow env."""
+
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import diverfollow  # noqa: F401
+from diverfollow.envs.perception_modes import NoisePerception, SyntheticPerception
+from diverfollow.perception.error_model import PerceptionErrorModel
+from diverfollow.policies.scripted import ScriptedFollower
+
+
+def make(perception, **kwargs):
+    kwargs.setdefault("scenario", "medium")
+    return gym.make("diverfollow/Follow-v0", perception=perception, **kwargs)
+
+
+def follow(env, seed, steps):
+    obs, info = env.reset(seed=seed)
+    policy = ScriptedFollower.from_scenario(env.unwrapped.scenario)
+    policy.reset()
+    infos = []
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        infos.append(info)
+        if terminated or truncated:
+            break
+    return infos
+
+
+@pytest.mark.parametrize("mode", ["synthetic", "noise"])
+def test_check_env_passes_without_warnings(mode):
+    env = make(mode)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped, skip_render_check=True)
+
+
+@pytest.mark.parametrize("mode", ["synthetic", "noise"])
+def test_seeded_rollouts_are_identical_and_pickle(mode):
+    a, b = make(mode), make(mode)
+    obs_a = [i["estimate_position_camera"] for i in follow(a, seed=4, steps=30)]
+    obs_b = [i["estimate_position_camera"] for i in follow(b, seed=4, steps=30)]
+    assert np.array_equal(np.array(obs_a), np.array(obs_b))
+    clone = pickle.loads(pickle.dumps(a))
+    step_a = a.step(np.zeros(4, dtype=np.float32))[0]
+    step_b = clone.step(np.zeros(4, dtype=np.float32))[0]
+    assert np.array_equal(step_a, step_b)
+
+
+def test_synthetic_estimates_track_the_diver_while_following():
+    infos = follow(make("synthetic"), seed=0, steps=200)
+    assert len(infos) == 200, infos[-1]
+    errors = np.array([i["estimate_position_error_m"] for i in infos[50:] if i["estimate_valid"]])
+    angles = np.degrees([i["estimate_rotation_error_rad"] for i in infos[50:] if i["estimate_valid"]])
+    assert len(errors) > 0.8 * 150
+    assert np.median(errors) < 0.5 and np.median(angles) < 25.0
+
+
+def test_synthetic_coasts_then_drops_a_diver_that_left_the_view():
+    env = make("synthetic")
+    env.reset(seed=2)
+    for _ in range(10):
+        env.step(np.zeros(4, dtype=np.float32))
+    ages = []
+    for _ in range(40):
+        _, _, terminated, _, info = env.step(np.array([0.0, 0.0, 0.0, 1.0], dtype=np.float32))  # spin away
+        ages.append(info["estimate_age_s"])
+        if terminated:
+            break
+    assert not info["in_view"] and not info["estimate_valid"]
+    assert ages[-1] > 1.0 and np.all(np.diff(ages[-5:]) > 0)
+
+
+def test_a_lifter_at_another_camera_rate_is_refused_clearly(tmp_path):
+    env = make(SyntheticPerception(), overrides={"camera.rate_hz": 5.0})
+    with pytest.raises(ValueError, match="trained at 10 Hz but the camera runs at 5 Hz"):
+        env.reset(seed=0)
+    with pytest.raises(ValueError, match="no such file|not a file"):
+        make(SyntheticPerception(weights=tmp_path / "missing.pt")).reset(seed=0)
+    with pytest.raises(ValueError, match="fitted at 10 Hz but camera.rate_hz is 5"):
+        make("noise", overrides={"camera.rate_hz": 5.0}).reset(seed=0)
+
+
+def test_noise_errors_follow_the_fitted_model():
+    perception = NoisePerception()
+    model: PerceptionErrorModel = perception.model
+    infos = follow(make(perception), seed=1, steps=400)
+    measured = [i for i in infos if i["estimate_valid"]]
+    coverage = len(measured) / len(infos)
+    expected = model.hit_after_miss / (model.hit_after_miss + model.miss_after_hit)
+    assert coverage == pytest.approx(expected, abs=0.1)
+    z = np.array([i["true_diver_position_camera"][2] for i in measured])
+    ez = np.array([i["estimate_position_camera"][2] - i["true_diver_position_camera"][2] for i in measured]) / z
+    spread = np.sqrt(model.position_per_m.std[2] ** 2 + model.position_per_m.bias[2] ** 2)
+    assert np.sqrt(np.mean(ez**2)) == pytest.approx(spread, rel=0.5)
