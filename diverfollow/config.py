@@ -94,6 +94,25 @@ class EpisodeConfig:
 
 
 @dataclass(frozen=True)
+class PerceptionConfig:
+    """The synthetic perception's detector-noise model and filter (``synthetic`` mode only)."""
+
+    detector_jitter_px: float = _field(1.0, "detector jitter floor, std per axis (px)", (0.0, 20.0))
+    detector_jitter_size_fraction: float = _field(
+        0.04, "detector jitter growing with the diver's image size: std per px of mean limb length", (0.0, 0.5)
+    )
+    detector_swap_probability: float = _field(0.01, "chance per frame that left and right are swapped", (0.0, 1.0))
+    detector_outlier_probability: float = _field(0.005, "chance per joint and frame of a gross outlier", (0.0, 1.0))
+    detector_dropout_probability: float = _field(0.01, "chance per joint and frame that it is not found", (0.0, 1.0))
+    detector_occluded_dropout: float = _field(0.25, "chance per frame that an occluded joint is not found", (0.0, 1.0))
+    filter_accel_psd: float = _field(
+        0.1, "Kalman filter: spectral density of the diver's acceleration (m²/s³)", (1e-4, 100.0)
+    )
+    filter_max_coast_s: float = _field(2.0, "Kalman filter: prediction without measurements before invalid (s)",
+                                       (0.1, 30.0))  # fmt: skip
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = "default"
     diver: DiverConfig = DiverConfig()
@@ -102,6 +121,7 @@ class Scenario:
     current: CurrentConfig = CurrentConfig()
     follow: FollowConfig = FollowConfig()
     episode: EpisodeConfig = EpisodeConfig()
+    perception: PerceptionConfig = PerceptionConfig()
 
     def __post_init__(self) -> None:
         _check_consistency(self)
@@ -129,6 +149,7 @@ _SECTIONS: dict[str, type] = {
     "current": CurrentConfig,
     "follow": FollowConfig,
     "episode": EpisodeConfig,
+    "perception": PerceptionConfig,
 }
 
 

@@ -28,7 +28,7 @@ from diverfollow.perception.pipeline import (
     PipelineStep,
 )
 
-from diverfollow.geometry import FloatArray, cross3
+from diverfollow.geometry import FloatArray
 from diverfollow.world.world import World
 
 PERCEPTION_MODES: tuple[str, ...] = ("oracle", "noise", "synthetic", "full")
@@ -94,12 +94,6 @@ class OraclePerception:
         return self._last._replace(valid=False, age_s=age)
 
 
-def camera_angular_velocity(world: World) -> FloatArray:
-    """The onboard camera's angular velocity in camera axes (rad/s), from the vehicle's gyro."""
-    _, w_body = world.auv_velocity_body()
-    return world.camera_mount().rotation.T @ w_body
-
-
 class SyntheticPerception:
     """The VideoPose5CH stack on the true 2D joints corrupted by a detector-noise model.
 
@@ -111,15 +105,20 @@ class SyntheticPerception:
     frame's PnP solution was accepted, otherwise the filter's prediction with ``age_s``
     since the last accepted one (the last pose is held once the filter gives up).
 
-    The filter's velocity is d/dt of the position in the rotating camera frame; the
-    estimate's ``velocity`` adds ω_cam × p with ω_cam from the vehicle's own gyro, giving
-    the diver's velocity relative to the camera in camera axes, as the oracle's is.
+    The Kalman filter runs in the world frame, given the camera's pose from the vehicle's
+    navigation (taken as exact here: INS/DVL drift is not modelled), so that the diver's
+    constant-velocity model is not broken by the vehicle's own turns; the estimate is
+    brought back into the current camera frame every step, with ``velocity`` the diver's
+    velocity relative to the camera (the camera's own velocity from navigation), as the
+    oracle's is.
 
     Args:
         weights: lifter weights file (default: the shipped one); its training rate must
             equal the scenario's camera rate.
-        detector_noise: the detector-noise model (default: the one the lifter was trained on).
-        filter_config: Kalman parameters (default: :class:`~diverfollow.perception.kalman.FilterConfig`).
+        detector_noise: the detector-noise model (default: built from the scenario's
+            ``perception.detector_*`` keys at each reset).
+        filter_config: Kalman parameters (default: :class:`~diverfollow.perception.kalman.FilterConfig`
+            with the scenario's ``perception.filter_*`` keys).
         points_2d: "refined" (the lifter's refined 2D, the paper's) or "detector" for PnP.
     """
 
@@ -134,26 +133,35 @@ class SyntheticPerception:
         points_2d: str = "refined",
     ) -> None:
         self.weights = Path(weights) if weights is not None else DEFAULT_LIFTER_WEIGHTS
-        self.detector_noise = detector_noise if detector_noise is not None else DetectorNoiseModel()
+        self.detector_noise = detector_noise
         self.filter_config = filter_config
         self.points_2d = points_2d
         self.pipeline: PerceptionPipeline | None = None
         self.last_step: PipelineStep | None = None
-        self._noise = self.detector_noise.stream(np.random.default_rng(0))
+        self._noise = DetectorNoiseModel().stream(np.random.default_rng(0))
         self._last: DiverEstimate | None = None
         self._reset_time = 0.0
         self._period = 0.0
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
-        camera = world.scenario.camera
+        camera, keys = world.scenario.camera, world.scenario.perception
         self._period = 1.0 / camera.rate_hz
+        filter_config = self.filter_config or FilterConfig(
+            position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s
+        )
         if self.pipeline is None or self.pipeline.intrinsics != world.intrinsics:
             self.pipeline = PerceptionPipeline.from_weights(
                 world.intrinsics, world.diver_limb_lengths(), camera.rate_hz, self.weights,
-                filter_config=self.filter_config, points_2d=self.points_2d,
+                filter_config=filter_config, points_2d=self.points_2d,
             )  # fmt: skip
-        self.pipeline.reset(world.diver_limb_lengths())
-        self._noise = self.detector_noise.stream(rng)
+        self.pipeline.reset(world.diver_limb_lengths(), filter_config)
+        detector = self.detector_noise or DetectorNoiseModel(
+            sigma0_px=keys.detector_jitter_px, sigma_limb_fraction=keys.detector_jitter_size_fraction,
+            swap_probability=keys.detector_swap_probability, outlier_probability=keys.detector_outlier_probability,
+            dropout_probability=keys.detector_dropout_probability,
+            occluded_dropout_probability=keys.detector_occluded_dropout,
+        )  # fmt: skip
+        self._noise = detector.stream(rng)
         self._last = None
         self.last_step = None
         self._reset_time = world.time
@@ -163,7 +171,8 @@ class SyntheticPerception:
         truth = world.diver_keypoints_2d()
         intrinsics = world.intrinsics
         detected = self._noise(truth.pixels, (intrinsics.width, intrinsics.height), truth.occluded)
-        step = self.pipeline.push(detected, self._period)
+        camera = world.camera_pose_world()
+        step = self.pipeline.push(detected, self._period, camera_pose=(camera.rotation, camera.translation))
         self.last_step = step
         f = step.filtered
         if not f.valid:
@@ -172,8 +181,14 @@ class SyntheticPerception:
                 return DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, age)
             self._last = self._last._replace(valid=False, age_s=age)
             return self._last
-        velocity = f.velocity + cross3(camera_angular_velocity(world), f.translation)
-        self._last = DiverEstimate(f.translation.copy(), f.rotation.copy(), velocity, f.accepted, f.age_s)
+        R_world_cam = camera.rotation
+        self._last = DiverEstimate(
+            R_world_cam.T @ (f.translation - camera.translation),
+            R_world_cam.T @ f.rotation,
+            R_world_cam.T @ (f.velocity - world.camera_velocity_world()),
+            f.accepted,
+            f.age_s,
+        )
         return self._last
 
 

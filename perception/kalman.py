@@ -55,12 +55,13 @@ is wrongly rejected once in a thousand frames). A PnP solution is one hypothesis
 set of correspondences, so if either half fails, the whole measurement is rejected and
 counted as missed.
 
-Coasting and validity
----------------------
+Coasting, validity and re-acquisition
+-------------------------------------
 Without an accepted measurement the filter keeps predicting (its covariance grows) and
 ``age_s`` counts the time since the last accepted one; the estimate is ``valid`` while
 ``age_s ≤ max_coast_s``. The first measurement after the estimate went invalid
-re-initialises the filter instead of being gated against a stale prediction.
+re-initialises the filter instead of being gated against a stale prediction, and so
+does the ``reacquire_after_rejections``-th gated-out measurement in a row.
 """
 
 from __future__ import annotations
@@ -92,18 +93,25 @@ _ROTATION_TOLERANCE = 1e-4  # max |RᵀR − I| accepted as a rotation before re
 
 
 class PoseMeasurement(NamedTuple):
-    """One pose-solver output: the diver's body frame in the OpenCV camera frame.
+    """One pose-solver output: the diver's body frame in the filter's frame.
 
-    ``rotation`` is R_cam_diver (3×3, body axes as columns); ``translation`` is the body
-    frame's origin (the Spine joint) in camera coordinates (3,), metres.
+    ``rotation`` is R_frame_diver (3×3, body axes as columns); ``translation`` is the
+    body frame's origin (the Spine joint) in the filter's frame (3,), metres. By default
+    the filter's frame is the OpenCV camera frame. To filter in a navigation frame instead
+    (world-fixed, so that the diver's constant-velocity model is not broken by the
+    vehicle's own turns), give the pose in that frame together with the camera's pose in
+    it, ``camera_rotation`` R_frame_cam and ``camera_position`` (m): the depth-scaled
+    camera-axis noise is then rotated into the frame.
     """
 
     rotation: FloatArray
     translation: FloatArray
+    camera_rotation: FloatArray | None = None
+    camera_position: FloatArray | None = None
 
 
 class FilteredPose(NamedTuple):
-    """The filter's estimate after one frame, in the OpenCV camera frame.
+    """The filter's estimate after one frame, in the filter's frame (the measurements'; by default the camera's).
 
     Before the first measurement, the arrays are NaN and ``valid`` is False.
     """
@@ -159,6 +167,13 @@ class FilterConfig:
     max_coast_s: float = 2.0
     """Seconds without an accepted measurement after which the estimate is invalid, s."""
 
+    reacquire_after_rejections: int = 3
+    """Consecutive measurements rejected by the gate after which the filter re-initialises
+    from the latest one: a run of mutually consistent measurements that all disagree with
+    the prediction means the track, not the measurements, is wrong (e.g. acquired on a
+    bad first solution). 3 frames at 10 Hz: one or two outliers in a row are still
+    rejected."""
+
     def __post_init__(self) -> None:
         positive = {
             "position_accel_psd": self.position_accel_psd,
@@ -178,6 +193,9 @@ class FilterConfig:
             raise ValueError(
                 f"FilterConfig.translation_noise_per_m must be three finite numbers ≥ 0 (x, y, z), got {self.translation_noise_per_m!r}"
             )
+        r = self.reacquire_after_rejections
+        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+            raise ValueError(f"FilterConfig.reacquire_after_rejections must be an integer >= 1, got {r!r}")
         if not (0.0 < self.gate_probability <= 1.0):
             raise ValueError(f"FilterConfig.gate_probability must be in (0, 1], got {self.gate_probability!r}")
 
@@ -211,12 +229,11 @@ def _check_dt(dt: float) -> float:
 def _check_measurement(measurement: PoseMeasurement | None) -> PoseMeasurement | None:
     if measurement is None:
         return None
-    try:
-        rotation, translation = measurement
-    except (TypeError, ValueError):
+    if not isinstance(measurement, PoseMeasurement):
         raise ValueError(
             f"measurement must be a PoseMeasurement(rotation, translation) or None, got {type(measurement).__name__}"
-        ) from None
+        )
+    rotation, translation, camera_rotation, camera_position = measurement
     R = np.asarray(rotation, dtype=np.float64)
     t = np.asarray(translation, dtype=np.float64)
     if R.shape != (3, 3):
@@ -227,7 +244,18 @@ def _check_measurement(measurement: PoseMeasurement | None) -> PoseMeasurement |
         raise ValueError("measurement.rotation and measurement.translation must be finite (no NaN or inf)")
     if np.max(np.abs(R.T @ R - np.eye(3))) > _ROTATION_TOLERANCE or np.linalg.det(R) <= 0:
         raise ValueError("measurement.rotation must be a proper rotation matrix (RᵀR = I, det = +1)")
-    return PoseMeasurement(_orthonormalise(R), t.copy())
+    if (camera_rotation is None) != (camera_position is None):
+        raise ValueError("measurement.camera_rotation and camera_position come together (or neither)")
+    if camera_rotation is None:
+        return PoseMeasurement(_orthonormalise(R), t.copy())
+    Rc = np.asarray(camera_rotation, dtype=np.float64)
+    pc = np.asarray(camera_position, dtype=np.float64)
+    if Rc.shape != (3, 3) or pc.shape != (3,) or not (np.all(np.isfinite(Rc)) and np.all(np.isfinite(pc))):
+        raise ValueError(
+            f"measurement.camera_rotation must be a finite (3, 3) and camera_position a finite (3,), "
+            f"got {Rc.shape} and {pc.shape}"
+        )
+    return PoseMeasurement(_orthonormalise(R), t.copy(), _orthonormalise(Rc), pc.copy())
 
 
 # --------------------------------------------------------------------------- the filter
@@ -287,6 +315,7 @@ class DiverPoseFilter:
         self._orientation.H = np.hstack([np.eye(3), np.zeros((3, 3))])
         self._R_nominal = np.eye(3)
         self._initialised = False
+        self._rejections = 0
         self._age_s = math.inf
         self._segment = -1
 
@@ -320,6 +349,10 @@ class DiverPoseFilter:
                 accepted = initialised_here = True
             else:
                 accepted = self._correct(m)
+                self._rejections = 0 if accepted else self._rejections + 1
+                if self._rejections >= self.config.reacquire_after_rejections:
+                    self._initialise(m)
+                    accepted = initialised_here = True
             if accepted:
                 self._age_s = 0.0
 
@@ -347,22 +380,30 @@ class DiverPoseFilter:
 
     # -- internals -------------------------------------------------------------------
 
-    def _translation_noise(self, depth_m: float) -> FloatArray:
+    def _translation_noise(self, position: FloatArray, m: PoseMeasurement) -> FloatArray:
+        """Measurement covariance of a diver at ``position`` (filter frame), camera-axis noise rotated into the frame."""
+        if m.camera_rotation is None or m.camera_position is None:
+            depth_m = float(position[2])
+        else:
+            depth_m = float(m.camera_rotation[:, 2] @ (position - m.camera_position))
         depth = max(depth_m, self.config.min_depth_m)
         sigma = np.maximum(self.config.translation_noise_floor_m, np.asarray(self.config.translation_noise_per_m) * depth)
-        return np.diag(sigma**2)
+        if m.camera_rotation is None:
+            return np.diag(sigma**2)
+        return (m.camera_rotation * sigma**2) @ m.camera_rotation.T
 
     def _initialise(self, m: PoseMeasurement) -> None:
         cfg = self.config
         self._position.x = np.concatenate([m.translation, np.zeros(3)]).reshape(6, 1)
         P = np.zeros((6, 6))
-        P[0:3, 0:3] = self._translation_noise(float(m.translation[2]))
+        P[0:3, 0:3] = self._translation_noise(m.translation, m)
         P[3:6, 3:6] = cfg.initial_velocity_std**2 * np.eye(3)
         self._position.P = P
         self._R_nominal = m.rotation.copy()
         self._orientation.x = np.zeros((6, 1))
         self._orientation.P = np.diag([cfg.rotation_noise_rad**2] * 3 + [cfg.initial_angular_rate_std**2] * 3)
         self._initialised = True
+        self._rejections = 0
         self._segment += 1
 
     def _predict(self, dt: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -388,7 +429,7 @@ class DiverPoseFilter:
         self._orientation.x[0:3, 0] = 0.0
 
     def _correct(self, m: PoseMeasurement) -> bool:
-        R_pos = self._translation_noise(float(self._position.x[2, 0]))
+        R_pos = self._translation_noise(self._position.x[0:3, 0], m)
         y_pos = m.translation - self._position.x[0:3, 0]
         S_pos = self._position.P[0:3, 0:3] + R_pos
         R_rot = self.config.rotation_noise_rad**2 * np.eye(3)

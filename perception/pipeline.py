@@ -12,7 +12,9 @@ Per camera frame (paper steps 2–5, then the smoother):
    own 2D instead, joints it missed left out: the VideoPose3D arm of the paper's Table 7,
    and the only choice for a 3D-only lifter);
 4. the Kalman smoother turns valid solutions into a filtered pose and predicts through
-   frames without one.
+   frames without one — in the camera frame, or, given the camera's pose in a navigation
+   frame (the vehicle's own INS/DVL estimate), in that frame, where the diver's motion is
+   that of a swimmer and not also the vehicle's turns.
 
 A frame with fewer than :data:`MIN_DETECTED_JOINTS` joints counts as no detection: the
 lifter holds its last input and the filter coasts. Everything is in the OpenCV camera
@@ -54,6 +56,8 @@ from diverfollow.skeleton import LIMBS, NUM_JOINTS
 MIN_DETECTED_JOINTS = 8
 #: The lifter weights shipped with the package (card: ``perception/weights/README.md``).
 DEFAULT_LIFTER_WEIGHTS = Path(__file__).resolve().parent / "weights" / "videopose5ch_c256_w33333_10hz.pt"
+#: Frames in a row without an accepted solution after which PnP's previous pose is dropped.
+MAX_MISSES_WITH_PREVIOUS = 3
 #: Which 2D joints PnP takes: the lifter's refined 2D (the paper's) or the detector's.
 POINTS_2D = ("refined", "detector")
 
@@ -104,6 +108,7 @@ class PerceptionPipeline:
         self.limb_lengths_m = self._check_limbs(limb_lengths_m)
         self._last_seen = np.full((NUM_JOINTS, 2), np.nan)
         self._previous: PnPResult | None = None
+        self._misses = 0
 
     @classmethod
     def from_weights(
@@ -130,27 +135,37 @@ class PerceptionPipeline:
             raise ValueError(f"limb_lengths_m must be {len(LIMBS)} positive lengths (m), got {limb_lengths_m!r}")
         return limbs
 
-    def reset(self, limb_lengths_m: ArrayLike | None = None) -> None:
-        """Start a new track (optionally for a diver with other limb lengths)."""
+    def reset(self, limb_lengths_m: ArrayLike | None = None, filter_config: FilterConfig | None = None) -> None:
+        """Start a new track (optionally for a diver with other limb lengths, or with other filter parameters)."""
         if limb_lengths_m is not None:
             self.limb_lengths_m = self._check_limbs(limb_lengths_m)
+        if filter_config is not None:
+            self.filter = DiverPoseFilter(filter_config)
         self.lifter.reset()
         self.filter.reset()
         self._last_seen[:] = np.nan
         self._previous = None
+        self._misses = 0
 
-    def push(self, keypoints_px: ArrayLike | None, dt: float) -> PipelineStep:
+    def push(
+        self, keypoints_px: ArrayLike | None, dt: float, camera_pose: tuple[FloatArray, FloatArray] | None = None
+    ) -> PipelineStep:
         """Process one camera frame.
 
         Args:
             keypoints_px: (16, 2) detected joints in pixels, NaN for joints not found, or
                 None when the detector found no diver.
             dt: time since the previous frame (s).
+            camera_pose: (R_nav_cam, p_nav_cam), the camera's pose in a navigation frame at
+                this frame, to filter there; ``filtered`` is then in that frame. None: the
+                filter runs in the camera frame (a fixed camera, or no navigation).
         """
         detected = self._detected(keypoints_px)
         if detected is None:
             self.lifter.push(None)
-            return PipelineStep(self.filter.update(None, dt), None, None)
+            filtered = self.filter.update(None, dt)
+            self._track_previous(None, False)
+            return PipelineStep(filtered, None, None)
         found = np.all(np.isfinite(detected), axis=1)
         self._last_seen[found] = detected[found]
         filled = np.where(found[:, None], detected, self._last_seen)
@@ -167,9 +182,30 @@ class PerceptionPipeline:
         )
         measurement = None
         if solution.pnp.valid:
-            self._previous = solution.pnp
             measurement = PoseMeasurement(solution.pnp.rotation, solution.pnp.translation)
-        return PipelineStep(self.filter.update(measurement, dt), solution, lifted)
+            if camera_pose is not None:
+                R_nav_cam, p_nav_cam = camera_pose
+                measurement = PoseMeasurement(
+                    R_nav_cam @ solution.pnp.rotation, R_nav_cam @ solution.pnp.translation + p_nav_cam,
+                    R_nav_cam, p_nav_cam,
+                )  # fmt: skip
+        filtered = self.filter.update(measurement, dt)
+        self._track_previous(solution.pnp, filtered.accepted)
+        return PipelineStep(filtered, solution, lifted)
+
+    def _track_previous(self, pnp: PnPResult | None, accepted: bool) -> None:
+        """Keep the last solution the filter accepted as PnP's seed and jump reference.
+
+        After ``MAX_MISSES_WITH_PREVIOUS`` frames in a row without an accepted solution it
+        is dropped, so that a wrong reference (a bad first solution, a diver who moved
+        while unseen) cannot lock every later solution out as a jump.
+        """
+        if accepted and pnp is not None:
+            self._previous, self._misses = pnp, 0
+            return
+        self._misses += 1
+        if self._misses >= MAX_MISSES_WITH_PREVIOUS:
+            self._previous = None
 
     @staticmethod
     def _detected(keypoints_px: ArrayLike | None) -> FloatArray | None:

@@ -127,6 +127,7 @@ class TrainLifterOptions:
     out: str = option("perception/weights", "directory of the weights file and its model card")
     checkpoint_dir: str = option("", "directory of the per-epoch checkpoints; empty: <out>/checkpoints")
     max_minutes: float = option(0.0, "wall-time budget in minutes: stop cleanly (validate, save) before it; 0: none")
+    init_weights: str = option("", "start from this weights file (same architecture and size) instead of a random init")
     threads: int = option(0, "torch CPU threads; 0: torch's default")
     quiet: bool = option(False, "no progress bar")
 
@@ -506,6 +507,14 @@ def _model_card(
         if opts.architecture == "videopose5ch"
         else "MPJPE(3D)"
     )
+    init_note = ""
+    if opts.init_weights:
+        start = torch.load(opts.init_weights, map_location="cpu", weights_only=False).get("training", {})
+        init_note = (
+            f"\n\nInitialised from `{opts.init_weights}` (not from random weights), which was written by:\n\n"
+            f"```\n{start.get('command', '(command not recorded in that file)')}\n```\n\n"
+            f"and took {start.get('wall_seconds', math.nan) / 60:.1f} min; reproduce that run first."
+        )
     title, outputs = {
         "videopose5ch": ("VideoPose5CH", "16 root-relative 3D joints (m,\nOpenCV camera axes) and 16 refined 2D joints"),
         "videopose3d": ("VideoPose3D (3D-only baseline)", "16 root-relative 3D joints (m,\nOpenCV camera axes)"),
@@ -558,7 +567,7 @@ lifter was fed, for comparison. {best.val.frames} validation frames.
 {command}
 ```
 
-Seed {opts.seed}. Wall time {wall_seconds / 60:.1f} min ({wall_seconds:.0f} s), data generation included.
+Seed {opts.seed}. Wall time {wall_seconds / 60:.1f} min ({wall_seconds:.0f} s), data generation included.{init_note}
 
 ## Data recipe
 
@@ -621,6 +630,12 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         filter_widths=opts.widths, channels=opts.channels, dropout=opts.dropout, causal=True,
         out_features=OUT_FEATURES[opts.architecture],
     )  # fmt: skip
+    if opts.init_weights:
+        start_model = load_lifter(opts.init_weights, camera_rate_hz=opts.camera_rate_hz)
+        try:
+            model.load_state_dict(start_model.state_dict())
+        except RuntimeError as exc:
+            raise ValueError(f"--init-weights {opts.init_weights!r} does not fit this architecture and size ({exc})") from None
     parameters = sum(p.numel() for p in model.parameters())
     config = _model_config(model, opts.dropout)
     optimiser = torch.optim.Adam(model.parameters(), lr=opts.lr)

@@ -189,3 +189,32 @@ def test_bad_inputs_raise_value_error_naming_the_argument():
     with pytest.raises(ValueError, match="dt"):
         rts_smooth([good, good], [DT])
     assert not kf.initialised  # nothing bad got in
+
+
+def test_filtering_in_a_navigation_frame_is_the_camera_frame_filter_rotated():
+    """Round trip: a static rotated navigation frame must give the camera-frame result, rotated."""
+    rng = np.random.default_rng(3)
+    _, meas, _ = noisy_constant_velocity(rng, n=60)
+    R_nav_cam, p_nav_cam = mat_from_euler(0.3, -0.5, 2.0), np.array([4.0, -1.0, -10.0])
+    in_camera, in_nav = DiverPoseFilter(), DiverPoseFilter()
+    for m in meas:
+        a = in_camera.update(m, DT)
+        nav = PoseMeasurement(R_nav_cam @ m.rotation, R_nav_cam @ m.translation + p_nav_cam, R_nav_cam, p_nav_cam)
+        b = in_nav.update(nav, DT)
+        assert a.accepted == b.accepted
+    np.testing.assert_allclose(R_nav_cam @ a.translation + p_nav_cam, b.translation, atol=1e-9)
+    np.testing.assert_allclose(R_nav_cam @ a.velocity, b.velocity, atol=1e-9)
+    np.testing.assert_allclose(R_nav_cam @ a.position_covariance @ R_nav_cam.T, b.position_covariance, atol=1e-12)
+    assert rotation_angle(R_nav_cam @ a.rotation, b.rotation) < 1e-9
+    with pytest.raises(ValueError, match="come together"):
+        in_nav.update(PoseMeasurement(np.eye(3), np.ones(3), R_nav_cam, None), DT)
+
+
+def test_a_track_acquired_on_a_bad_solution_is_reacquired():
+    kf = DiverPoseFilter(FilterConfig(reacquire_after_rejections=3))
+    kf.update(PoseMeasurement(np.eye(3), np.array([0.0, 0.0, 11.0])), DT)  # a wild first solution
+    good = [kf.update(PoseMeasurement(np.eye(3), np.array([0.0, 0.0, 5.0])), DT) for _ in range(4)]
+    assert [g.accepted for g in good] == [False, False, True, True]
+    assert good[-1].translation[2] == pytest.approx(5.0, abs=0.05)
+    with pytest.raises(ValueError, match="reacquire_after_rejections"):
+        FilterConfig(reacquire_after_rejections=0)

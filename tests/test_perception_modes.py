@@ -98,3 +98,16 @@ def test_noise_errors_follow_the_fitted_model():
     ez = np.array([i["estimate_position_camera"][2] - i["true_diver_position_camera"][2] for i in measured]) / z
     spread = np.sqrt(model.position_per_m.std[2] ** 2 + model.position_per_m.bias[2] ** 2)
     assert np.sqrt(np.mean(ez**2)) == pytest.approx(spread, rel=0.5)
+
+
+def test_scenario_perception_keys_reach_the_detector_and_filter():
+    env = make("synthetic", overrides={"perception.detector_dropout_probability": 1.0, "follow.lost_timeout_s": 1.0,
+                                       "perception.filter_accel_psd": 0.02})  # fmt: skip
+    env.reset(seed=0)
+    assert env.unwrapped.perception.pipeline.filter.config.position_accel_psd == 0.02
+    for _ in range(30):
+        _, _, terminated, _, info = env.step(np.zeros(4, dtype=np.float32))
+        assert not info["estimate_valid"]  # the detector finds no joint: a flagged, not a fatal, state
+        if terminated:
+            break
+    assert terminated and info["lost"] and info["in_view"]
