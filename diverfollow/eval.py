@@ -26,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 import diverfollow  # noqa: F401  (registers the environments)
-from diverfollow.cli import option, parse_options, write_json
+from diverfollow.cli import option, parse_options, write_atomic, write_json
 from diverfollow.config import (
     PRESET_NAMES,
     describe_keys,
@@ -42,7 +42,7 @@ from diverfollow.envs.perception_modes import (
 )
 from diverfollow.geometry import FloatArray, euler_from_mat
 from diverfollow.perception.error_model import EpisodeErrors, fit_error_model
-from diverfollow.perception.metrics import format_table, pose_error_table
+from diverfollow.perception.metrics import BANDS, format_table, pose_error_table
 from diverfollow.perception.pipeline import POINTS_2D
 from diverfollow.skeleton import SPINE
 
@@ -263,7 +263,7 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
     print(f"\nperception: {perception['measured_frames']} of {perception['frames']} in-view camera frames "
           f"with a fresh estimate (coverage {perception['coverage']:.3f})")
     if perception["measured_frames"]:
-        print(format_table({band: perception[band] for band in ("close", "medium", "long", "overall")}))
+        print(format_table({band: perception[band] for band in BANDS}))
 
 
 def _check_options(options: EvalOptions) -> tuple[list[str], dict[str, Any]]:
@@ -372,10 +372,15 @@ def evaluate(options: EvalOptions, command: str) -> dict[str, Any]:
             [log.errors() for log in every_log],
             scenarios[names[0]].camera.rate_hz,
             source={"command": report["command"], "lifter_weights": perception.weights.name,
-                    "scenarios": names, "episodes_per_scenario": options.episodes, "seed": options.seed},
+                    "scenarios": names, "episodes_per_scenario": options.episodes, "seed": options.seed,
+                    "wall_time_s": summary["wall_time_s"]},
         )  # fmt: skip
-        model.save(options.fit_error_model)
-        report["fitted_error_model"] = options.fit_error_model
+        path = Path(options.fit_error_model)
+        model.save(path)
+        table = format_table({band: summary["perception"][band] for band in BANDS if band in summary["perception"]})
+        fitted_to = f"\nPose errors of the frames it was fitted to (Table-2 layout):\n\n```\n{table}\n```\n"
+        write_atomic(path.with_suffix(".md"), model.card(fitted_to).encode())
+        report["fitted_error_model"] = str(path)
     write_json(out / "report.json", report)
     if options.plots:
         from diverfollow.reporting import write_plots

@@ -131,6 +131,38 @@ class PerceptionErrorModel:
     def stream(self, rng: np.random.Generator) -> ErrorModelStream:
         return ErrorModelStream(self, rng)
 
+    def card(self, fitted_to: str = "") -> str:
+        """A model card (Markdown) for the file: what it was fitted to, how, and its parameters."""
+        src = self.source
+        rows = []
+        for name, unit in (("position_per_m", "per m of depth"), ("rotation_rad", "rad"), ("velocity_per_m", "m/s per m")):
+            ch = getattr(self, name)
+            for axis, b, sd, ar in zip("xyz", ch.bias, ch.std, ch.ar):
+                rows.append(f"| {name} | {axis} | {b:+.4f} | {sd:.4f} | {ar:.3f} | {unit} |")
+        table = "\n".join(rows)
+        return f"""# Perception error model — the `noise` mode's
+
+Written by `python -m diverfollow.eval --fit-error-model` with the fitted JSON beside it; do not edit by hand.
+Format `{ERROR_MODEL_FORMAT}`; the model is described in `diverfollow.perception.error_model`.
+
+Fitted to the `synthetic` perception stack with lifter weights `{src.get("lifter_weights", "?")}` on scenarios
+{", ".join(src.get("scenarios", []))}, {src.get("episodes_per_scenario", "?")} episodes each from seed {src.get("seed", "?")}:
+{src.get("measured_frames", "?")} camera frames with a fresh estimate out of {src.get("frames", "?")} with the diver in view.
+
+```
+{src.get("command", "?")}
+```
+
+Wall time of the run {src.get("wall_time_s", float("nan")) / 60:.1f} min.
+
+| channel | axis | bias | std | lag-1 (at {self.camera_rate_hz:g} Hz) | unit |
+| --- | --- | --- | --- | --- | --- |
+{table}
+
+Missed estimates: P(miss | estimate) = {self.miss_after_hit:.4f}, P(estimate | miss) = {self.hit_after_miss:.4f}
+(stationary coverage {self.hit_after_miss / (self.hit_after_miss + self.miss_after_hit):.3f}).
+{fitted_to}"""
+
 
 class NoisyPose(NamedTuple):
     """One frame of the error model: the corrupted pose, or ``measured=False`` (no estimate)."""

@@ -76,3 +76,38 @@ def test_a_slower_camera_is_not_counted_as_lost_track(tmp_path):
                        "--set", "camera.rate_hz=5", "--quiet"])
     summary = json.loads((tmp_path / "report.json").read_text())["summary"]
     assert summary["lost_track_events"] == 0 and summary["in_view_fraction"] == 1.0
+
+
+def test_eval_scores_synthetic_perception_per_band_and_fits_the_noise_model(tmp_path):
+    from diverfollow.perception.error_model import PerceptionErrorModel
+
+    model = tmp_path / "error_model.json"
+    code = evaluate.main(["--perception", "synthetic", "--scenario", "close,medium", "--episodes", "1", "--quiet",
+                          "--set", "episode.duration_s=8", "--out", str(tmp_path / "run"),
+                          "--fit-error-model", str(model)])  # fmt: skip
+    assert code == 0
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    perception = report["summary"]["perception"]
+    assert set(perception) >= {"close", "medium", "long", "overall", "coverage", "frames", "measured_frames"}
+    assert perception["long"]["trans_err_cm"] is None  # no frames in that band: null, not NaN
+    assert perception["overall"]["trans_err_cm"] > 0 and 0 < perception["coverage"] <= 1
+    assert set(report["summary"]["by_scenario"]) == {"close", "medium"}
+    assert [row["scenario"] for row in report["episodes"]] == ["close", "medium"]
+    fitted = PerceptionErrorModel.load(model)
+    assert fitted.source["scenarios"] == ["close", "medium"]
+    assert "python -m diverfollow.eval" in model.with_suffix(".md").read_text()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--fit-error-model", "m.json"], "--fit-error-model needs --perception synthetic"),
+    (["--perception", "synthetic", "--fit-error-model", "m.txt"], "must name a .json file"),
+    (["--lifter-weights", "w.pt"], "--lifter-weights applies to --perception synthetic only"),
+    (["--scenario", "close,atlantis"], "--scenario must be presets from"),
+    (["--perception", "full"], "not available yet"),
+    (["--perception", "synthetic", "--lifter-weights", "missing.pt"], "missing.pt"),
+])
+def test_eval_rejects_bad_perception_settings_clearly(args, message, tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main(args + ["--out", str(tmp_path), "--episodes", "1", "--quiet"])
+    assert message in str(exit_info.value)
+    assert not (tmp_path / "report.json").exists()
