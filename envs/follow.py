@@ -14,7 +14,13 @@ from diverfollow.geometry import FloatArray, rotation_angle
 from diverfollow.skeleton import SPINE
 from diverfollow.world.world import CHASE_CAMERA, CHASE_SIZE, ONBOARD_CAMERA, World
 from diverfollow.envs.observation import OBSERVATION_HIGH, OBSERVATION_LOW, OBSERVATION_SIZE, build_observation
-from diverfollow.envs.perception_modes import DiverEstimate, PerceptionMode, make_perception, relative_velocity_camera
+from diverfollow.envs.perception_modes import (
+    MIN_VISIBLE_JOINTS,
+    DiverEstimate,
+    PerceptionMode,
+    make_perception,
+    relative_velocity_camera,
+)
 from diverfollow.envs.reward import RewardWeights, follow_reward
 
 
@@ -252,7 +258,7 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
             "range_error_m": truth.range_m - self.scenario.follow.standoff_m,
             "bearing_rad": truth.bearing_rad,
             "vertical_error_m": truth.vertical_error_m,
-            "in_view": truth.joints_in_image >= 8,
+            "in_view": truth.joints_in_image >= MIN_VISIBLE_JOINTS,
             "true_diver_position_camera": truth.diver_position_camera,
             "true_diver_rotation_camera": truth.diver_rotation_camera,
             "true_diver_velocity_camera": relative_velocity_camera(self.world),

@@ -68,6 +68,32 @@ def relative_velocity_camera(world: World) -> FloatArray:
     return (world.diver_velocity_world() - world.camera_velocity_world()) @ world.camera_pose_world().rotation
 
 
+def sees_diver(world: World) -> bool:
+    """Whether the camera sees enough of the diver for an estimate (≥ MIN_VISIBLE_JOINTS joints in the image)."""
+    return int(np.count_nonzero(world.diver_projection().in_image)) >= MIN_VISIBLE_JOINTS
+
+
+class _HeldEstimate:
+    """The last estimate and its time: a mode's answer on a frame that gives none."""
+
+    def __init__(self) -> None:
+        self.last: DiverEstimate | None = None
+        self.time = 0.0
+
+    def reset(self, time: float) -> None:
+        self.last, self.time = None, time
+
+    def fresh(self, position: FloatArray, rotation: FloatArray, velocity: FloatArray, time: float) -> DiverEstimate:
+        self.last, self.time = DiverEstimate(position, rotation, velocity, True, 0.0), time
+        return self.last
+
+    def held(self, time: float) -> DiverEstimate:
+        age = time - self.time
+        if self.last is None:
+            return DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, age)
+        return self.last._replace(valid=False, age_s=age)
+
+
 class OraclePerception:
     """The true relative pose, whenever the camera could see the diver at all."""
 
@@ -75,23 +101,16 @@ class OraclePerception:
     needs_frame = False
 
     def __init__(self) -> None:
-        self._last: DiverEstimate | None = None
-        self._last_time = 0.0
+        self._hold = _HeldEstimate()
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
-        self._last = None
-        self._last_time = world.time
+        self._hold.reset(world.time)
 
     def update(self, world: World, frame: np.ndarray | None) -> DiverEstimate:
-        if int(np.count_nonzero(world.diver_projection().in_image)) >= MIN_VISIBLE_JOINTS:
+        if sees_diver(world):
             pose = world.diver_pose_camera()
-            self._last = DiverEstimate(pose.translation, pose.rotation, relative_velocity_camera(world), True, 0.0)
-            self._last_time = world.time
-            return self._last
-        age = world.time - self._last_time
-        if self._last is None:
-            return DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, age)
-        return self._last._replace(valid=False, age_s=age)
+            return self._hold.fresh(pose.translation, pose.rotation, relative_velocity_camera(world), world.time)
+        return self._hold.held(world.time)
 
 
 class SyntheticPerception:
@@ -214,8 +233,7 @@ class NoisePerception:
             model = DEFAULT_ERROR_MODEL
         self.model = model if isinstance(model, PerceptionErrorModel) else PerceptionErrorModel.load(model)
         self._stream = self.model.stream(np.random.default_rng(0))
-        self._last: DiverEstimate | None = None
-        self._last_time = 0.0
+        self._hold = _HeldEstimate()
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
         rate = world.scenario.camera.rate_hz
@@ -225,21 +243,15 @@ class NoisePerception:
                 f"{rate:g}; refit it at this rate (python -m diverfollow.eval --perception synthetic --fit-error-model)"
             )
         self._stream = self.model.stream(rng)
-        self._last = None
-        self._last_time = world.time
+        self._hold.reset(world.time)
 
     def update(self, world: World, frame: np.ndarray | None) -> DiverEstimate:
-        if int(np.count_nonzero(world.diver_projection().in_image)) >= MIN_VISIBLE_JOINTS:
+        if sees_diver(world):
             pose = world.diver_pose_camera()
             noisy = self._stream(pose.translation, pose.rotation, relative_velocity_camera(world))
             if noisy.measured:
-                self._last = DiverEstimate(noisy.position, noisy.rotation, noisy.velocity, True, 0.0)
-                self._last_time = world.time
-                return self._last
-        age = world.time - self._last_time
-        if self._last is None:
-            return DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, age)
-        return self._last._replace(valid=False, age_s=age)
+                return self._hold.fresh(noisy.position, noisy.rotation, noisy.velocity, world.time)
+        return self._hold.held(world.time)
 
 
 def make_perception(mode: str) -> PerceptionMode:
