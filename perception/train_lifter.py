@@ -110,7 +110,10 @@ class TrainLifterOptions:
     lr: float = option(0.00038, "Adam learning rate (the paper's)")
     lr_decay: float = option(0.95, "learning-rate factor applied after every epoch")
     lambda_3d: float = option(0.46, "λ, the weight of the 3D MPJPE term of the loss (the paper's)")
-    beta: float = option(0.2, "β of the smooth-L1 refined-2D term of the loss (the paper's)")
+    beta: float = option(
+        0.002, "β of the smooth-L1 refined-2D term, in normalised image coordinates (≈ 0.8 px); the paper's 0.2 "
+        "is quadratic, and so nearly flat, for every error of a few pixels in these units",
+    )
     train_sequences: int = option(400, "generated training motions (each seen by 4 cameras, before augmentation)")
     frames: int = option(200, "frames per generated sequence (at --camera-rate-hz)")
     val_sequences: int = option(64, "generated validation divers (one camera view each, no augmentation)")

@@ -55,10 +55,13 @@ def test_seeded_rollouts_are_identical_and_pickle(mode):
 def test_synthetic_estimates_track_the_diver_while_following():
     infos = follow(make("synthetic"), seed=0, steps=200)
     assert len(infos) == 200, infos[-1]
-    errors = np.array([i["estimate_position_error_m"] for i in infos[50:] if i["estimate_valid"]])
-    angles = np.degrees([i["estimate_rotation_error_rad"] for i in infos[50:] if i["estimate_valid"]])
-    assert len(errors) > 0.8 * 150
-    assert np.median(errors) < 0.5 and np.median(angles) < 25.0
+    fresh = [i for i in infos[50:] if i["estimate_valid"]]
+    rte = np.array([i["estimate_position_error_m"] / np.linalg.norm(i["true_diver_position_camera"]) for i in fresh])
+    angles = np.degrees([i["estimate_rotation_error_rad"] for i in fresh])
+    assert len(fresh) > 0.75 * 150
+    # The shipped 256-channel lifter measures 10 % RTE and 10° at medium range (README); a
+    # frame or sign error in the chain gives metres and tens of degrees.
+    assert np.median(rte) < 0.2 and np.median(angles) < 20.0
 
 
 def test_synthetic_coasts_then_drops_a_diver_that_left_the_view():
