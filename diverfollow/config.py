@@ -105,6 +105,10 @@ class PerceptionConfig:
     detector_outlier_probability: float = _field(0.005, "chance per joint and frame of a gross outlier", (0.0, 1.0))
     detector_dropout_probability: float = _field(0.01, "chance per joint and frame that it is not found", (0.0, 1.0))
     detector_occluded_dropout: float = _field(0.25, "chance per frame that an occluded joint is not found", (0.0, 1.0))
+    scale_correction: str = _field(
+        "limbs", "scale of the lifted pose: limbs (the diver's limb lengths, paper eqs 4–5) or none (the lifter's)",
+        choices=("limbs", "none"),
+    )
     filter_accel_psd: float = _field(
         0.1, "Kalman filter: spectral density of the diver's acceleration (m²/s³)", (1e-4, 100.0)
     )

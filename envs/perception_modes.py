@@ -168,10 +168,14 @@ class SyntheticPerception:
         filter_config = self.filter_config or FilterConfig(
             position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s
         )
-        if self.pipeline is None or self.pipeline.intrinsics != world.intrinsics:
+        if (
+            self.pipeline is None
+            or self.pipeline.intrinsics != world.intrinsics
+            or self.pipeline.scale_correction != keys.scale_correction
+        ):
             self.pipeline = PerceptionPipeline.from_weights(
                 world.intrinsics, world.diver_limb_lengths(), camera.rate_hz, self.weights,
-                filter_config=filter_config, points_2d=self.points_2d,
+                filter_config=filter_config, points_2d=self.points_2d, scale_correction=keys.scale_correction,
             )  # fmt: skip
         self.pipeline.reset(world.diver_limb_lengths(), filter_config)
         detector = self.detector_noise or DetectorNoiseModel(

@@ -461,8 +461,21 @@ class StreamingLifter:
         """True once the current track has had a valid input."""
         return self._last_input is not None
 
-    @torch.no_grad()
     def _step(self, x: torch.Tensor, fill: bool) -> torch.Tensor:
+        # One frame is a chain of small matrix–vector products: torch's intra-op threads only
+        # add synchronisation, and on a pinned or busy core they cost 20× (measured: 147 vs
+        # 7.6 ms per synthetic env step on one core). Run it on one thread, then restore.
+        threads = torch.get_num_threads()
+        if threads == 1:
+            return self._step_one_thread(x, fill)
+        torch.set_num_threads(1)
+        try:
+            return self._step_one_thread(x, fill)
+        finally:
+            torch.set_num_threads(threads)
+
+    @torch.no_grad()
+    def _step_one_thread(self, x: torch.Tensor, fill: bool) -> torch.Tensor:
         # `fill` starts a track: each buffer is filled with its (time-constant) input.
         def feed(layer: _RingLayer, value: torch.Tensor) -> None:
             (layer.fill if fill else layer.push)(value)

@@ -58,6 +58,9 @@ MIN_DETECTED_JOINTS = 8
 DEFAULT_LIFTER_WEIGHTS = Path(__file__).resolve().parent / "weights" / "videopose5ch_c256_w33333_10hz.pt"
 #: Frames in a row without an accepted solution after which PnP's previous pose is dropped.
 MAX_MISSES_WITH_PREVIOUS = 3
+#: How the lifted pose is scaled before PnP: by the diver's limb lengths (eqs 4–5, the
+#: paper's) or not at all (the lifter's own metric scale, learnt from divers of 1.55–1.95 m).
+SCALE_CORRECTIONS = ("limbs", "none")
 #: Which 2D joints PnP takes: the lifter's refined 2D (the paper's) or the detector's.
 POINTS_2D = ("refined", "detector")
 
@@ -94,7 +97,11 @@ class PerceptionPipeline:
         solver: PoseSolver | None = None,
         filter_config: FilterConfig | None = None,
         points_2d: str = "refined",
+        scale_correction: str = "limbs",
     ) -> None:
+        if scale_correction not in SCALE_CORRECTIONS:
+            raise ValueError(f"scale_correction must be one of {SCALE_CORRECTIONS}, got {scale_correction!r}")
+        self.scale_correction = scale_correction
         if points_2d not in POINTS_2D:
             raise ValueError(f"points_2d must be one of {POINTS_2D}, got {points_2d!r}")
         if points_2d == "refined" and getattr(lifter, "out_features", 5) < 5:
@@ -119,6 +126,7 @@ class PerceptionPipeline:
         weights: str | Path = DEFAULT_LIFTER_WEIGHTS,
         filter_config: FilterConfig | None = None,
         points_2d: str = "refined",
+        scale_correction: str = "limbs",
     ) -> PerceptionPipeline:
         """A pipeline around the streaming form of a trained lifter weights file.
 
@@ -126,7 +134,10 @@ class PerceptionPipeline:
         another camera rate (see :func:`~diverfollow.perception.train_lifter.load_lifter`).
         """
         lifter = StreamingLifter(load_lifter(weights, camera_rate_hz=camera_rate_hz))
-        return cls(lifter, intrinsics, limb_lengths_m, filter_config=filter_config, points_2d=points_2d)
+        return cls(
+            lifter, intrinsics, limb_lengths_m, filter_config=filter_config, points_2d=points_2d,
+            scale_correction=scale_correction,
+        )  # fmt: skip
 
     @staticmethod
     def _check_limbs(limb_lengths_m: ArrayLike) -> FloatArray:
@@ -178,8 +189,9 @@ class PerceptionPipeline:
         else:
             points_px = detected  # NaN rows (missed joints) are left out of PnP
         solution = solve_diver_pose(
-            self.solver, lifted[:, 0:3], points_px, self.limb_lengths_m, previous=self._previous
-        )
+            self.solver, lifted[:, 0:3], points_px, self.limb_lengths_m, previous=self._previous,
+            correct_scale=self.scale_correction == "limbs",
+        )  # fmt: skip
         measurement = None
         if solution.pnp.valid:
             measurement = PoseMeasurement(solution.pnp.rotation, solution.pnp.translation)

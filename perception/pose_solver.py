@@ -539,6 +539,7 @@ def solve_diver_pose(
     true_limb_lengths: ArrayLike,
     visible: ArrayLike | None = None,
     previous: PnPResult | None = None,
+    correct_scale: bool = True,
 ) -> DiverPoseSolution:
     """Paper steps 3–5 in one call: scale correction → body frame → RANSAC PnP.
 
@@ -548,8 +549,12 @@ def solve_diver_pose(
         points_2d: (16, 2) refined 2D joints from the lifter (px).
         true_limb_lengths: (8,) measured limb lengths of the diver (m).
         visible, previous: as in :meth:`PoseSolver.solve`.
+        correct_scale: False keeps the lifter's own scale (s = 1) instead of eqs 4–5.
     """
-    scaled = scale_correction(joints_root, true_limb_lengths)
+    if correct_scale:
+        scaled = scale_correction(joints_root, true_limb_lengths)
+    else:
+        scaled = ScaledPose(joints=_as_joint_array(joints_root, "joints_root", 3), scale=1.0)
     body = to_body_frame(scaled.joints)
     pnp = solver.solve(points_2d, body.joints_body, visible=visible, previous=previous)
     return DiverPoseSolution(pnp=pnp, scale=scaled.scale, joints_body=body.joints_body)

@@ -405,3 +405,15 @@ def test_solver_settings_are_validated(kwargs, name):
 def test_solver_needs_camera_intrinsics():
     with pytest.raises(ValueError, match="intrinsics"):
         PoseSolver(CAMERA.K)
+
+
+def test_the_lifters_own_scale_can_be_kept():
+    from diverfollow.perception.pose_solver import PoseSolver, solve_diver_pose
+    from diverfollow.skeleton import LIMBS
+
+    solver = PoseSolver(CameraIntrinsics(640, 480, 64.0))
+    joints = np.random.default_rng(0).normal(scale=0.3, size=(16, 3))
+    kept = solve_diver_pose(solver, joints, np.full((16, 2), np.nan), np.full(len(LIMBS), 0.4), correct_scale=False)
+    assert kept.scale == 1.0 and not kept.pnp.valid  # no 2D: an invalid solution, not a crash
+    scaled = solve_diver_pose(solver, joints, np.full((16, 2), np.nan), np.full(len(LIMBS), 0.4))
+    assert scaled.scale != 1.0
