@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import NamedTuple, Protocol
 
 import numpy as np
-from diverfollow.perception.datasets import DetectorNoiseModel
+from diverfollow.perception.datasets import DetectorNoiseModel, DetectorNoiseStream
 from diverfollow.perception.error_model import DEFAULT_ERROR_MODEL, PerceptionErrorModel
 from diverfollow.perception.kalman import FilterConfig
 from diverfollow.perception.pipeline import (
@@ -28,7 +28,7 @@ from diverfollow.perception.pipeline import (
     PipelineStep,
 )
 
-from diverfollow.geometry import FloatArray
+from diverfollow.geometry import FloatArray, world_to_frame
 from diverfollow.world.world import World
 
 PERCEPTION_MODES: tuple[str, ...] = ("oracle", "noise", "synthetic", "full")
@@ -84,8 +84,12 @@ class _HeldEstimate:
         self.last, self.time = None, time
 
     def fresh(self, position: FloatArray, rotation: FloatArray, velocity: FloatArray, time: float) -> DiverEstimate:
-        self.last, self.time = DiverEstimate(position, rotation, velocity, True, 0.0), time
-        return self.last
+        return self.keep(DiverEstimate(position, rotation, velocity, True, 0.0), time)
+
+    def keep(self, estimate: DiverEstimate, measured_at: float) -> DiverEstimate:
+        """Keep ``estimate``, whose last measurement was at ``measured_at`` (s), for the frames without one."""
+        self.last, self.time = estimate, measured_at
+        return estimate
 
     def held(self, time: float) -> DiverEstimate:
         age = time - self.time
@@ -157,9 +161,8 @@ class SyntheticPerception:
         self.points_2d = points_2d
         self.pipeline: PerceptionPipeline | None = None
         self.last_step: PipelineStep | None = None
-        self._noise = DetectorNoiseModel().stream(np.random.default_rng(0))
-        self._last: DiverEstimate | None = None
-        self._reset_time = 0.0
+        self._noise: DetectorNoiseStream | None = None
+        self._hold = _HeldEstimate()
         self._period = 0.0
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
@@ -185,12 +188,11 @@ class SyntheticPerception:
             occluded_dropout_probability=keys.detector_occluded_dropout,
         )  # fmt: skip
         self._noise = detector.stream(rng)
-        self._last = None
+        self._hold.reset(world.time)
         self.last_step = None
-        self._reset_time = world.time
 
     def update(self, world: World, frame: np.ndarray | None) -> DiverEstimate:
-        assert self.pipeline is not None, "reset() first"
+        assert self.pipeline is not None and self._noise is not None, "reset() first"
         truth = world.diver_keypoints_2d()
         intrinsics = world.intrinsics
         detected = self._noise(truth.pixels, (intrinsics.width, intrinsics.height), truth.occluded)
@@ -199,20 +201,16 @@ class SyntheticPerception:
         self.last_step = step
         f = step.filtered
         if not f.valid:
-            age = world.time - self._reset_time if self._last is None else self._last.age_s + self._period
-            if self._last is None:
-                return DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, age)
-            self._last = self._last._replace(valid=False, age_s=age)
-            return self._last
+            return self._hold.held(world.time)
         R_world_cam = camera.rotation
-        self._last = DiverEstimate(
-            R_world_cam.T @ (f.translation - camera.translation),
+        estimate = DiverEstimate(
+            world_to_frame(f.translation, R_world_cam, camera.translation),
             R_world_cam.T @ f.rotation,
             R_world_cam.T @ (f.velocity - world.camera_velocity_world()),
             f.accepted,
             f.age_s,
         )
-        return self._last
+        return self._hold.keep(estimate, world.time - f.age_s)
 
 
 class NoisePerception:
