@@ -61,13 +61,14 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from diverfollow.camera import PinholeCamera, normalise_pixels, pixels_from_normalised
-from diverfollow.skeleton import NUM_JOINTS
+from diverfollow.skeleton import NUM_JOINTS, PARENTS
 
 __all__ = [
     "StreamingLifter",
     "StreamingOutput",
     "StreamingTiming",
     "TemporalLifter",
+    "bone_length_loss",
     "denormalise_keypoints",
     "lift_sequence",
     "lifter_loss",
@@ -612,6 +613,34 @@ def lifter_loss(
     loss_3d = mpjpe(pred[..., :3], target_3d)
     loss_2d = F.smooth_l1_loss(pred[..., 3:5], target_2d, beta=beta)
     return lam * loss_3d + (1.0 - lam) * loss_2d
+
+
+#: (child, parent) of the 15 bones of the 16-joint skeleton.
+_BONES = torch.tensor([(j, p) for j, p in enumerate(PARENTS) if p >= 0], dtype=torch.long)
+
+
+def bone_length_loss(pred_3d: torch.Tensor, target_3d: torch.Tensor) -> torch.Tensor:
+    """Mean absolute error (m) of the lengths of the skeleton's 15 bones.
+
+    MPJPE alone lets a lifter that is unsure of a limb's direction in depth pull the
+    joint towards the mean and so shorten the limb; the limb-length scale correction
+    (eqs 4–5) then scales the whole pose up by the shortfall and the pose solver puts the
+    diver too far away. This term penalises the shortening directly (a bone-length
+    consistency loss in the sense of Chen et al., "Anatomy-aware 3D human pose
+    estimation", 2021); it is not the paper's and is off unless asked for.
+
+    Args:
+        pred_3d, target_3d: (..., 16, 3) joints (m), any root.
+    """
+    if pred_3d.shape != target_3d.shape or pred_3d.shape[-2:] != (len(PARENTS), 3):
+        raise ValueError(
+            f"bone_length_loss takes two (..., {len(PARENTS)}, 3) tensors of one shape, "
+            f"got {tuple(pred_3d.shape)} and {tuple(target_3d.shape)}"
+        )
+    child, parent = _BONES[:, 0], _BONES[:, 1]
+    pred_len = torch.linalg.vector_norm(pred_3d[..., child, :] - pred_3d[..., parent, :], dim=-1)
+    true_len = torch.linalg.vector_norm(target_3d[..., child, :] - target_3d[..., parent, :], dim=-1)
+    return (pred_len - true_len).abs().mean()
 
 
 class StreamingTiming(NamedTuple):

@@ -54,11 +54,12 @@ from diverfollow.perception.datasets import (
     generate_terrestrial_sequences,
     make_camera_sequences,
 )
-from diverfollow.perception.lifter import TemporalLifter, lifter_loss, mpjpe, normalise_keypoints, pad_edges
+from diverfollow.perception.lifter import TemporalLifter, bone_length_loss, lifter_loss, mpjpe, normalise_keypoints, pad_edges
 from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
 from diverfollow.cli import option, parse_options, write_atomic
+from diverfollow.skeleton import limb_lengths
 
 __all__ = [
     "WEIGHTS_FORMAT",
@@ -114,6 +115,9 @@ class TrainLifterOptions:
         0.002, "β of the smooth-L1 refined-2D term, in normalised image coordinates (≈ 0.8 px); the paper's 0.2 "
         "is quadratic, and so nearly flat, for every error of a few pixels in these units",
     )
+    bone_weight: float = option(
+        0.0, "γ of a bone-length term γ·mean|‖b̂‖ − ‖b‖| (m) added to the loss (0: the paper's loss alone)"
+    )
     train_sequences: int = option(400, "generated training motions (each seen by 4 cameras, before augmentation)")
     frames: int = option(200, "frames per generated sequence (at --camera-rate-hz)")
     val_sequences: int = option(64, "generated validation divers (one camera view each, no augmentation)")
@@ -155,6 +159,8 @@ class TrainLifterOptions:
             raise ValueError(f"--lambda-3d must be in [0, 1], got {self.lambda_3d!r}")
         if not (math.isfinite(self.beta) and self.beta > 0.0):
             raise ValueError(f"--beta must be > 0, got {self.beta!r}")
+        if not (math.isfinite(self.bone_weight) and self.bone_weight >= 0.0):
+            raise ValueError(f"--bone-weight must be >= 0, got {self.bone_weight!r}")
         if not (0.0 <= self.terrestrial_fraction <= 1.0):
             raise ValueError(f"--terrestrial-fraction must be in [0, 1], got {self.terrestrial_fraction!r}")
         if self.architecture not in ARCHITECTURES:
@@ -200,12 +206,16 @@ class ValidationResult(NamedTuple):
     refined_2d_px: mean distance (px) of the refined 2D output from the clean projection.
     detector_2d_px: the same for the detector's raw output the lifter was fed (detected joints only).
     frames: frames evaluated.
+    limb_ratio: mean over frames and the 8 limbs of the scale correction of estimated /
+        true limb length (1: unbiased; below 1 the limb-length correction scales the pose
+        up, and the solver places the diver too far, by the shortfall).
     """
 
     mpjpe_mm: float
     refined_2d_px: float
     detector_2d_px: float
     frames: int
+    limb_ratio: float = math.nan
 
 
 class EpochRecord(NamedTuple):
@@ -293,7 +303,7 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
     """
     was_training = model.training
     model.eval()
-    errors_3d, errors_2d, errors_det = [], [], []
+    errors_3d, errors_2d, errors_det, ratios = [], [], [], []
     try:
         for start in range(0, len(views), batch_size):
             chunk = views[start : start + batch_size]
@@ -313,6 +323,7 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
                 c = np.stack([cx, cy], axis=-1)[:, None, None, :]
                 for i, v in enumerate(group):
                     errors_3d.append(np.linalg.norm(out[i, ..., :3] - v.joints_3d_root_relative, axis=-1).ravel())
+                    ratios.append((limb_lengths(out[i, ..., :3]) / limb_lengths(v.joints_3d_root_relative)).ravel())
                     true_px = v.keypoints_2d_true
                     if model.out_features == 5:
                         refined_px = out[i, ..., 3:5] * f[i] + c[i]
@@ -327,6 +338,7 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
         float(np.concatenate(errors_2d).mean()) if errors_2d else math.nan,
         float(np.concatenate(errors_det).mean()),
         int(sum(v.frames for v in views)),
+        float(np.concatenate(ratios).mean()),
     )
 
 
@@ -483,7 +495,7 @@ def _model_card(
     }[opts.augment]
     rows = "\n".join(
         f"| {r.epoch} | {r.samples} | {r.lr:.3g} | {r.train_loss:.4f} | {r.val.mpjpe_mm:.1f} | "
-        f"{r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | {r.seconds:.0f} |"
+        f"{r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | {r.val.limb_ratio:.3f} | {r.seconds:.0f} |"
         for r in history
     )
     paper_note = ""
@@ -510,6 +522,11 @@ def _model_card(
         if opts.architecture == "videopose5ch"
         else "MPJPE(3D)"
     )
+    if opts.bone_weight > 0.0:
+        loss_text += (
+            f" + γ·mean|‖b̂‖ − ‖b‖| over the 15 bones (m), γ = {opts.bone_weight:g} (not the paper's: it keeps "
+            "the limbs from shrinking, which the limb-length scale correction would turn into a depth bias)"
+        )
     init_note = ""
     if opts.init_weights:
         start = torch.load(opts.init_weights, map_location="cpu", weights_only=False).get("training", {})
@@ -548,20 +565,22 @@ A causal dilated temporal convolution lifter (Wang et al., Sensors 2026, after V
 {paper_note}
 ## Results (validation divers, full-sequence form on whole sequences, eval mode)
 
-| | epoch | 3D MPJPE (mm) | refined 2D (px) | detector 2D (px, input) |
-| --- | --- | --- | --- | --- |
-| best (shipped) | {best.epoch} | {best.val.mpjpe_mm:.1f} | {best.val.refined_2d_px:.2f} | {best.val.detector_2d_px:.2f} |
-| final | {final.epoch} | {final.val.mpjpe_mm:.1f} | {final.val.refined_2d_px:.2f} | {final.val.detector_2d_px:.2f} |
+| | epoch | 3D MPJPE (mm) | refined 2D (px) | detector 2D (px, input) | limb ratio (est./true) |
+| --- | --- | --- | --- | --- | --- |
+| best (shipped) | {best.epoch} | {best.val.mpjpe_mm:.1f} | {best.val.refined_2d_px:.2f} | {best.val.detector_2d_px:.2f} | {best.val.limb_ratio:.3f} |
+| final | {final.epoch} | {final.val.mpjpe_mm:.1f} | {final.val.refined_2d_px:.2f} | {final.val.detector_2d_px:.2f} | {final.val.limb_ratio:.3f} |
 
 The shipped weights are those of the best epoch by validation MPJPE. Refined 2D is measured
 against the clean projection of the true 3D; the detector column is the raw (noisy) 2D the
-lifter was fed, for comparison. {best.val.frames} validation frames.
+lifter was fed, for comparison. The limb ratio is the mean estimated / true length of the 8 limbs
+of the scale correction: below 1, that correction scales the pose up and the diver is placed too
+far by the shortfall. {best.val.frames} validation frames.
 
 {stop_note}
 ### Per epoch
 
-| epoch | windows | lr | train loss | val MPJPE (mm) | val refined 2D (px) | val detector 2D (px) | seconds |
-| --- | --- | --- | --- | --- | --- | --- | --- |
+| epoch | windows | lr | train loss | val MPJPE (mm) | val refined 2D (px) | val detector 2D (px) | val limb ratio | seconds |
+| --- | --- | --- | --- | --- | --- | --- | --- | --- |
 {rows}
 
 ## Command
@@ -665,6 +684,8 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
                 loss = lifter_loss(pred, target_3d, target_2d, opts.lambda_3d, opts.beta)
             else:  # the VideoPose3D baseline: 3D only
                 loss = mpjpe(pred, target_3d)
+            if opts.bone_weight > 0.0:
+                loss = loss + opts.bone_weight * bone_length_loss(pred[..., :3], target_3d)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -685,9 +706,13 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         if not opts.quiet:
             tqdm.write(
                 f"epoch {epoch}: loss {record.train_loss:.4f}, val MPJPE {val.mpjpe_mm:.1f} mm, "
-                f"refined 2D {val.refined_2d_px:.2f} px (detector {val.detector_2d_px:.2f} px), {record.seconds:.0f} s"
+                f"refined 2D {val.refined_2d_px:.2f} px (detector {val.detector_2d_px:.2f} px), "
+                f"limb ratio {val.limb_ratio:.3f}, {record.seconds:.0f} s"
             )
-        summary = {"epoch": epoch, "val_mpjpe_mm": val.mpjpe_mm, "val_refined_2d_px": val.refined_2d_px}
+        summary = {
+            "epoch": epoch, "val_mpjpe_mm": val.mpjpe_mm, "val_refined_2d_px": val.refined_2d_px,
+            "val_limb_ratio": val.limb_ratio,
+        }  # fmt: skip
         _save_torch(
             ckpt_dir / "last.pt",
             {
@@ -712,6 +737,7 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         "best_epoch": best.epoch,
         "val_mpjpe_mm": best.val.mpjpe_mm,
         "val_refined_2d_px": best.val.refined_2d_px,
+        "val_limb_ratio": best.val.limb_ratio,
         "final_val_mpjpe_mm": history[-1].val.mpjpe_mm,
         "wall_seconds": wall,
         "parameters": parameters,

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from diverfollow.perception.lifter import (
+    bone_length_loss,
     StreamingLifter,
     TemporalLifter,
     denormalise_keypoints,
@@ -288,6 +289,31 @@ def test_lifter_loss_hand_computed() -> None:
     assert math.isclose(mpjpe(pred[..., :3], target_3d).item(), 0.5 / 16, rel_tol=1e-6)
     with pytest.raises(ValueError, match="B, J, 5"):
         lifter_loss(torch.zeros(1, 16, 3), target_3d, target_2d)
+
+
+def test_bone_length_loss_sees_lengths_not_positions() -> None:
+    rng = np.random.default_rng(3)
+    target = torch.as_tensor(rng.normal(scale=0.3, size=(2, 16, 3)))
+    # A rigid motion changes every joint but no bone: no loss, although MPJPE is large.
+    angle = 0.7
+    rotation = torch.tensor(
+        [[math.cos(angle), -math.sin(angle), 0.0], [math.sin(angle), math.cos(angle), 0.0], [0.0, 0.0, 1.0]],
+        dtype=target.dtype,
+    )
+    moved = target @ rotation.T + torch.tensor([0.5, -0.2, 1.0], dtype=target.dtype)
+    assert bone_length_loss(moved, target).item() < 1e-9
+    assert mpjpe(moved, target).item() > 0.3
+    # Pulling one wrist (a leaf joint) towards its elbow shortens one of the 15 bones only.
+    shrunk = target.clone().requires_grad_(True)
+    with torch.no_grad():
+        elbow, wrist = target[:, 11], target[:, 12]  # LElbow, LWrist
+        shrunk[:, 12] = elbow + 0.8 * (wrist - elbow)
+    expected = (0.2 * torch.linalg.vector_norm(wrist - elbow, dim=-1)).mean().item() / 15
+    assert math.isclose(bone_length_loss(shrunk, target).item(), expected, rel_tol=1e-9)
+    bone_length_loss(shrunk, target).backward()
+    assert shrunk.grad is not None and shrunk.grad[:, 12].abs().sum() > 0
+    with pytest.raises(ValueError, match="16, 3"):
+        bone_length_loss(torch.zeros(1, 15, 3), torch.zeros(1, 15, 3))
 
 
 @pytest.mark.parametrize("causal", [True, False])

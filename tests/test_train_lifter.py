@@ -107,6 +107,8 @@ def test_corrupt_or_mismatched_weights_give_clear_errors(tiny_run, tmp_path):
         (["--terrestrial-fraction", "-0.1"], "--terrestrial-fraction"),
         (["--lr-decay", "0"], "--lr-decay"),
         (["--max-minutes", "-1"], "--max-minutes"),
+        (["--bone-weight", "-1"], "--bone-weight must be >= 0"),
+        (["--bone-weight", "nan"], "--bone-weight must be >= 0"),
     ],
 )
 def test_bad_options_give_clear_errors(argv, message, capsys):
@@ -155,6 +157,14 @@ def test_videopose3d_baseline_trains_and_loads(tmp_path):
     model = load_lifter(tmp_path / "videopose3d_c16_w33_10hz.pt", camera_rate_hz=10.0)
     assert model.out_features == 3 and not model.residual_2d
     assert "VideoPose3D (3D-only baseline)" in (tmp_path / "README.md").read_text()
+
+
+def test_bone_length_term_is_trained_and_reported(tmp_path):
+    assert train_lifter.main([*TINY, "--epochs", "1", "--bone-weight", "0.5", "--out", str(tmp_path)]) == 0
+    card = (tmp_path / "README.md").read_text()
+    assert "γ = 0.5" in card and "limb ratio" in card
+    payload = torch.load(tmp_path / "videopose5ch_c16_w33_10hz.pt", weights_only=True)
+    assert 0.0 < payload["training"]["val_limb_ratio"] < 3.0
 
 
 def test_files_written_before_the_2d_skip_load_without_it(tiny_run, tmp_path):
