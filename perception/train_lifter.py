@@ -54,7 +54,14 @@ from diverfollow.perception.datasets import (
     generate_terrestrial_sequences,
     make_camera_sequences,
 )
-from diverfollow.perception.lifter import TemporalLifter, bone_length_loss, lifter_loss, mpjpe, normalise_keypoints, pad_edges
+from diverfollow.perception.lifter import (
+    TemporalLifter,
+    bone_length_loss,
+    lifter_loss,
+    mpjpe,
+    normalise_keypoints,
+    pad_edges,
+)
 from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 from diverfollow.perception.lifter import (
-    bone_length_loss,
     StreamingLifter,
     TemporalLifter,
+    bone_length_loss,
     denormalise_keypoints,
     lift_sequence,
     lifter_loss,

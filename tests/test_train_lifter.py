@@ -137,7 +137,6 @@ def test_shipped_weights_load_stream_and_have_their_card():
     from pathlib import Path
 
     import numpy as np
-
     from diverfollow.perception.lifter import StreamingLifter
     from diverfollow.perception.train_lifter import load_lifter
 
