@@ -5,12 +5,15 @@ running the lifter, PnP and the filter: the statistics of the ``synthetic`` stac
 the cost of the oracle (for fast policy training). What it reproduces, per camera frame
 while the diver is in view:
 
-* **position** (camera frame, m): e = z·(b + s·η) per axis, z the true depth — errors
-  of a monocular pose grow with range — with η a unit-variance AR(1) process per axis
-  (lag-1 coefficient ρ at the camera rate): the filtered errors drift slowly;
-* **orientation**: R̂ = R·exp([b + s·η]×), a body-frame rotation-vector error with the
-  same per-axis form, not scaled by depth;
-* **relative velocity** (camera axes, m/s): e = z·(b + s·η) as for position;
+Every error channel is affine in the true depth z — errors of a monocular pose grow with
+range, but not in proportion (a near diver's errors are set by the lifter's pose error,
+a far one's by pixel noise): e = (b₀ + b₁·z) + max(s₀ + s₁·z, 0)·η per axis, with η a
+unit-variance AR(1) process per axis (lag-1 coefficient ρ at the camera rate), so that
+the filtered errors drift slowly. The channels:
+
+* **position** (camera frame, m);
+* **orientation**: R̂ = R·exp([e]×), a body-frame rotation-vector error (rad);
+* **relative velocity** (camera axes, m/s);
 * **missed estimates**: a two-state Markov chain over camera frames with the measured
   chances that an estimate is missing after a present one and present after a missing
   one (gated, failed or coasting frames of the filter).
@@ -45,28 +48,45 @@ __all__ = [
     "fit_error_model",
 ]
 
-ERROR_MODEL_FORMAT = "diverfollow.perception_error_model/1"
+ERROR_MODEL_FORMAT = "diverfollow.perception_error_model/2"
 #: The error model shipped with the package, fitted to the shipped lifter.
 DEFAULT_ERROR_MODEL = Path(__file__).resolve().parent / "weights" / "error_model.json"
 #: Depths below this use it in the depth scaling (m): the stack is not used closer.
 MIN_DEPTH_M = 0.5
+#: The far end of the depths a model is checked over (m): no camera resolves a diver beyond.
+MAX_DEPTH_M = 30.0
+#: Fits whose measured depths spread less than this (m, standard deviation) cannot
+#: separate b₀ from b₁: position and velocity errors are then taken as proportional to
+#: depth (b₀ = s₀ = 0), orientation errors as independent of it (b₁ = s₁ = 0).
+MIN_DEPTH_SPREAD_M = 0.5
+#: Channels of the model, with whether a single-depth fit takes them as proportional to depth.
+CHANNELS: dict[str, bool] = {"position_m": True, "rotation_rad": False, "velocity_mps": True}
 
 
 @dataclass(frozen=True)
 class ChannelError:
-    """One 3-axis error channel: e = scale·(bias + std·η), η unit AR(1) with coefficient ``ar``."""
+    """One 3-axis error channel at true depth z (m): e = bias + bias_slope·z + max(std + std_slope·z, 0)·η.
+
+    η is a unit AR(1) process with lag-1 coefficient ``ar``; ``*_slope`` are per metre of depth.
+    """
 
     bias: tuple[float, float, float]
     std: tuple[float, float, float]
     ar: tuple[float, float, float]
+    bias_slope: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    std_slope: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        for name in ("bias", "std", "ar"):
+        for name in ("bias", "std", "ar", "bias_slope", "std_slope"):
             values = getattr(self, name)
             if len(values) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
                 raise ValueError(f"error channel {name} must be three finite numbers, got {values!r}")
-        if min(self.std) < 0.0:
-            raise ValueError(f"error channel std must be >= 0, got {self.std!r}")
+        for axis, s0, s1 in zip("xyz", self.std, self.std_slope):
+            if s0 + s1 * MIN_DEPTH_M < 0.0 and s0 + s1 * MAX_DEPTH_M < 0.0:
+                raise ValueError(
+                    f"error channel spread std + std_slope·z of axis {axis} must be >= 0 somewhere in "
+                    f"[{MIN_DEPTH_M}, {MAX_DEPTH_M}] m, got std {s0!r}, std_slope {s1!r}"
+                )
         if not all(0.0 <= a < 1.0 for a in self.ar):
             raise ValueError(f"error channel ar must be in [0, 1), got {self.ar!r}")
 
@@ -75,9 +95,9 @@ class ChannelError:
 class PerceptionErrorModel:
     """The fitted error model (see the module docstring); ``source`` says what it was fitted to."""
 
-    position_per_m: ChannelError
+    position_m: ChannelError
     rotation_rad: ChannelError
-    velocity_per_m: ChannelError
+    velocity_mps: ChannelError
     miss_after_hit: float
     hit_after_miss: float
     camera_rate_hz: float
@@ -114,7 +134,7 @@ class PerceptionErrorModel:
         try:
             channels = {
                 name: ChannelError(**{k: tuple(v) for k, v in payload[name].items()})
-                for name in ("position_per_m", "rotation_rad", "velocity_per_m")
+                for name in CHANNELS
             }
             return cls(
                 **channels,
@@ -135,10 +155,10 @@ class PerceptionErrorModel:
         """A model card (Markdown) for the file: what it was fitted to, how, and its parameters."""
         src = self.source
         rows = []
-        for name, unit in (("position_per_m", "per m of depth"), ("rotation_rad", "rad"), ("velocity_per_m", "m/s per m")):
+        for name, unit in (("position_m", "m"), ("rotation_rad", "rad"), ("velocity_mps", "m/s")):
             ch = getattr(self, name)
-            for axis, b, sd, ar in zip("xyz", ch.bias, ch.std, ch.ar):
-                rows.append(f"| {name} | {axis} | {b:+.4f} | {sd:.4f} | {ar:.3f} | {unit} |")
+            for axis, b, b1, sd, s1, ar in zip("xyz", ch.bias, ch.bias_slope, ch.std, ch.std_slope, ch.ar):
+                rows.append(f"| {name} | {axis} | {b:+.4f} | {b1:+.5f} | {sd:.4f} | {s1:+.5f} | {ar:.3f} | {unit} |")
         table = "\n".join(rows)
         return f"""# Perception error model — the `noise` mode's
 
@@ -155,8 +175,11 @@ Fitted to the `synthetic` perception stack with lifter weights `{src.get("lifter
 
 Wall time of the run {src.get("wall_time_s", float("nan")) / 60:.1f} min.
 
-| channel | axis | bias | std | lag-1 (at {self.camera_rate_hz:g} Hz) | unit |
-| --- | --- | --- | --- | --- | --- |
+e = (b₀ + b₁·z) + max(s₀ + s₁·z, 0)·η at true depth z (m); b₁ and s₁ are per metre of depth.
+Depths of the fit: {src.get("depth_range_m", "?")} m.
+
+| channel | axis | b₀ | b₁ | s₀ | s₁ | lag-1 (at {self.camera_rate_hz:g} Hz) | unit |
+| --- | --- | --- | --- | --- | --- | --- | --- |
 {table}
 
 Missed estimates: P(miss | estimate) = {self.miss_after_hit:.4f}, P(estimate | miss) = {self.hit_after_miss:.4f}
@@ -179,9 +202,11 @@ class ErrorModelStream:
     def __init__(self, model: PerceptionErrorModel, rng: np.random.Generator) -> None:
         self.model = model
         self.rng = rng
-        channels = (model.position_per_m, model.rotation_rad, model.velocity_per_m)
+        channels = [getattr(model, name) for name in CHANNELS]
         self._bias = np.array([c.bias for c in channels])
+        self._bias_slope = np.array([c.bias_slope for c in channels])
         self._std = np.array([c.std for c in channels])
+        self._std_slope = np.array([c.std_slope for c in channels])
         self._ar = np.array([c.ar for c in channels])
         self._innovation = np.sqrt(1.0 - self._ar**2)
         self.reset()
@@ -199,14 +224,10 @@ class ErrorModelStream:
             self._missing = draw >= self.model.hit_after_miss
         else:
             self._missing = draw < self.model.miss_after_hit
-        error = self._bias + self._std * self._eta
         depth = max(float(position[2]), MIN_DEPTH_M)
-        return NoisyPose(
-            position + depth * error[0],
-            rotation @ mat_from_rotvec(error[1]),
-            velocity + depth * error[2],
-            not self._missing,
-        )
+        std = np.maximum(self._std + self._std_slope * depth, 0.0)
+        error = self._bias + self._bias_slope * depth + std * self._eta
+        return NoisyPose(position + error[0], rotation @ mat_from_rotvec(error[1]), velocity + error[2], not self._missing)
 
 
 class EpisodeErrors(NamedTuple):
@@ -224,19 +245,44 @@ class EpisodeErrors(NamedTuple):
     measured: np.ndarray  # (N,) bool
 
 
-def _fit_channel(errors: list[FloatArray], measured: list[np.ndarray]) -> ChannelError:
-    """Bias, std and lag-1 coefficient per axis from per-episode (N, 3) normalised errors."""
-    pooled = np.concatenate([e[m] for e, m in zip(errors, measured)])
-    bias = pooled.mean(axis=0)
-    std = pooled.std(axis=0)
+def _depth_design(depth: FloatArray, form: str) -> FloatArray:
+    """(N, 2) regressors [1, z] of an affine fit, [0, z] of a proportional one, [1, 0] of a flat one."""
+    ones, zeros = np.ones_like(depth), np.zeros_like(depth)
+    columns = {"affine": (ones, depth), "proportional": (zeros, depth), "flat": (ones, zeros)}[form]
+    return np.column_stack(columns)
+
+
+def _fit_channel(
+    errors: list[FloatArray], depths: list[FloatArray], measured: list[np.ndarray], proportional: bool
+) -> ChannelError:
+    """Affine-in-depth bias and spread, and the lag-1 coefficient, per axis.
+
+    ``errors`` are per-episode (N, 3) errors, ``depths`` (N,) true depths. The bias is the
+    least-squares line through the errors against depth; the spread the line through the
+    absolute residuals, times √(π/2) (for Gaussian residuals E|r| = σ·√(2/π)); ρ the lag-1
+    correlation of the residuals divided by their spread. When the depths spread less than
+    :data:`MIN_DEPTH_SPREAD_M`, both lines go through the origin (``proportional``) or are flat.
+    """
+    e = np.concatenate([x[m] for x, m in zip(errors, measured)])
+    z = np.concatenate([d[m] for d, m in zip(depths, measured)])
+    form = "affine" if z.std() >= MIN_DEPTH_SPREAD_M else "proportional" if proportional else "flat"
+    design = _depth_design(z, form)
+    bias = np.linalg.lstsq(design, e, rcond=None)[0]  # (2, 3): intercepts, slopes
+    spread = math.sqrt(math.pi / 2.0) * np.linalg.lstsq(design, np.abs(e - design @ bias), rcond=None)[0]
+    # A steep fitted spread line may cross zero inside the measured depths: lift it there.
+    spread[0] -= np.minimum(spread[0] + spread[1] * z.min(), 0.0)
     products, count = np.zeros(3), 0
-    for e, m in zip(errors, measured):
+    for x, d, m in zip(errors, depths, measured):
+        rows = _depth_design(d, form)
+        centred = (x - rows @ bias) / np.maximum(rows @ spread, 1e-12)
         pair = m[1:] & m[:-1]
-        centred = (e - bias) / np.where(std > 0, std, 1.0)
         products += (centred[1:][pair] * centred[:-1][pair]).sum(axis=0)
         count += int(pair.sum())
     ar = np.clip(products / max(count, 1), 0.0, 0.999)
-    return ChannelError(tuple(bias.tolist()), tuple(std.tolist()), tuple(ar.tolist()))  # type: ignore[arg-type]
+    return ChannelError(
+        tuple(bias[0].tolist()), tuple(spread[0].tolist()), tuple(ar.tolist()),  # type: ignore[arg-type]
+        bias_slope=tuple(bias[1].tolist()), std_slope=tuple(spread[1].tolist()),  # type: ignore[arg-type]
+    )  # fmt: skip
 
 
 def fit_error_model(
@@ -258,10 +304,12 @@ def fit_error_model(
     total = int(sum(m.sum() for m in measured))
     if total < 50:
         raise ValueError(f"fit_error_model needs at least 50 measured frames, got {total}")
-    depth = [np.maximum(ep.true_position[:, 2:3], MIN_DEPTH_M) for ep in episodes]
-    position = [(ep.est_position - ep.true_position) / z for ep, z in zip(episodes, depth)]
-    velocity = [(ep.est_velocity - ep.true_velocity) / z for ep, z in zip(episodes, depth)]
-    rotation = [
+    depth = [np.maximum(ep.true_position[:, 2], MIN_DEPTH_M) for ep in episodes]
+    errors = {
+        "position_m": [ep.est_position - ep.true_position for ep in episodes],
+        "velocity_mps": [ep.est_velocity - ep.true_velocity for ep in episodes],
+    }
+    errors["rotation_rad"] = [
         np.array([rotvec_from_mat(R.T @ R_hat) for R, R_hat in zip(ep.true_rotation, ep.est_rotation)]).reshape(-1, 3)
         for ep in episodes
     ]
@@ -272,12 +320,17 @@ def fit_error_model(
         misses += int((~before).sum())
         hit_to_miss += int((before & ~after).sum())
         miss_to_hit += int((~before & after).sum())
+    fitted_depths = np.concatenate([z[m] for z, m in zip(depth, measured)])
+    depth_range = [round(float(fitted_depths.min()), 2), round(float(fitted_depths.max()), 2)]
     return PerceptionErrorModel(
-        position_per_m=_fit_channel(position, measured),
-        rotation_rad=_fit_channel(rotation, measured),
-        velocity_per_m=_fit_channel(velocity, measured),
+        **{name: _fit_channel(errors[name], depth, measured, proportional) for name, proportional in CHANNELS.items()},  # type: ignore[arg-type]
         miss_after_hit=hit_to_miss / max(hits, 1),
         hit_after_miss=miss_to_hit / misses if misses else 1.0,
         camera_rate_hz=float(camera_rate_hz),
-        source={**(source or {}), "measured_frames": total, "frames": int(sum(len(m) for m in measured))},
+        source={
+            **(source or {}),
+            "measured_frames": total,
+            "frames": int(sum(len(m) for m in measured)),
+            "depth_range_m": depth_range,
+        },
     )

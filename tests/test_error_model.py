@@ -15,9 +15,12 @@ from diverfollow.perception.error_model import (
 )
 
 TRUE_MODEL = PerceptionErrorModel(
-    position_per_m=ChannelError((0.01, -0.005, 0.03), (0.01, 0.008, 0.05), (0.9, 0.85, 0.95)),
-    rotation_rad=ChannelError((0.0, 0.02, 0.0), (0.08, 0.05, 0.12), (0.7, 0.6, 0.8)),
-    velocity_per_m=ChannelError((0.0, 0.0, 0.0), (0.02, 0.02, 0.06), (0.5, 0.5, 0.5)),
+    position_m=ChannelError(
+        (0.02, 0.0, 0.10), (0.01, 0.02, 0.08), (0.9, 0.85, 0.95),
+        bias_slope=(0.005, -0.005, 0.01), std_slope=(0.01, 0.008, 0.03),
+    ),
+    rotation_rad=ChannelError((0.0, 0.02, 0.0), (0.08, 0.05, 0.12), (0.7, 0.6, 0.8), std_slope=(0.0, 0.0, 0.01)),
+    velocity_mps=ChannelError((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.5, 0.5, 0.5), std_slope=(0.02, 0.02, 0.06)),
     miss_after_hit=0.05,
     hit_after_miss=0.4,
     camera_rate_hz=10.0,
@@ -42,16 +45,46 @@ def simulate(model, episodes=6, frames=2000, seed=0):
     return out
 
 
+def channel_at(channel, depth):
+    """Bias and spread of an error channel at one depth."""
+    bias = np.add(channel.bias, np.multiply(channel.bias_slope, depth))
+    return bias, np.maximum(np.add(channel.std, np.multiply(channel.std_slope, depth)), 0.0)
+
+
 def test_fitting_recovers_the_parameters_of_simulated_errors():
-    fitted = fit_error_model(simulate(TRUE_MODEL), camera_rate_hz=10.0)
-    for name in ("position_per_m", "rotation_rad", "velocity_per_m"):
+    fitted = fit_error_model(simulate(TRUE_MODEL, episodes=12), camera_rate_hz=10.0)
+    for name in ("position_m", "rotation_rad", "velocity_mps"):
         true, got = getattr(TRUE_MODEL, name), getattr(fitted, name)
-        np.testing.assert_allclose(got.std, true.std, rtol=0.15, err_msg=name)
         np.testing.assert_allclose(got.ar, true.ar, atol=0.06, err_msg=name)
-        np.testing.assert_allclose(got.bias, true.bias, atol=0.5 * max(true.std), err_msg=name)
+        for depth in (3.0, 5.0, 10.0):  # bias and spread where the paper's bands lie
+            true_bias, true_std = channel_at(true, depth)
+            got_bias, got_std = channel_at(got, depth)
+            np.testing.assert_allclose(got_std, true_std, rtol=0.2, atol=0.005, err_msg=f"{name} at {depth} m")
+            np.testing.assert_allclose(got_bias, true_bias, atol=0.5 * max(true_std), err_msg=f"{name} at {depth} m")
     assert fitted.miss_after_hit == pytest.approx(0.05, abs=0.01)
     assert fitted.hit_after_miss == pytest.approx(0.4, abs=0.06)
     assert fitted.source["measured_frames"] > 10_000
+
+
+def test_a_fit_at_one_depth_scales_translation_errors_with_depth():
+    single = PerceptionErrorModel(**{**TRUE_MODEL.__dict__, "source": {}})
+    rng = np.random.default_rng(4)
+    episodes = []
+    for _ in range(3):
+        stream = single.stream(rng)
+        t = np.column_stack([np.zeros(1500), np.zeros(1500), np.full(1500, 5.0)])
+        R, v = np.tile(np.eye(3), (1500, 1, 1)), np.zeros((1500, 3))
+        draws = [stream(t[i], R[i], v[i]) for i in range(1500)]
+        episodes.append(EpisodeErrors(
+            t, R, v, np.array([d.position for d in draws]), np.array([d.rotation for d in draws]),
+            np.array([d.velocity for d in draws]), np.array([d.measured for d in draws]),
+        ))  # fmt: skip
+    fitted = fit_error_model(episodes, camera_rate_hz=10.0)
+    assert fitted.position_m.bias == (0.0, 0.0, 0.0) and fitted.position_m.std == (0.0, 0.0, 0.0)
+    assert fitted.rotation_rad.bias_slope == (0.0, 0.0, 0.0) and fitted.rotation_rad.std_slope == (0.0, 0.0, 0.0)
+    _, true_std = channel_at(TRUE_MODEL.position_m, 5.0)
+    _, got_std = channel_at(fitted.position_m, 5.0)
+    np.testing.assert_allclose(got_std, true_std, rtol=0.2)
 
 
 def test_errors_grow_with_depth_and_rotations_stay_rotations():
@@ -64,7 +97,11 @@ def test_errors_grow_with_depth_and_rotations_stay_rotations():
         assert np.allclose(d.rotation @ d.rotation.T, np.eye(3), atol=1e-9)
     near_stream = TRUE_MODEL.stream(np.random.default_rng(3))
     near_errors = [near_stream(np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3)).position[2] - 2.0 for _ in range(3000)]
-    assert np.std(far_errors) == pytest.approx(5.0 * np.std(near_errors), rel=0.25)
+    _, far_std = channel_at(TRUE_MODEL.position_m, 10.0)
+    _, near_std = channel_at(TRUE_MODEL.position_m, 2.0)
+    assert np.std(far_errors) == pytest.approx(far_std[2], rel=0.2)
+    assert np.std(near_errors) == pytest.approx(near_std[2], rel=0.2)
+    assert np.std(far_errors) > 2.0 * np.std(near_errors)
     assert rotation_angle(near.est_rotation[0], near.true_rotation[0]) < 1.0
 
 

@@ -98,9 +98,11 @@ def test_noise_errors_follow_the_fitted_model():
     expected = model.hit_after_miss / (model.hit_after_miss + model.miss_after_hit)
     assert coverage == pytest.approx(expected, abs=0.1)
     z = np.array([i["true_diver_position_camera"][2] for i in measured])
-    ez = np.array([i["estimate_position_camera"][2] - i["true_diver_position_camera"][2] for i in measured]) / z
-    spread = np.sqrt(model.position_per_m.std[2] ** 2 + model.position_per_m.bias[2] ** 2)
-    assert np.sqrt(np.mean(ez**2)) == pytest.approx(spread, rel=0.5)
+    ez = np.array([i["estimate_position_camera"][2] - i["true_diver_position_camera"][2] for i in measured])
+    ch = model.position_m
+    bias = ch.bias[2] + ch.bias_slope[2] * z
+    std = np.maximum(ch.std[2] + ch.std_slope[2] * z, 0.0)
+    assert np.sqrt(np.mean(ez**2)) == pytest.approx(np.sqrt(np.mean(bias**2 + std**2)), rel=0.5)
 
 
 def test_scenario_perception_keys_reach_the_detector_and_filter():
