@@ -43,7 +43,7 @@ from diverfollow.envs.perception_modes import (
 from diverfollow.geometry import FloatArray, euler_from_mat
 from diverfollow.perception.error_model import EpisodeErrors, fit_error_model
 from diverfollow.perception.metrics import BANDS, format_table, pose_error_table
-from diverfollow.perception.pipeline import POINTS_2D
+from diverfollow.perception.pipeline import POINTS_2D, SHAPES_3D
 from diverfollow.skeleton import SPINE
 
 TASKS = ("follow",)
@@ -67,6 +67,8 @@ class EvalOptions:
     lifter_weights: str = option("", "synthetic: lifter weights file (default: the shipped one)")
     pnp_2d: str = option("refined", "synthetic: the 2D joints PnP takes (the lifter's refined ones or the detector's)",
                          choices=POINTS_2D)
+    shape_3d: str = option("lifter", "synthetic: the 3D joints the pose solver takes (the lifter's, or the true "
+                           "ones: the error floor of detector noise, PnP and filter)", choices=SHAPES_3D)
     error_model: str = option("", "noise: error model JSON (default: the shipped one)")
     fit_error_model: str = option("", "synthetic: fit the noise mode's error model to this run and write it here (.json)")
     quiet: bool = option(False, "no progress bar")
@@ -135,7 +137,9 @@ class EpisodeLog:
 def make_perception_mode(options: EvalOptions) -> PerceptionMode:
     """The perception module of ``options`` (weights, PnP points and error model applied)."""
     if options.perception == "synthetic":
-        return SyntheticPerception(weights=options.lifter_weights or None, points_2d=options.pnp_2d)
+        return SyntheticPerception(
+            weights=options.lifter_weights or None, points_2d=options.pnp_2d, shape_3d=options.shape_3d
+        )
     if options.perception == "noise":
         return NoisePerception(options.error_model or None)
     return make_perception(options.perception)
@@ -279,6 +283,9 @@ def _check_options(options: EvalOptions) -> tuple[list[str], dict[str, Any]]:
     for name, mode in (("lifter_weights", "synthetic"), ("error_model", "noise")):
         if getattr(options, name) and options.perception != mode:
             raise SystemExit(f"error: --{name.replace('_', '-')} applies to --perception {mode} only")
+    for name, default in (("pnp_2d", "refined"), ("shape_3d", "lifter")):
+        if getattr(options, name) != default and options.perception != "synthetic":
+            raise SystemExit(f"error: --{name.replace('_', '-')} applies to --perception synthetic only")
     try:
         return options.scenarios, parse_set_args(options.set)
     except (KeyError, ValueError) as error:

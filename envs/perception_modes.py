@@ -24,6 +24,7 @@ from diverfollow.perception.error_model import DEFAULT_ERROR_MODEL, PerceptionEr
 from diverfollow.perception.kalman import FilterConfig
 from diverfollow.perception.pipeline import (
     DEFAULT_LIFTER_WEIGHTS,
+    SHAPES_3D,
     PerceptionPipeline,
     PipelineStep,
 )
@@ -143,6 +144,9 @@ class SyntheticPerception:
         filter_config: Kalman parameters (default: :class:`~diverfollow.perception.kalman.FilterConfig`
             with the scenario's ``perception.filter_*`` keys).
         points_2d: "refined" (the lifter's refined 2D, the paper's) or "detector" for PnP.
+        shape_3d: "lifter" (the paper's) or "true": the pose solver gets the diver's true
+            3D joints instead of the lifter's, everything else unchanged — the error floor
+            that the detector noise, PnP and the filter set, for error-budget studies.
     """
 
     name = "synthetic"
@@ -154,7 +158,11 @@ class SyntheticPerception:
         detector_noise: DetectorNoiseModel | None = None,
         filter_config: FilterConfig | None = None,
         points_2d: str = "refined",
+        shape_3d: str = "lifter",
     ) -> None:
+        if shape_3d not in SHAPES_3D:
+            raise ValueError(f"shape_3d must be one of {SHAPES_3D}, got {shape_3d!r}")
+        self.shape_3d = shape_3d
         self.weights = Path(weights) if weights is not None else DEFAULT_LIFTER_WEIGHTS
         self.detector_noise = detector_noise
         self.filter_config = filter_config
@@ -197,7 +205,10 @@ class SyntheticPerception:
         intrinsics = world.intrinsics
         detected = self._noise(truth.pixels, (intrinsics.width, intrinsics.height), truth.occluded)
         camera = world.camera_pose_world()
-        step = self.pipeline.push(detected, self._period, camera_pose=(camera.rotation, camera.translation))
+        truth_3d = world.diver_joints_camera() if self.shape_3d == "true" else None
+        step = self.pipeline.push(
+            detected, self._period, camera_pose=(camera.rotation, camera.translation), true_joints_3d=truth_3d
+        )
         self.last_step = step
         f = step.filtered
         if not f.valid:

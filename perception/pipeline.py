@@ -63,6 +63,9 @@ MAX_MISSES_WITH_PREVIOUS = 3
 SCALE_CORRECTIONS = ("limbs", "none")
 #: Which 2D joints PnP takes: the lifter's refined 2D (the paper's) or the detector's.
 POINTS_2D = ("refined", "detector")
+#: 3D joints the pose solver takes: the lifter's, or the true ones given by the caller (an
+#: error-budget study: what the rest of the stack achieves with a perfect lifter).
+SHAPES_3D = ("lifter", "true")
 
 
 class FrameLifter(Protocol):
@@ -159,7 +162,11 @@ class PerceptionPipeline:
         self._misses = 0
 
     def push(
-        self, keypoints_px: ArrayLike | None, dt: float, camera_pose: tuple[FloatArray, FloatArray] | None = None
+        self,
+        keypoints_px: ArrayLike | None,
+        dt: float,
+        camera_pose: tuple[FloatArray, FloatArray] | None = None,
+        true_joints_3d: ArrayLike | None = None,
     ) -> PipelineStep:
         """Process one camera frame.
 
@@ -170,6 +177,9 @@ class PerceptionPipeline:
             camera_pose: (R_nav_cam, p_nav_cam), the camera's pose in a navigation frame at
                 this frame, to filter there; ``filtered`` is then in that frame. None: the
                 filter runs in the camera frame (a fixed camera, or no navigation).
+            true_joints_3d: (16, 3) true joints (m, camera frame) to give the pose solver
+                instead of the lifter's 3D (``shape_3d="true"`` of the caller); the lifter
+                still runs (its state, its refined 2D).
         """
         detected = self._detected(keypoints_px)
         if detected is None:
@@ -184,12 +194,18 @@ class PerceptionPipeline:
         unseen = ~np.all(np.isfinite(filled), axis=1)
         filled[unseen] = filled[~unseen].mean(axis=0)
         lifted = self.lifter.push(normalise_keypoints(filled, self.intrinsics)).pose
+        joints_3d = lifted[:, 0:3]
+        if true_joints_3d is not None:
+            truth = np.asarray(true_joints_3d, dtype=np.float64)
+            if truth.shape != (NUM_JOINTS, 3) or not np.all(np.isfinite(truth)):
+                raise ValueError(f"true_joints_3d must be ({NUM_JOINTS}, 3) finite joints (m), got shape {truth.shape}")
+            joints_3d = truth - truth[0]
         if self.points_2d == "refined":
             points_px = denormalise_keypoints(lifted[:, 3:5], self.intrinsics)
         else:
             points_px = detected  # NaN rows (missed joints) are left out of PnP
         solution = solve_diver_pose(
-            self.solver, lifted[:, 0:3], points_px, self.limb_lengths_m, previous=self._previous,
+            self.solver, joints_3d, points_px, self.limb_lengths_m, previous=self._previous,
             correct_scale=self.scale_correction == "limbs",
         )  # fmt: skip
         measurement = None

@@ -102,6 +102,8 @@ def test_eval_scores_synthetic_perception_per_band_and_fits_the_noise_model(tmp_
     (["--fit-error-model", "m.json"], "--fit-error-model needs --perception synthetic"),
     (["--perception", "synthetic", "--fit-error-model", "m.txt"], "must name a .json file"),
     (["--lifter-weights", "w.pt"], "--lifter-weights applies to --perception synthetic only"),
+    (["--shape-3d", "true"], "--shape-3d applies to --perception synthetic only"),
+    (["--perception", "noise", "--pnp-2d", "detector"], "--pnp-2d applies to --perception synthetic only"),
     (["--scenario", "close,atlantis"], "--scenario must be presets from"),
     (["--perception", "full"], "not available yet"),
     (["--perception", "synthetic", "--lifter-weights", "missing.pt"], "missing.pt"),

@@ -64,6 +64,21 @@ def test_synthetic_estimates_track_the_diver_while_following():
     assert np.median(rte) < 0.2 and np.median(angles) < 20.0
 
 
+def test_true_3d_shape_gives_the_floor_of_the_rest_of_the_stack():
+    def median_rte(perception):
+        infos = follow(make(perception), seed=0, steps=150)
+        fresh = [i for i in infos[50:] if i["estimate_valid"]]
+        return np.median([i["estimate_position_error_m"] / np.linalg.norm(i["true_diver_position_camera"]) for i in fresh])
+
+    # Same detector noise (same seed), true 3D joints instead of the lifter's: the pose solver
+    # then has the exact shape, so only pixel noise, PnP and the filter remain (~2 % at medium).
+    floor = median_rte(SyntheticPerception(points_2d="detector", shape_3d="true"))
+    assert floor < 0.05
+    assert floor < median_rte(SyntheticPerception(points_2d="detector"))
+    with pytest.raises(ValueError, match="shape_3d must be one of"):
+        SyntheticPerception(shape_3d="perfect")
+
+
 def test_synthetic_coasts_then_drops_a_diver_that_left_the_view():
     env = make("synthetic")
     env.reset(seed=2)
