@@ -271,14 +271,17 @@ def _fit_channel(
     spread = math.sqrt(math.pi / 2.0) * np.linalg.lstsq(design, np.abs(e - design @ bias), rcond=None)[0]
     # A steep fitted spread line may cross zero inside the measured depths: lift it there.
     spread[0] -= np.minimum(spread[0] + spread[1] * z.min(), 0.0)
-    products, count = np.zeros(3), 0
+    # ρ is the lag-1 correlation of the normalised residuals over consecutive measured
+    # frames, divided by their own spread there (heavy tails make that spread exceed 1).
+    products, before, after = np.zeros(3), np.zeros(3), np.zeros(3)
     for x, d, m in zip(errors, depths, measured):
         rows = _depth_design(d, form)
         centred = (x - rows @ bias) / np.maximum(rows @ spread, 1e-12)
         pair = m[1:] & m[:-1]
         products += (centred[1:][pair] * centred[:-1][pair]).sum(axis=0)
-        count += int(pair.sum())
-    ar = np.clip(products / max(count, 1), 0.0, 0.999)
+        after += (centred[1:][pair] ** 2).sum(axis=0)
+        before += (centred[:-1][pair] ** 2).sum(axis=0)
+    ar = np.clip(products / np.maximum(np.sqrt(before * after), 1e-12), 0.0, 0.999)
     return ChannelError(
         tuple(bias[0].tolist()), tuple(spread[0].tolist()), tuple(ar.tolist()),  # type: ignore[arg-type]
         bias_slope=tuple(bias[1].tolist()), std_slope=tuple(spread[1].tolist()),  # type: ignore[arg-type]

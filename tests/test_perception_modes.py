@@ -112,12 +112,19 @@ def test_noise_errors_follow_the_fitted_model():
     coverage = len(measured) / len(infos)
     expected = model.hit_after_miss / (model.hit_after_miss + model.miss_after_hit)
     assert coverage == pytest.approx(expected, abs=0.1)
-    z = np.array([i["true_diver_position_camera"][2] for i in measured])
-    ez = np.array([i["estimate_position_camera"][2] - i["true_diver_position_camera"][2] for i in measured])
+    # The fitted errors are slow (lag-1 near 1), so one episode's RMS is nearly one draw; the
+    # AR innovations e_t − ρ·e_(t−1) are many independent draws of spread σ(z)·√(1 − ρ²).
     ch = model.position_m
+    rho = ch.ar[2]
+    rows = [(a, b) for a, b in zip(infos[:-1], infos[1:]) if a["estimate_valid"] and b["estimate_valid"]]
+    assert len(rows) > 200
+    z = np.array([b["true_diver_position_camera"][2] for _, b in rows])
+    e0, e1 = (np.array([r[k]["estimate_position_camera"][2] - r[k]["true_diver_position_camera"][2] for r in rows])
+              for k in (0, 1))  # fmt: skip
     bias = ch.bias[2] + ch.bias_slope[2] * z
     std = np.maximum(ch.std[2] + ch.std_slope[2] * z, 0.0)
-    assert np.sqrt(np.mean(ez**2)) == pytest.approx(np.sqrt(np.mean(bias**2 + std**2)), rel=0.5)
+    innovation = e1 - rho * e0 - (1.0 - rho) * bias
+    assert np.sqrt(np.mean(innovation**2)) == pytest.approx(np.sqrt(np.mean(std**2 * (1.0 - rho**2))), rel=0.3)
 
 
 def test_scenario_perception_keys_reach_the_detector_and_filter():
