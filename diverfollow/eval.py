@@ -198,11 +198,26 @@ def run_episode(env: gym.Env, policy: Any, seed: int, video: Any = None) -> tupl
     return log, ending, steps
 
 
-def _lost_track_events(tracking: np.ndarray) -> int:
-    """Times a held track was lost (the first frames before any fix do not count)."""
-    if tracking.size < 2:
-        return 0
-    return int(np.count_nonzero(tracking[:-1] & ~tracking[1:]))
+#: A held track counts as lost once no fresh estimate has come for longer than this (s):
+#: a single gated or missed camera frame, which the filter bridges, is not a loss.
+LOST_TRACK_AFTER_S = 0.5
+
+
+def lost_track_events(tracking: np.ndarray, time_s: np.ndarray) -> int:
+    """Times a held track was lost for longer than :data:`LOST_TRACK_AFTER_S`.
+
+    ``tracking`` flags the steps whose estimate is fresh, ``time_s`` their times. The
+    steps before the first fix do not count; a loss counts once however long it lasts.
+    """
+    if tracking.shape != time_s.shape:
+        raise ValueError(f"tracking and time_s must have one shape, got {tracking.shape} and {time_s.shape}")
+    events, last_fix, counted = 0, None, False
+    for fresh, t in zip(tracking, time_s):
+        if fresh:
+            last_fix, counted = t, False
+        elif last_fix is not None and not counted and t - last_fix > LOST_TRACK_AFTER_S:
+            events, counted = events + 1, True
+    return events
 
 
 def perception_metrics(log: EpisodeLog) -> dict[str, Any]:
@@ -234,7 +249,7 @@ def episode_metrics(log: EpisodeLog) -> dict[str, float]:
         "bearing_error_mean_deg": float(np.degrees(np.mean(np.abs(log.bearing_rad)))),
         "vertical_error_rms_m": float(np.sqrt(np.mean(np.square(log.vertical_error_m)))),
         "in_view_fraction": float(np.mean(log.in_view)),
-        "lost_track_events": _lost_track_events(np.asarray(log.tracking, dtype=bool)),
+        "lost_track_events": lost_track_events(np.asarray(log.tracking, dtype=bool), np.asarray(log.time_s)),
         "control_effort": float(np.mean(log.effort)),
     }
 
@@ -246,7 +261,9 @@ def summarise(logs: list[EpisodeLog], endings: list[str]) -> dict[str, Any]:
         for f in dataclasses.fields(EpisodeLog):
             getattr(merged, f.name).extend(getattr(log, f.name))
     summary: dict[str, Any] = episode_metrics(merged)
-    summary["lost_track_events"] = int(sum(_lost_track_events(np.asarray(l.tracking, dtype=bool)) for l in logs))
+    summary["lost_track_events"] = int(
+        sum(lost_track_events(np.asarray(l.tracking, dtype=bool), np.asarray(l.time_s)) for l in logs)
+    )
     summary["collisions"] = sum(e.startswith("collision") for e in endings)
     summary["lost_episodes"] = sum(e == "lost" for e in endings)
     summary["episodes"] = len(logs)

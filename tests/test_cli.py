@@ -67,6 +67,22 @@ def test_bench_prints_and_writes_figures(tmp_path, capsys):
     assert "render_fps" in capsys.readouterr().out
 
 
+def test_lost_track_events_count_gaps_longer_than_the_threshold_once():
+    import numpy as np
+
+    t = np.arange(60) * 0.1  # 10 Hz
+    fresh = np.ones(60, dtype=bool)
+    fresh[:5] = False  # before the first fix: not a loss
+    fresh[[10, 20, 21, 30, 31, 32]] = False  # short gaps the filter bridges (≤ 0.5 s)
+    assert evaluate.lost_track_events(fresh, t) == 0
+    fresh[40:52] = False  # 1.2 s without a fresh estimate: one loss, not several
+    assert evaluate.lost_track_events(fresh, t) == 1
+    fresh[54:] = False  # lost again until the end (0.6 s)
+    assert evaluate.lost_track_events(fresh, t) == 2
+    with pytest.raises(ValueError, match="one shape"):
+        evaluate.lost_track_events(fresh, t[:10])
+
+
 def test_a_slower_camera_is_not_counted_as_lost_track(tmp_path):
     import warnings
 
