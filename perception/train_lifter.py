@@ -536,11 +536,14 @@ def _model_card(
         )
     init_note = ""
     if opts.init_weights:
-        start = torch.load(opts.init_weights, map_location="cpu", weights_only=False).get("training", {})
+        stages = _lineage(opts.init_weights)
+        listed = "\n".join(
+            f"{i}. `{stage['command']}` ({stage['wall_seconds'] / 60:.1f} min)" for i, stage in enumerate(stages, 1)
+        )
         init_note = (
-            f"\n\nInitialised from `{opts.init_weights}` (not from random weights), which was written by:\n\n"
-            f"```\n{start.get('command', '(command not recorded in that file)')}\n```\n\n"
-            f"and took {start.get('wall_seconds', math.nan) / 60:.1f} min; reproduce that run first."
+            f"\n\nInitialised from `{opts.init_weights}` (not from random weights), which came from "
+            f"{len(stages)} earlier training run(s), oldest first; reproduce them in order, each writing the file "
+            f"the next one starts from:\n\n{listed}"
         )
     title, outputs = {
         "videopose5ch": ("VideoPose5CH", "16 root-relative 3D joints (m,\nOpenCV camera axes) and 16 refined 2D joints"),
@@ -637,6 +640,20 @@ def final_samples(history: list[EpochRecord]) -> int:
 
 
 # --------------------------------------------------------------------------- training
+def _lineage(init_weights: str) -> list[dict[str, Any]]:
+    """The training runs behind a weights file, oldest first: its own ``lineage`` and then itself.
+
+    Files written before the lineage was recorded give only their own run (their card names
+    the run before it).
+    """
+    training = torch.load(init_weights, map_location="cpu", weights_only=False).get("training", {})
+    own = {
+        "command": training.get("command") or "(command not recorded in that file)",
+        "wall_seconds": float(training.get("wall_seconds", math.nan)),
+    }
+    return [*training.get("lineage", []), own]
+
+
 def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
     """Run the whole recipe of the module docstring; returns where the weights and card went."""
     start = time.monotonic()
@@ -748,6 +765,7 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         "final_val_mpjpe_mm": history[-1].val.mpjpe_mm,
         "wall_seconds": wall,
         "parameters": parameters,
+        "lineage": _lineage(opts.init_weights) if opts.init_weights else [],
     }
     _save_torch(weights_path, _weights_payload(best_state, config, opts.camera_rate_hz, summary))
     card = _model_card(

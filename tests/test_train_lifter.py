@@ -166,6 +166,22 @@ def test_bone_length_term_is_trained_and_reported(tmp_path):
     assert 0.0 < payload["training"]["val_limb_ratio"] < 3.0
 
 
+def test_a_chain_of_fine_tunings_keeps_every_earlier_command(tmp_path):
+    first, second, third = (tmp_path / name for name in ("a", "b", "c"))
+    name = "videopose5ch_c16_w33_10hz.pt"
+    assert train_lifter.main([*TINY, "--epochs", "1", "--out", str(first)]) == 0
+    assert train_lifter.main([*TINY, "--epochs", "1", "--lr", "0.001", "--init-weights", str(first / name),
+                              "--out", str(second)]) == 0  # fmt: skip
+    assert train_lifter.main([*TINY, "--epochs", "1", "--lr", "0.0005", "--init-weights", str(second / name),
+                              "--out", str(third)]) == 0  # fmt: skip
+    lineage = torch.load(third / name, weights_only=True)["training"]["lineage"]
+    assert f"--out {first}" in lineage[0]["command"] and f"--out {second}" in lineage[1]["command"]
+    card = (third / "README.md").read_text()
+    listing = card[card.index("2 earlier training run(s)"):]
+    assert f"1. `{lineage[0]['command']}`" in listing and f"2. `{lineage[1]['command']}`" in listing
+    assert listing.index(f"--out {first}") < listing.index(f"--out {second}")
+
+
 def test_files_written_before_the_2d_skip_load_without_it(tiny_run, tmp_path):
     payload = torch.load(tiny_run / "videopose5ch_c16_w33_10hz.pt", weights_only=False)
     del payload["model_config"]["residual_2d"]
