@@ -93,6 +93,11 @@ class EpisodeConfig:
     physics_hz: float = _field(200.0, "physics rate (Hz); a multiple of the control rate", (50.0, 2000.0))
 
 
+#: How the lifted pose is scaled before PnP: by the diver's limb lengths (eqs 4–5, the
+#: paper's) or not at all (the lifter's own metric scale, learnt from divers of 1.55–1.95 m).
+SCALE_CORRECTIONS: tuple[str, ...] = ("limbs", "none")
+
+
 @dataclass(frozen=True)
 class PerceptionConfig:
     """The synthetic perception's detector-noise model and filter (``synthetic`` mode only)."""
@@ -107,7 +112,7 @@ class PerceptionConfig:
     detector_occluded_dropout: float = _field(0.25, "chance per frame that an occluded joint is not found", (0.0, 1.0))
     scale_correction: str = _field(
         "limbs", "scale of the lifted pose: limbs (the diver's limb lengths, paper eqs 4–5) or none (the lifter's)",
-        choices=("limbs", "none"),
+        choices=SCALE_CORRECTIONS,
     )
     filter_accel_psd: float = _field(
         0.1, "Kalman filter: spectral density of the diver's acceleration (m²/s³)", (1e-4, 100.0)

@@ -49,6 +49,7 @@ from diverfollow.perception.train_lifter import load_lifter
 from numpy.typing import ArrayLike
 
 from diverfollow.camera import CameraIntrinsics
+from diverfollow.config import SCALE_CORRECTIONS
 from diverfollow.geometry import FloatArray
 from diverfollow.skeleton import LIMBS, NUM_JOINTS
 
@@ -58,9 +59,6 @@ MIN_DETECTED_JOINTS = 8
 DEFAULT_LIFTER_WEIGHTS = Path(__file__).resolve().parent / "weights" / "videopose5ch_c256_w33333_10hz.pt"
 #: Frames in a row without an accepted solution after which PnP's previous pose is dropped.
 MAX_MISSES_WITH_PREVIOUS = 3
-#: How the lifted pose is scaled before PnP: by the diver's limb lengths (eqs 4–5, the
-#: paper's) or not at all (the lifter's own metric scale, learnt from divers of 1.55–1.95 m).
-SCALE_CORRECTIONS = ("limbs", "none")
 #: Which 2D joints PnP takes: the lifter's refined 2D (the paper's) or the detector's.
 POINTS_2D = ("refined", "detector")
 #: 3D joints the pose solver takes: the lifter's, or the true ones given by the caller (an

@@ -488,6 +488,7 @@ def _model_card(
     train_windows: int,
     weights_name: str,
     stopped_early: bool,
+    lineage: list[dict[str, Any]],
 ) -> str:
     final = history[-1]
     rf = opts.receptive_field
@@ -535,14 +536,13 @@ def _model_card(
             "the limbs from shrinking, which the limb-length scale correction would turn into a depth bias)"
         )
     init_note = ""
-    if opts.init_weights:
-        stages = _lineage(opts.init_weights)
+    if lineage:
         listed = "\n".join(
-            f"{i}. `{stage['command']}` ({stage['wall_seconds'] / 60:.1f} min)" for i, stage in enumerate(stages, 1)
+            f"{i}. `{stage['command']}` ({stage['wall_seconds'] / 60:.1f} min)" for i, stage in enumerate(lineage, 1)
         )
         init_note = (
             f"\n\nInitialised from `{opts.init_weights}` (not from random weights), which came from "
-            f"{len(stages)} earlier training run(s), oldest first; reproduce them in order, each writing the file "
+            f"{len(lineage)} earlier training run(s), oldest first; reproduce them in order, each writing the file "
             f"the next one starts from:\n\n{listed}"
         )
     title, outputs = {
@@ -676,6 +676,7 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         filter_widths=opts.widths, channels=opts.channels, dropout=opts.dropout, causal=True,
         out_features=OUT_FEATURES[opts.architecture],
     )  # fmt: skip
+    lineage = _lineage(opts.init_weights) if opts.init_weights else []
     if opts.init_weights:
         start_model = load_lifter(opts.init_weights, camera_rate_hz=opts.camera_rate_hz)
         try:
@@ -765,12 +766,13 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         "final_val_mpjpe_mm": history[-1].val.mpjpe_mm,
         "wall_seconds": wall,
         "parameters": parameters,
-        "lineage": _lineage(opts.init_weights) if opts.init_weights else [],
+        "lineage": lineage,
     }
     _save_torch(weights_path, _weights_payload(best_state, config, opts.camera_rate_hz, summary))
     card = _model_card(
-        opts, command, recipe, history, best, wall, parameters, len(windows), weights_path.name, stopped_early
-    )
+        opts, command, recipe, history, best, wall, parameters, len(windows), weights_path.name, stopped_early,
+        lineage,
+    )  # fmt: skip
     card_path = out_dir / "README.md"
     write_atomic(card_path, card.encode())
     os.chmod(card_path, 0o644)
