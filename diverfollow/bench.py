@@ -25,7 +25,8 @@ from typing import Any
 import gymnasium as gym
 
 import diverfollow  # noqa: F401  (registers the environments)
-from diverfollow.cli import option, parse_options, write_json
+from diverfollow.cli import option, parse_options
+from diverfollow.io import write_json
 from diverfollow.config import PRESET_NAMES
 from diverfollow.envs.perception_modes import AVAILABLE_MODES
 from diverfollow.policies.scripted import ScriptedFollower

@@ -1,13 +1,9 @@
-"""Shared pieces of the command-line tools: options dataclasses → argparse, atomic writes."""
+"""Shared pieces of the command-line tools: options dataclasses → argparse (atomic writes: :mod:`diverfollow.io`)."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
-import tempfile
-from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -40,20 +36,3 @@ def parse_options(cls: type[T], argv: list[str] | None, description: str, epilog
                 help=f"{meta['doc']} (default: {f.default})",
             )
     return cls(**vars(parser.parse_args(argv)))
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename: never half-written."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_json(path: Path, payload: Any) -> None:
-    write_atomic(path, (json.dumps(payload, indent=2, sort_keys=False, allow_nan=False) + "\n").encode())

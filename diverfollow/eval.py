@@ -26,7 +26,8 @@ import numpy as np
 from tqdm import tqdm
 
 import diverfollow  # noqa: F401  (registers the environments)
-from diverfollow.cli import option, parse_options, write_atomic, write_json
+from diverfollow.cli import option, parse_options
+from diverfollow.io import write_atomic, write_json
 from diverfollow.config import (
     PRESET_NAMES,
     describe_keys,

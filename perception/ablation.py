@@ -29,7 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from diverfollow.cli import option, parse_options, write_atomic, write_json
+from diverfollow.cli import option, parse_options
+from diverfollow.io import write_atomic, write_json
 from diverfollow.eval import EvalOptions, evaluate
 from diverfollow.perception.metrics import format_table
 from diverfollow.perception.paper_results import TABLE7_ABLATION_OVERALL, TABLE9_AUGMENTATION_OVERALL

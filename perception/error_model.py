@@ -35,7 +35,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from diverfollow.cli import write_json
+from diverfollow.io import write_json
 from diverfollow.geometry import FloatArray, mat_from_rotvec, rotvec_from_mat
 
 __all__ = [

@@ -65,7 +65,8 @@ from diverfollow.perception.lifter import (
 from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
-from diverfollow.cli import option, parse_options, write_atomic
+from diverfollow.cli import option, parse_options
+from diverfollow.io import write_atomic
 from diverfollow.skeleton import limb_lengths
 
 __all__ = [

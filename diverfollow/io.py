@@ -1,0 +1,85 @@
+"""Files on disk: atomic writes that respect the umask, and output paths checked before a run.
+
+Every file the project writes goes through :func:`write_atomic`: a temporary file in the
+target's folder, then a rename, so a reader never sees a half-written file and an
+interrupted run leaves the previous file intact. The temporary file is created 0600 by
+:func:`tempfile.mkstemp`; it is given the mode that the user's umask says for a new file
+before the rename, so reports are as readable as any other file the user writes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+
+class OutputPathError(ValueError):
+    """An output path that cannot be written: raised before any work starts."""
+
+
+def _umask() -> int:
+    # os.umask has no read-only form: set and restore.
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def write_atomic(path: Path | str, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename: never half-written.
+
+    The file gets mode ``0o666 & ~umask``, as ``open(path, "w")`` would give it.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path | str, payload: Any) -> None:
+    """Write ``payload`` as indented JSON (NaN refused: it is not JSON) atomically."""
+    write_atomic(path, (json.dumps(payload, indent=2, sort_keys=False, allow_nan=False) + "\n").encode())
+
+
+def _nearest_existing(path: Path) -> Path:
+    probe = path
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    return probe
+
+
+def check_output_dir(path: Path | str, field: str) -> Path:
+    """Check that ``path`` is, or can be created as, a writable folder; raise :class:`OutputPathError`.
+
+    Nothing is created: the check looks at the nearest existing ancestor. ``field`` names
+    the option in the message (``--out``).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"{field} must be a folder, got {str(path)!r}, which is an existing file")
+    base = _nearest_existing(path)
+    if not base.is_dir():
+        raise OutputPathError(f"{field} {str(path)!r} cannot be created: {str(base)!r} is a file, not a folder")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise OutputPathError(f"{field} {str(path)!r} is not writable: no write permission on {str(base)!r}")
+    return path
+
+
+def check_output_file(path: Path | str, field: str) -> Path:
+    """Check that the file ``path`` can be written (created or replaced); raise :class:`OutputPathError`."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputPathError(f"{field} must be a file path, got {str(path)!r}, which is a folder")
+    check_output_dir(path.parent if str(path.parent) else Path("."), field)
+    return path
