@@ -193,7 +193,7 @@ def test_files_written_before_the_2d_skip_load_without_it(tiny_run, tmp_path):
 def test_ablation_command_trains_scores_and_tabulates_every_arm(tmp_path):
     import json
 
-    from diverfollow.perception import ablation
+    from diverfollow import ablation
 
     out = tmp_path / "abl"
     assert ablation.main(["--table", "7", "--channels", "8", "--filter-widths", "3,3", "--minutes-per-arm", "0.2",

@@ -1,4 +1,4 @@
-"""``python -m diverfollow.perception.ablation``: the paper's ablations, trained and scored here.
+"""``python -m diverfollow.ablation``: the paper's ablations, trained and scored here.
 
 Each arm trains a lifter with :func:`~diverfollow.perception.train_lifter.train` (the same
 data, seed, size and time budget for every arm), then scores it closed-loop with
@@ -53,7 +53,7 @@ PAPER = {7: TABLE7_ABLATION_OVERALL, 9: TABLE9_AUGMENTATION_OVERALL}
 
 @dataclass
 class AblationOptions:
-    """Options of ``python -m diverfollow.perception.ablation``."""
+    """Options of ``python -m diverfollow.ablation``."""
 
     table: int = option(9, "which ablation: 7 (2D input and lifter) or 9 (training augmentation)", choices=(7, 9))
     channels: int = option(128, "lifter width C of every arm (reduced from the paper's 1024)")
@@ -126,7 +126,7 @@ def _readme(options: AblationOptions, command: str, rows: list[dict[str, Any]], 
     lines = [
         f"# Ablation — the paper's Table {options.table}, trained and scored here",
         "",
-        "Written by `python -m diverfollow.perception.ablation`; do not edit by hand.",
+        "Written by `python -m diverfollow.ablation`; do not edit by hand.",
         "",
         f"Every arm: C = {options.channels} channels, filter widths {options.filter_widths}, "
         f"{options.minutes_per_arm:g} min of training (≤ {options.epochs} epochs), {options.train_sequences} "
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"ablation: error: {exc}", file=sys.stderr)
         return 2
-    command = " ".join(shlex.quote(a) for a in ["python", "-m", "diverfollow.perception.ablation", *args])
+    command = " ".join(shlex.quote(a) for a in ["python", "-m", "diverfollow.ablation", *args])
     started = time.monotonic()
     rows = [run_arm(options, name, command) for name in ARMS[options.table]]
     wall = time.monotonic() - started
