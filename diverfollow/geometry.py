@@ -116,9 +116,18 @@ def wrap_angle(angle: ArrayLike) -> FloatArray | float:
 
 
 def rotation_angle(R_a: ArrayLike, R_b: ArrayLike) -> float:
-    """Geodesic angle (rad) between two rotations: arccos((tr(R_a R_bᵀ) − 1) / 2)."""
-    c = (float(np.vdot(np.asarray(R_a, dtype=np.float64), np.asarray(R_b, dtype=np.float64))) - 1.0) / 2.0  # tr(R_a R_bᵀ) is the sum of the elementwise product
-    return float(math.acos(max(-1.0, min(1.0, c))))
+    """Geodesic angle (rad, in [0, π]) between two rotations: arccos((tr(R_a R_bᵀ) − 1) / 2).
+
+    Evaluated as atan2(‖vee(E − Eᵀ)‖ / 2, (tr E − 1) / 2) with E = R_a R_bᵀ, which equals
+    the arccos form for rotations but keeps full precision near 0 and π, where arccos
+    loses about half the digits. The paper's eq (23),
+    :func:`diverfollow.perception.metrics.rotation_error`, calls this. Scalar arithmetic,
+    since it runs every env step.
+    """
+    E = np.asarray(R_a, dtype=np.float64).reshape(3, 3) @ np.asarray(R_b, dtype=np.float64).reshape(3, 3).T
+    (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = E.tolist()
+    sin = 0.5 * math.sqrt((e21 - e12) ** 2 + (e02 - e20) ** 2 + (e10 - e01) ** 2)
+    return math.atan2(sin, 0.5 * (e00 + e11 + e22 - 1.0))
 
 
 def mat_from_rotvec(phi: ArrayLike) -> FloatArray:

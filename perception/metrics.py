@@ -19,8 +19,9 @@ from diverfollow.perception.paper_results import (
     TABLE2_VIDEOPOSE5CH,
 )
 from numpy.typing import ArrayLike
+from scipy.spatial.transform import Rotation
 
-from diverfollow.geometry import FloatArray, euler_from_mat
+from diverfollow.geometry import FloatArray, rotation_angle
 from diverfollow.skeleton import NUM_JOINTS
 
 __all__ = [
@@ -92,19 +93,31 @@ def translation_axis_errors(t_true: ArrayLike, t_est: ArrayLike) -> FloatArray:
 
 
 def euler_errors(R_true: ArrayLike, R_est: ArrayLike) -> FloatArray:
-    """Absolute roll/pitch/yaw errors (…, 3), rad, each difference wrapped to (−π, π].
+    """Absolute roll/pitch/yaw errors (…, 3), rad: the Euler angles of the error rotation.
 
-    Euler angles as in :func:`diverfollow.geometry.euler_from_mat`
-    (R = Rz(yaw)·Ry(pitch)·Rx(roll)) of R_cam_diver; the paper's Table 2 roll/pitch/yaw
-    columns (reported in degrees) are their means. Wrapping makes 179° vs −179° a 2° error.
+    Definition used here: the error rotation ``E = R_trueᵀ · R̂`` (so that R̂ = R_true · E)
+    acts in the diver's body frame (DESIGN.md step 4: x from hip to thorax, y across the
+    shoulders, z = x × y); its roll, pitch and yaw are the angles about those body axes
+    x, y, z, with the project's composition E = Rz(yaw) · Ry(pitch) · Rx(roll)
+    (:func:`diverfollow.geometry.euler_from_mat`), taken with SciPy's ``Rotation``. Each
+    is at most the geodesic error of eq (23) (:func:`rotation_error`) — exactly, for
+    errors below 90° — and for a small error they are the body-axis components of its
+    rotation vector. A rotation about one body axis reads on that axis alone.
+
+    The paper's Table 2 roll/pitch/yaw columns (in degrees; the paper gives no equation
+    for them — eqs 22–25 are translation, rotation, RTE and ADD) are differences of the
+    Euler angles of the true and estimated R_cam_diver. Seen from behind, the diver's
+    forward axis lies along the optical axis, so the Z-Y-X pitch of R_cam_diver sits near
+    ±90°, where roll and yaw are degenerate: a 2° rotation there reads as ~30° of roll
+    and of yaw. Our figures are therefore not the paper's definition; they are what its
+    columns intend, error about each of the diver's axes, at every attitude.
     """
     R, R_hat = _rotations("R_true", R_true), _rotations("R_est", R_est)
     _same_shape("R_true", R, "R_est", R_hat)
-    flat, flat_hat = R.reshape(-1, 3, 3), R_hat.reshape(-1, 3, 3)
-    angles = np.array([euler_from_mat(a) for a in flat]).reshape(-1, 3)
-    angles_hat = np.array([euler_from_mat(a) for a in flat_hat]).reshape(-1, 3)
-    diff = np.abs(np.remainder(angles_hat - angles + math.pi, 2.0 * math.pi) - math.pi)
-    return diff.reshape(R.shape[:-2] + (3,))
+    error = np.swapaxes(R, -1, -2) @ R_hat
+    # Intrinsic "ZYX" returns (yaw, pitch, roll) of E = Rz(yaw)·Ry(pitch)·Rx(roll).
+    yaw_pitch_roll = Rotation.from_matrix(error.reshape(-1, 3, 3)).as_euler("ZYX")
+    return np.abs(yaw_pitch_roll[:, ::-1]).reshape(R.shape[:-2] + (3,))
 
 
 def translation_error(t_true: ArrayLike, t_est: ArrayLike) -> FloatArray:
@@ -117,16 +130,13 @@ def translation_error(t_true: ArrayLike, t_est: ArrayLike) -> FloatArray:
 def rotation_error(R_true: ArrayLike, R_est: ArrayLike) -> FloatArray:
     """Rotation error arccos((tr(R R̂ᵀ) − 1) / 2) (…,), rad, in [0, π] — paper eq (23).
 
-    Evaluated as atan2(‖vee(E − Eᵀ)‖ / 2, (tr E − 1) / 2) with E = R R̂ᵀ, which equals
-    eq (23) for rotations but keeps full precision near 0 and π where arccos does not.
+    Frame by frame with :func:`diverfollow.geometry.rotation_angle`, which evaluates eq (23)
+    in a form that keeps full precision near 0 and π, where arccos does not.
     """
     R, R_hat = _rotations("R_true", R_true), _rotations("R_est", R_est)
     _same_shape("R_true", R, "R_est", R_hat)
-    E = R @ np.swapaxes(R_hat, -1, -2)
-    cos = (np.trace(E, axis1=-2, axis2=-1) - 1.0) / 2.0
-    axis = np.stack([E[..., 2, 1] - E[..., 1, 2], E[..., 0, 2] - E[..., 2, 0], E[..., 1, 0] - E[..., 0, 1]], axis=-1)
-    sin = np.linalg.norm(axis, axis=-1) / 2.0
-    return np.arctan2(sin, cos)
+    angles = [rotation_angle(a, b) for a, b in zip(R.reshape(-1, 3, 3), R_hat.reshape(-1, 3, 3), strict=True)]
+    return np.asarray(angles, dtype=np.float64).reshape(R.shape[:-2])
 
 
 def relative_translation_error(t_true: ArrayLike, t_est: ArrayLike) -> FloatArray:

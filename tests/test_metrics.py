@@ -13,7 +13,9 @@ from diverfollow.perception.paper_results import (
     TABLE9_AUGMENTATION_OVERALL,
 )
 
-from diverfollow.geometry import mat_from_euler, rot_x, rot_z
+from scipy.spatial.transform import Rotation
+
+from diverfollow.geometry import mat_from_euler, rot_x, rot_y, rot_z
 
 
 def skeleton(rng=None):
@@ -39,13 +41,57 @@ def test_rotation_error_by_hand():
     assert M.rotation_error(R, R) == pytest.approx(0.0, abs=1e-12)
 
 
-def test_euler_errors_wrap_at_180():
+#: Diver attitudes in the camera frame, with the Z-Y-X pitch of R_cam_diver at and near
+#: ±90° (the diver seen from behind), where differences of its Euler angles are degenerate.
+ATTITUDES = [
+    np.eye(3),
+    mat_from_euler(0.3, math.pi / 2, -1.2),
+    mat_from_euler(-2.0, -math.pi / 2, 0.4),
+    mat_from_euler(1.0, math.radians(89.0), 2.5),
+    mat_from_euler(0.2, -0.4, 3.1),
+]
+
+
+@pytest.mark.parametrize("R", ATTITUDES)
+def test_euler_errors_single_body_axis_reads_on_that_axis(R):
+    for axis, rot in enumerate((rot_x, rot_y, rot_z)):
+        for angle in (math.radians(2.0), -0.3, 1.2):
+            expected = np.zeros(3)
+            expected[axis] = abs(angle)
+            np.testing.assert_allclose(M.euler_errors(R, R @ rot(angle)), expected, atol=1e-12)
+
+
+def test_euler_errors_within_geodesic_error_at_any_attitude():
+    rng = np.random.default_rng(3)
+    attitudes = np.concatenate([np.stack(ATTITUDES), Rotation.random(300, random_state=4).as_matrix()])
+    for magnitude in (1e-6, math.radians(2.0), math.radians(10.0), math.radians(60.0)):
+        directions = rng.normal(size=(len(attitudes), 3))
+        rotvecs = magnitude * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+        R_hat = attitudes @ Rotation.from_rotvec(rotvecs).as_matrix()
+        per_axis = M.euler_errors(attitudes, R_hat)
+        geodesic = M.rotation_error(attitudes, R_hat)
+        np.testing.assert_allclose(geodesic, magnitude, rtol=1e-9)
+        assert np.all(per_axis <= geodesic[:, None] * (1 + 1e-9) + 1e-15)
+        if magnitude <= math.radians(2.0):
+            # Small errors: the body-axis components of the error's rotation vector.
+            np.testing.assert_allclose(per_axis, np.abs(rotvecs), atol=magnitude**2)
+
+
+def test_euler_errors_ignore_the_camera_attitude_and_wrap_at_180():
+    # Differences of R_cam_diver's Z-Y-X angles read this 2° rotation about the diver's z
+    # axis, 0.06° short of pitch 90°, as 71° of roll and of yaw.
+    R = mat_from_euler(0.3, math.pi / 2 - 1e-3, -1.2)
+    np.testing.assert_allclose(np.degrees(M.euler_errors(R, R @ rot_z(math.radians(2.0)))), [0.0, 0.0, 2.0], atol=1e-9)
+    # The same relative error seen from any camera attitude gives the same per-axis errors.
+    error = mat_from_euler(0.05, -0.02, 0.01)
+    reference = M.euler_errors(np.eye(3), error)
+    np.testing.assert_allclose(reference, [0.05, 0.02, 0.01], atol=1e-12)
+    for G in ATTITUDES:
+        np.testing.assert_allclose(M.euler_errors(G, G @ error), reference, atol=1e-12)
     a, b = rot_z(math.radians(179.0)), rot_z(math.radians(-179.0))
     np.testing.assert_allclose(np.degrees(M.euler_errors(a, b)), [0.0, 0.0, 2.0], atol=1e-9)
-    R = mat_from_euler(0.1, 0.2, 0.3)
-    R_hat = mat_from_euler(0.1 + 0.05, 0.2 - 0.02, 0.3 + 0.01)
-    np.testing.assert_allclose(M.euler_errors(R, R_hat), [0.05, 0.02, 0.01], atol=1e-9)
-    assert M.euler_errors(np.stack([R, a]), np.stack([R_hat, b])).shape == (2, 3)
+    assert M.euler_errors(np.stack([R, a]), np.stack([R @ error, b])).shape == (2, 3)
+    assert M.euler_errors(np.stack([[R, a]] * 3), np.stack([[R, b]] * 3)).shape == (3, 2, 3)
 
 
 def test_add_metric_invariant_cases():
@@ -107,6 +153,7 @@ def test_pose_error_table_keys_bands_and_units():
     assert table["medium"]["rte"] == pytest.approx(0.02)
     assert table["overall"]["trans_err_cm"] == pytest.approx(10.0)
     assert table["overall"]["orient_err_deg"] == pytest.approx(90.0)
+    assert [table["overall"][f"{k}_err_deg"] for k in ("roll", "pitch", "yaw")] == pytest.approx([90.0, 0.0, 0.0], abs=1e-9)
     assert table["overall"]["rte"] == pytest.approx(np.mean([0.1 / r for r in ranges]))
     add = M.add_metric(P, R, t, R_hat, t_hat)
     assert table["overall"]["add_0_5"] == pytest.approx(np.mean(add < 0.9))
