@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pickle
+import warnings
 
 import mujoco
 import numpy as np
@@ -18,7 +19,13 @@ import pytest
 from numpy.typing import NDArray
 from scipy.integrate import solve_ivp
 
-from diverfollow.geometry import euler_from_mat, mat_from_euler, mat_to_quat, quat_to_mat
+from diverfollow.geometry import (
+    euler_from_mat,
+    mat_from_euler,
+    mat_to_quat,
+    quat_to_mat,
+)
+from diverfollow.world import auv
 from diverfollow.world.auv import (
     AUVParams,
     Hydrodynamics,
@@ -262,6 +269,47 @@ def test_step_equals_python_loop_of_thrusts_apply_and_mj_step(hold: bool) -> Non
     np.testing.assert_array_equal(compiled.qpos, python.qpos)
     np.testing.assert_array_equal(compiled.qvel, python.qvel)
     np.testing.assert_array_equal(hydro.last_thrusts, thrusts)
+
+
+@pytest.fixture
+def without_compiled_loop(monkeypatch: pytest.MonkeyPatch):  # type: ignore[no-untyped-def]
+    """The compiled physics loop made unbuildable (its C library "missing"), restored after."""
+
+    def missing_library() -> None:
+        raise ImportError("MuJoCo's C library was not found (simulated by the test)")
+
+    auv._compiled_substeps.cache_clear()
+    monkeypatch.setattr(auv, "_load_c_mj_step", missing_library)
+    yield
+    monkeypatch.undo()
+    auv._compiled_substeps.cache_clear()
+
+
+def _run_commands(params: AUVParams) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    rng = np.random.default_rng(11)
+    model, data, hydro = make_sim(params=params)
+    data.qpos[3:7] = mat_to_quat(mat_from_euler(0.2, -0.1, 0.5))
+    for command in rng.uniform(-1.0, 1.0, size=(30, 4)):
+        hydro.step(model, data, command, np.array([0.2, -0.1, 0.05]), 20, np.array([0.0, 0.01, 0.0]))
+    return data.qpos.copy(), data.qvel.copy(), hydro.last_thrusts
+
+
+@pytest.mark.parametrize("hold", [True, False], ids=["hold-on", "hold-off"])
+def test_without_the_compiled_loop_step_warns_once_and_matches_it(hold: bool, request: pytest.FixtureRequest) -> None:
+    params = dataclasses.replace(PARAMS, attitude_hold=hold)
+    compiled = _run_commands(params)
+    assert auv._compiled_substeps() is not None, "the compiled loop should build in the test environment"
+    request.getfixturevalue("without_compiled_loop")
+    with pytest.warns(RuntimeWarning, match=r"compiled physics loop is unavailable \(ImportError: .*twice as slow"):
+        fallback = _run_commands(params)
+    assert auv._compiled_substeps() is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the warning comes once, not at every step
+        again = _run_commands(params)
+    for a, b, c in zip(compiled, fallback, again):
+        assert np.all(np.isfinite(a)) and np.any(a != 0.0)
+        np.testing.assert_allclose(b, a, rtol=0.0, atol=1e-12)  # the same kernels: equal in practice
+        np.testing.assert_array_equal(c, b)
 
 
 def test_a_pickled_simulation_continues_identically() -> None:
