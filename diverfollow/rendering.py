@@ -4,6 +4,15 @@ Backend: ``MUJOCO_GL`` if the user set it; otherwise EGL when it works here, els
 The probe runs in a child process, because a failed EGL start leaves PyOpenGL bound to
 EGL for the rest of the process; the choice is then exported in ``MUJOCO_GL`` so that
 worker processes (SubprocVecEnv) inherit it without probing again.
+
+Contexts: every :class:`SceneRenderer` owns one OpenGL context and makes it current for
+each of its GL calls (render, free), restoring the context that was current before, so
+that closing or garbage-collecting one renderer never touches another's GL objects.
+
+Processes: an OpenGL context, and the EGL display behind it, does not survive ``fork()``;
+a forked child that renders hangs in the driver. A renderer made or used in a forked
+child of a process that had started OpenGL raises :class:`RenderingUnavailable` instead,
+naming the fix: start the workers with ``spawn`` or ``forkserver``.
 """
 
 from __future__ import annotations
@@ -25,7 +34,25 @@ _INSTALL_HINT = (
 
 
 class RenderingUnavailable(RuntimeError):
-    """No OpenGL backend can render offscreen on this machine."""
+    """No OpenGL backend can render offscreen here (on this machine, or in this forked process)."""
+
+
+#: The process in which this module started OpenGL (None until it made a context).
+_gl_process: int | None = None
+#: GL objects inherited through fork(): freeing them in the child would reach the parent's
+#: driver state, so they are kept here, unfreed, until the child exits.
+_inherited_gl_objects: list[Any] = []
+
+
+def _check_same_process(started_in: int | None) -> None:
+    """Raise if OpenGL was started in ``started_in`` and this process is a fork of it."""
+    if started_in is not None and started_in != os.getpid():
+        raise RenderingUnavailable(
+            f"OpenGL was started in process {started_in} and this process ({os.getpid()}) was forked from it: "
+            "a GL context does not survive fork(), and rendering here would hang. Start the worker processes "
+            "with 'spawn' or 'forkserver': gymnasium.vector.AsyncVectorEnv(env_fns, context=\"spawn\"), "
+            "stable_baselines3 SubprocVecEnv(env_fns, start_method=\"spawn\")."
+        )
 
 
 def gl_backend() -> str:
@@ -46,14 +73,19 @@ def gl_backend() -> str:
 
 
 def _gl_context(width: int, height: int) -> Any:
+    """A new GL context of ``width``×``height`` px, checked to become current (the current one is kept)."""
+    global _gl_process
+    _check_same_process(_gl_process)
     backend = gl_backend()
     try:
         if backend == "egl":
             from mujoco.egl import GLContext
         else:
             from mujoco.osmesa import GLContext
+        _gl_process = os.getpid()
         context = GLContext(width, height)
-        context.make_current()
+        with context.as_current():
+            pass
     except Exception as error:  # the GL stack raises many types; all mean the same to the user
         raise RenderingUnavailable(f"{backend} rendering failed ({error}). {_INSTALL_HINT}") from error
     return context
@@ -67,7 +99,12 @@ class Frame(NamedTuple):
 
 
 class SceneRenderer:
-    """Renders named cameras of one MuJoCo model offscreen, colour and depth from a single pass."""
+    """Renders named cameras of one MuJoCo model offscreen, colour and depth from a single pass.
+
+    The renderer owns its GL context and makes it current around each of its GL calls,
+    restoring whichever context was current before; several renderers (several envs) can
+    live in one process and be closed or dropped in any order.
+    """
 
     def __init__(self, model: Any, width: int, height: int, fog: bool = False, skybox: bool = False,
                  max_geoms: int = 2000) -> None:
@@ -84,12 +121,15 @@ class SceneRenderer:
         self._mujoco = mujoco
         self.model = model
         self.width, self.height = width, height
+        self._gl: Any = None
+        self._pid = os.getpid()
         self._gl = _gl_context(width, height)
         self._scene = mujoco.MjvScene(model, maxgeom=max_geoms)
         self._scene.flags[mujoco.mjtRndFlag.mjRND_FOG] = int(fog)
         self._scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = int(skybox)
-        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        with self._gl.as_current():
+            self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self._option = mujoco.MjvOption()
         self._perturb = mujoco.MjvPerturb()
         self._camera = mujoco.MjvCamera()
@@ -107,13 +147,16 @@ class SceneRenderer:
         cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if cam_id < 0:
             raise ValueError(f"the scene has no camera named {camera!r}")
-        self._gl.make_current()
+        _check_same_process(self._pid)
+        if self._gl is None:
+            raise RuntimeError("this SceneRenderer is closed; make a new one to render")
         self._camera.fixedcamid = cam_id
         mujoco.mjv_updateScene(
             self.model, data, self._option, self._perturb, self._camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene
         )
-        mujoco.mjr_render(self._viewport, self._scene, self._context)
-        mujoco.mjr_readPixels(self._rgb, self._depth_buffer if with_depth else None, self._viewport, self._context)
+        with self._gl.as_current():
+            mujoco.mjr_render(self._viewport, self._scene, self._context)
+            mujoco.mjr_readPixels(self._rgb, self._depth_buffer if with_depth else None, self._viewport, self._context)
         rgb = np.flipud(self._rgb).copy()
         if not with_depth:
             return Frame(rgb, np.full((self.height, self.width), np.inf, dtype=np.float32))
@@ -125,10 +168,20 @@ class SceneRenderer:
         return Frame(rgb, depth.astype(np.float32, copy=False))
 
     def close(self) -> None:
-        if self._gl is not None:
-            self._context.free()
+        """Free the GL objects in this renderer's own context, then the context (idempotent).
+
+        In a process forked from the one that made the renderer, nothing is freed: those
+        GL objects belong to the parent's driver state, and are kept until the child exits.
+        """
+        if self._gl is None:
+            return
+        if self._pid != os.getpid():
+            _inherited_gl_objects.append((self._gl, self._context))
+        else:
+            with self._gl.as_current():  # MjrContext.free deletes GL names of whatever context is current
+                self._context.free()
             self._gl.free()
-            self._gl = None
+        self._gl = None
 
     def __del__(self) -> None:
         try:
