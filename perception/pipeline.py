@@ -33,22 +33,17 @@ from diverfollow.perception.kalman import (
     FilteredPose,
     PoseMeasurement,
 )
-from diverfollow.perception.lifter import (
-    StreamingLifter,
-    StreamingOutput,
-    denormalise_keypoints,
-    normalise_keypoints,
-)
+from diverfollow.perception.lifter_weights import load_lifter
 from diverfollow.perception.pose_solver import (
     DiverPoseSolution,
     PnPResult,
     PoseSolver,
     solve_diver_pose,
 )
-from diverfollow.perception.train_lifter import load_lifter
+from diverfollow.perception.streaming import StreamingLifter, StreamingOutput
 from numpy.typing import ArrayLike
 
-from diverfollow.camera import CameraIntrinsics
+from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised
 from diverfollow.config import SCALE_CORRECTIONS
 from diverfollow.geometry import FloatArray
 from diverfollow.skeleton import LIMBS, NUM_JOINTS
@@ -67,7 +62,7 @@ SHAPES_3D = ("lifter", "true")
 
 
 class FrameLifter(Protocol):
-    """What the pipeline needs of a lifter (:class:`~diverfollow.perception.lifter.StreamingLifter`)."""
+    """What the pipeline needs of a lifter (:class:`~diverfollow.perception.streaming.StreamingLifter`)."""
 
     def reset(self) -> None: ...
 
@@ -131,8 +126,9 @@ class PerceptionPipeline:
     ) -> PerceptionPipeline:
         """A pipeline around the streaming form of a trained lifter weights file.
 
-        Raises ValueError naming the file when it is missing, corrupt or was trained at
-        another camera rate (see :func:`~diverfollow.perception.train_lifter.load_lifter`).
+        Raises :class:`~diverfollow.perception.lifter_weights.WeightsFileError` (a ValueError)
+        naming the file when it is missing, corrupt, refused (not plain tensors and values) or
+        was trained at another camera rate (see :func:`~diverfollow.perception.lifter_weights.load_lifter`).
         """
         lifter = StreamingLifter(load_lifter(weights, camera_rate_hz=camera_rate_hz))
         return cls(
@@ -191,7 +187,7 @@ class PerceptionPipeline:
         # Joints never seen in this track take the mean of the others (the lifter needs all 16).
         unseen = ~np.all(np.isfinite(filled), axis=1)
         filled[unseen] = filled[~unseen].mean(axis=0)
-        lifted = self.lifter.push(normalise_keypoints(filled, self.intrinsics)).pose
+        lifted = self.lifter.push(normalise_pixels(filled, self.intrinsics)).pose
         joints_3d = lifted[:, 0:3]
         if true_joints_3d is not None:
             truth = np.asarray(true_joints_3d, dtype=np.float64)
@@ -199,7 +195,7 @@ class PerceptionPipeline:
                 raise ValueError(f"true_joints_3d must be ({NUM_JOINTS}, 3) finite joints (m), got shape {truth.shape}")
             joints_3d = truth - truth[0]
         if self.points_2d == "refined":
-            points_px = denormalise_keypoints(lifted[:, 3:5], self.intrinsics)
+            points_px = pixels_from_normalised(lifted[:, 3:5], self.intrinsics)
         else:
             points_px = detected  # NaN rows (missed joints) are left out of PnP
         solution = solve_diver_pose(

@@ -4,17 +4,17 @@ Run as ``python -m diverfollow.perception.train_lifter``. The recipe:
 
 1. **Data** (all seeded from ``--seed``): a training split of generated sequences — a
    ``--terrestrial-fraction`` of upright land motions (the paper's land-to-water transfer,
-   :func:`datasets.generate_terrestrial_sequences`) and the rest swimming divers
-   (:func:`datasets.generate_diver_sequences`) — each seen by 4 random following-camera
-   placements with detector noise (:func:`datasets.make_camera_sequences`,
-   :class:`datasets.DetectorNoiseModel` defaults), then the paper's augmentation recipe
+   :func:`motion_data.generate_terrestrial_sequences`) and the rest swimming divers
+   (:func:`motion_data.generate_diver_sequences`) — each seen by 4 random following-camera
+   placements with detector noise (:func:`virtual_camera.make_camera_sequences`,
+   :class:`detector_noise.DetectorNoiseModel` defaults), then the paper's augmentation recipe
    (:func:`augmentation.augment_dataset`, ``--augment``), cut into receptive-field windows
-   (:class:`datasets.LifterWindows`). A validation split of divers only (the target
+   (:class:`lifter_windows.LifterWindows`). A validation split of divers only (the target
    domain) is generated from a different seed stream, so its divers, motions and camera
    placements are all new, and it is never augmented.
 2. **Training**: the single-output strided form (:meth:`TemporalLifter.forward_strided`) on
    random windows, Adam with a per-epoch exponential learning-rate decay, the paper's loss
-   (:func:`lifter.lifter_loss`, λ = 0.46, β = 0.2).
+   (:func:`losses.lifter_loss`, λ = 0.46, β = 0.2).
 3. **Validation** each epoch in the form the model is used: the full-sequence form on whole,
    edge-padded validation sequences (:func:`lifter.lift_sequence`, equal to the streaming
    lifter up to float rounding): MPJPE (mm) of the root-relative 3D joints and the mean
@@ -23,16 +23,17 @@ Run as ``python -m diverfollow.perception.train_lifter``. The recipe:
    epoch's weights go to ``<out>/videopose5ch_<config>.pt`` and the model card to
    ``<out>/README.md``.
 
-:func:`load_lifter` rebuilds the model from a weights file and checks it first.
+Beside it: :mod:`~diverfollow.perception.lifter_weights` (the weights format, its writer
+and the one safe loader, :func:`~diverfollow.perception.lifter_weights.load_lifter`) and
+:mod:`~diverfollow.perception.lifter_card` (the model card). ``--init-weights`` is read
+through that loader and checked before any data is generated.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import io
 import math
 import os
-import platform
 import shlex
 import sys
 import time
@@ -44,59 +45,44 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 from diverfollow.perception.augmentation import augment_dataset
-from diverfollow.perception.datasets import (
-    CameraSequence,
-    DetectorNoiseModel,
-    LifterWindows,
-    VirtualCamera,
-    fill_missing_keypoints,
-    generate_diver_sequences,
-    generate_terrestrial_sequences,
-    make_camera_sequences,
+from diverfollow.perception.detector_noise import DetectorNoiseModel
+from diverfollow.perception.lifter import TemporalLifter, pad_edges
+from diverfollow.perception.lifter_card import describe_device, model_card
+from diverfollow.perception.lifter_weights import (
+    WeightsFileError,
+    load_lifter,
+    model_config,
+    save_weights,
+    training_lineage,
+    weights_payload,
 )
-from diverfollow.perception.lifter import (
-    TemporalLifter,
-    bone_length_loss,
-    lifter_loss,
-    mpjpe,
-    normalise_keypoints,
-    pad_edges,
-)
+from diverfollow.perception.lifter_windows import LifterWindows, fill_missing_keypoints
+from diverfollow.perception.losses import bone_length_loss, lifter_loss, mpjpe
+from diverfollow.perception.motion_data import generate_diver_sequences, generate_terrestrial_sequences
+from diverfollow.perception.sequences import CameraSequence
+from diverfollow.perception.virtual_camera import VirtualCamera, make_camera_sequences
 from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
+from diverfollow.camera import normalise_pixels, pixels_from_normalised
 from diverfollow.cli import option, parse_options
 from diverfollow.io import write_atomic
 from diverfollow.skeleton import limb_lengths
 
 __all__ = [
-    "WEIGHTS_FORMAT",
     "EpochRecord",
     "TrainLifterOptions",
     "TrainResult",
     "ValidationResult",
-    "load_lifter",
     "main",
     "train",
     "validate",
 ]
 
-#: Identifies a shipped lifter weights file; bumped when its layout changes.
-WEIGHTS_FORMAT = "diverfollow.videopose5ch/1"
-#: The lifter's input convention, stored in the file so a loader cannot mistake it.
-INPUT_NORMALISATION = "normalised image coordinates ((u - cx)/fx, (v - cy)/fy), OpenCV pixel convention"
-OUTPUT_LAYOUT = "(16, 5): root-relative camera-frame 3D (x, y, z) in m, then refined 2D (u, v) normalised"
 #: A camera placement whose diver reaches this close to the camera plane (m) is discarded:
 #: the follow-camera rig lags the diver and can be overtaken, which no real follower allows.
 MIN_JOINT_DEPTH_M = 0.3
 VIEWS_PER_ACTION = 4
-MODEL_CONFIG_KEYS = (
-    "num_joints_in", "in_features", "num_joints_out", "out_features", "filter_widths", "channels", "dropout", "causal",
-    "residual_2d",
-)  # fmt: skip
-#: model_config keys that files written before them lack, with the value those files mean.
-MODEL_CONFIG_DEFAULTS = {"residual_2d": False}
-
 
 #: Lifter variants: output channels per joint.
 ARCHITECTURES = ("videopose5ch", "videopose3d")
@@ -227,12 +213,15 @@ class ValidationResult(NamedTuple):
 
 
 class EpochRecord(NamedTuple):
+    """One epoch: ``seconds`` is its whole wall time (s), ``train_seconds`` that of its training loop alone."""
+
     epoch: int
     train_loss: float
     samples: int
     lr: float
     val: ValidationResult
     seconds: float
+    train_seconds: float
 
 
 class TrainResult(NamedTuple):
@@ -280,6 +269,7 @@ def build_training_views(opts: TrainLifterOptions) -> tuple[list[CameraSequence]
         "sequences_after_augmentation": len(train),
         "camera": camera,
         "noise": noise,
+        "min_joint_depth_m": MIN_JOINT_DEPTH_M,
     }
     return train, recipe
 
@@ -319,22 +309,15 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
             for v in chunk:
                 by_length.setdefault(v.frames, []).append(v)
             for group in by_length.values():
-                inputs, fx, fy, cx, cy = [], [], [], [], []
-                for v in group:
-                    K = v.intrinsics
-                    kp = fill_missing_keypoints(v.keypoints_2d)
-                    inputs.append(normalise_keypoints(kp, K))
-                    fx.append(K.fx), fy.append(K.fy), cx.append(K.cx), cy.append(K.cy)
+                inputs = [normalise_pixels(fill_missing_keypoints(v.keypoints_2d), v.intrinsics) for v in group]
                 x = torch.as_tensor(np.stack(inputs), dtype=torch.float32)
                 out = model(pad_edges(x, model.receptive_field, model.causal)).numpy().astype(np.float64)
-                f = np.stack([fx, fy], axis=-1)[:, None, None, :]
-                c = np.stack([cx, cy], axis=-1)[:, None, None, :]
                 for i, v in enumerate(group):
                     errors_3d.append(np.linalg.norm(out[i, ..., :3] - v.joints_3d_root_relative, axis=-1).ravel())
                     ratios.append((limb_lengths(out[i, ..., :3]) / limb_lengths(v.joints_3d_root_relative)).ravel())
                     true_px = v.keypoints_2d_true
                     if model.out_features == 5:
-                        refined_px = out[i, ..., 3:5] * f[i] + c[i]
+                        refined_px = pixels_from_normalised(out[i, ..., 3:5], v.intrinsics)
                         errors_2d.append(np.linalg.norm(refined_px - true_px, axis=-1).ravel())
                     det = np.linalg.norm(v.keypoints_2d - true_px, axis=-1).ravel()
                     errors_det.append(det[np.isfinite(det)])
@@ -350,309 +333,11 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
     )
 
 
-# --------------------------------------------------------------------------- weights
-def _model_config(model: TemporalLifter, dropout: float) -> dict[str, Any]:
-    return {
-        "num_joints_in": model.num_joints_in,
-        "in_features": model.in_features,
-        "num_joints_out": model.num_joints_out,
-        "out_features": model.out_features,
-        "filter_widths": list(model.filter_widths),
-        "channels": model.channels,
-        "dropout": dropout,
-        "causal": model.causal,
-        "residual_2d": model.residual_2d,
-    }
-
-
-def _weights_payload(
-    state_dict: dict[str, torch.Tensor], config: dict[str, Any], camera_rate_hz: float, summary: dict[str, Any]
-) -> dict[str, Any]:
-    return {
-        "format": WEIGHTS_FORMAT,
-        "model_config": config,
-        "state_dict": {k: v.detach().cpu().clone() for k, v in state_dict.items()},
-        "receptive_field": math.prod(config["filter_widths"]),
-        "input_normalisation": INPUT_NORMALISATION,
-        "output_layout": OUTPUT_LAYOUT,
-        "camera_rate_hz": float(camera_rate_hz),
-        "training": summary,
-    }
-
-
-def _save_torch(path: Path, payload: dict[str, Any]) -> None:
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
-    write_atomic(path, buffer.getvalue())
-    os.chmod(path, 0o644)  # a shipped file, readable by all (the temporary file was private)
-
-
-def load_lifter(path: str | Path, camera_rate_hz: float | None = None) -> TemporalLifter:
-    """Rebuild a trained lifter from a weights file written by this command, in eval mode.
-
-    Args:
-        path: the ``videopose5ch_<config>.pt`` file.
-        camera_rate_hz: if given, the rate (Hz) the caller runs the camera at; it must equal
-            the training rate stored in the file (a temporal model is rate-specific).
-
-    Raises:
-        ValueError: naming the path and what is wrong — not a file, not a torch file, not a
-            lifter weights file, a missing field, a config that cannot build a model,
-            missing/unexpected/wrongly shaped tensors, or a camera-rate mismatch.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"lifter weights {str(path)!r}: no such file")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several unrelated types for a damaged file
-        raise ValueError(
-            f"lifter weights {str(path)!r}: not a readable torch file ({type(exc).__name__}: {exc}); "
-            "re-run python -m diverfollow.perception.train_lifter or restore the file"
-        ) from exc
-    if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
-        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise ValueError(f"lifter weights {str(path)!r}: expected format {WEIGHTS_FORMAT!r}, found {found!r}")
-    for key in ("model_config", "state_dict", "camera_rate_hz", "input_normalisation"):
-        if key not in payload:
-            raise ValueError(f"lifter weights {str(path)!r}: missing field {key!r}")
-    config = payload["model_config"]
-    if isinstance(config, dict):
-        config = {**MODEL_CONFIG_DEFAULTS, **config}
-    missing_config = [k for k in MODEL_CONFIG_KEYS if not isinstance(config, dict) or k not in config]
-    if missing_config:
-        raise ValueError(f"lifter weights {str(path)!r}: model_config lacks {missing_config}")
-    if payload["input_normalisation"] != INPUT_NORMALISATION:
-        raise ValueError(
-            f"lifter weights {str(path)!r}: input convention {payload['input_normalisation']!r} "
-            f"is not this code's {INPUT_NORMALISATION!r}"
-        )
-    rate = float(payload["camera_rate_hz"])
-    if camera_rate_hz is not None and not math.isclose(rate, camera_rate_hz, rel_tol=1e-6):
-        raise ValueError(
-            f"lifter weights {str(path)!r} were trained at {rate:g} Hz but the camera runs at {camera_rate_hz:g} Hz; "
-            "the lifter's training rate must equal the camera rate (retrain with --camera-rate-hz)"
-        )
-    try:
-        model = TemporalLifter(**{k: config[k] for k in MODEL_CONFIG_KEYS})
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"lifter weights {str(path)!r}: bad model_config ({exc})") from exc
-    state = payload["state_dict"]
-    if not isinstance(state, dict):
-        raise ValueError(f"lifter weights {str(path)!r}: state_dict is a {type(state).__name__}, not a dict")  # noqa: TRY004 — a bad file is a ValueError
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    if missing or unexpected:
-        raise ValueError(
-            f"lifter weights {str(path)!r}: state_dict does not match model_config: "
-            f"missing {missing[:5]}{'…' if len(missing) > 5 else ''}, "
-            f"unexpected {unexpected[:5]}{'…' if len(unexpected) > 5 else ''}"
-        )
-    for key, tensor in expected.items():
-        value = state[key]
-        if not isinstance(value, torch.Tensor) or value.shape != tensor.shape:
-            shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
-            raise ValueError(
-                f"lifter weights {str(path)!r}: tensor {key!r} has shape {shape}, model_config needs {tuple(tensor.shape)}"
-            )
-        if value.is_floating_point() and not torch.isfinite(value).all():
-            raise ValueError(f"lifter weights {str(path)!r}: tensor {key!r} holds non-finite values")
-    model.load_state_dict(state)
-    return model.eval()
-
-
-# --------------------------------------------------------------------------- model card
-def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (
-        f"{cpu}, {os.cpu_count()} logical cores, {torch.get_num_threads()} torch threads, no GPU used; "
-        f"{platform.system()} {platform.release()}, Python {platform.python_version()}, torch {torch.__version__}"
-    )
-
-
-def _model_card(
-    opts: TrainLifterOptions,
-    command: str,
-    recipe: dict[str, Any],
-    history: list[EpochRecord],
-    best: EpochRecord,
-    wall_seconds: float,
-    parameters: int,
-    train_windows: int,
-    weights_name: str,
-    stopped_early: bool,
-    lineage: list[dict[str, Any]],
-) -> str:
-    final = history[-1]
-    rf = opts.receptive_field
-    noise = dataclasses.asdict(recipe["noise"])
-    camera = recipe["camera"]
-    K = camera.intrinsics
-    augment = {
-        "none": "none",
-        "depth": "depth only: every view copied at Δz ∈ {2, 3, 4, 5} m and merged with the original (5×)",
-        "depth_angle": "the paper's: depth (Δz ∈ {2, 3, 4, 5} m, merged, 5×), then 2 of the 4 views of each "
-        "action — originals and their depth copies — rolled by θ = φ ± 5°, φ ∈ {n·30°}",
-    }[opts.augment]
-    rows = "\n".join(
-        f"| {r.epoch} | {r.samples} | {r.lr:.3g} | {r.train_loss:.4f} | {r.val.mpjpe_mm:.1f} | "
-        f"{r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | {r.val.limb_ratio:.3f} | {r.seconds:.0f} |"
-        for r in history
-    )
-    paper_note = ""
-    if opts.channels != 1024:
-        paper_note = (
-            f"\n**Trade-off against the paper.** The paper's VideoPose5CH uses C = 1024 channels. "
-            f"This model uses C = {opts.channels} because the 1024-channel model could not be trained on this "
-            "CPU within the budget: measured (MEASURED.md, 243-frame windows, 2 threads) the 256-channel model "
-            "trains at about 420 windows/s and the 1024-channel one at about 58 windows/s, 7× slower, so in the same "
-            f"wall time it would have seen about a seventh of the {final_samples(history)} training windows used "
-            f"here. Capacity scales roughly with C² ({parameters / 1e6:.2f} M parameters here against "
-            f"{_parameter_count(opts.widths, 1024) / 1e6:.1f} M at C = 1024). The figures below are therefore not the paper's model: how much "
-            "the wider network would gain was not measured here; retrain with `--channels 1024` on a GPU to find out.\n"
-        )
-    stop_note = (
-        f"Training stopped at the wall-time budget (--max-minutes {opts.max_minutes:g}) during epoch {final.epoch}; "
-        "that epoch was validated and checkpointed as usual.\n"
-        if stopped_early
-        else ""
-    )
-    loss_text = (
-        f"L = λ·MPJPE(3D) + (1 − λ)·SmoothL1_β(2D), λ = {opts.lambda_3d:g}, β = {opts.beta:g} (2D in normalised "
-        "image coordinates)"
-        if opts.architecture == "videopose5ch"
-        else "MPJPE(3D)"
-    )
-    if opts.bone_weight > 0.0:
-        loss_text += (
-            f" + γ·mean|‖b̂‖ − ‖b‖| over the 15 bones (m), γ = {opts.bone_weight:g} (not the paper's: it keeps "
-            "the limbs from shrinking, which the limb-length scale correction would turn into a depth bias)"
-        )
-    init_note = ""
-    if lineage:
-        listed = "\n".join(
-            f"{i}. `{stage['command']}` ({stage['wall_seconds'] / 60:.1f} min)" for i, stage in enumerate(lineage, 1)
-        )
-        init_note = (
-            f"\n\nInitialised from `{opts.init_weights}` (not from random weights), which came from "
-            f"{len(lineage)} earlier training run(s), oldest first; reproduce them in order, each writing the file "
-            f"the next one starts from:\n\n{listed}"
-        )
-    title, outputs = {
-        "videopose5ch": ("VideoPose5CH", "16 root-relative 3D joints (m,\nOpenCV camera axes) and 16 refined 2D joints"),
-        "videopose3d": ("VideoPose3D (3D-only baseline)", "16 root-relative 3D joints (m,\nOpenCV camera axes)"),
-    }[opts.architecture]
-    skip_note = (
-        "\nThe refined 2D is predicted as a correction to the frame's own input 2D (`residual_2d`, a\n"
-        "parameter-free skip this project adds; see `diverfollow.perception.lifter`).\n"
-        if opts.architecture == "videopose5ch"
-        else ""
-    )
-    return f"""# {title} lifter weights — `{weights_name}`
-
-Written by `python -m diverfollow.perception.train_lifter` at the end of training; do not edit by hand.
-
-A causal dilated temporal convolution lifter (Wang et al., Sensors 2026, after VideoPose3D):
-2D joints of the current camera frame and the {rf - 1} before it → {outputs}.{skip_note} Load with
-`diverfollow.perception.train_lifter.load_lifter(path, camera_rate_hz=...)` (eval mode, file checked).
-
-| | |
-| --- | --- |
-| channels | {opts.channels} |
-| filter widths | {", ".join(str(w) for w in opts.widths)} |
-| receptive field | {rf} frames = {rf / opts.camera_rate_hz:.1f} s at {opts.camera_rate_hz:g} Hz |
-| parameters | {parameters:,} |
-| input | {INPUT_NORMALISATION} |
-| output | {OUTPUT_LAYOUT} |
-| camera rate | {opts.camera_rate_hz:g} Hz — run it only at this rate |
-{paper_note}
-## Results (validation divers, full-sequence form on whole sequences, eval mode)
-
-| | epoch | 3D MPJPE (mm) | refined 2D (px) | detector 2D (px, input) | limb ratio (est./true) |
-| --- | --- | --- | --- | --- | --- |
-| best (shipped) | {best.epoch} | {best.val.mpjpe_mm:.1f} | {best.val.refined_2d_px:.2f} | {best.val.detector_2d_px:.2f} | {best.val.limb_ratio:.3f} |
-| final | {final.epoch} | {final.val.mpjpe_mm:.1f} | {final.val.refined_2d_px:.2f} | {final.val.detector_2d_px:.2f} | {final.val.limb_ratio:.3f} |
-
-The shipped weights are those of the best epoch by validation MPJPE. Refined 2D is measured
-against the clean projection of the true 3D; the detector column is the raw (noisy) 2D the
-lifter was fed, for comparison. The limb ratio is the mean estimated / true length of the 8 limbs
-of the scale correction: below 1, that correction scales the pose up and the diver is placed too
-far by the shortfall. {best.val.frames} validation frames.
-
-{stop_note}
-### Per epoch
-
-| epoch | windows | lr | train loss | val MPJPE (mm) | val refined 2D (px) | val detector 2D (px) | val limb ratio | seconds |
-| --- | --- | --- | --- | --- | --- | --- | --- | --- |
-{rows}
-
-## Command
-
-```
-{command}
-```
-
-Seed {opts.seed}. Wall time {wall_seconds / 60:.1f} min ({wall_seconds:.0f} s), data generation included.{init_note}
-
-## Data recipe
-
-* Training motions: {recipe["diver_sequences"]} swimming divers (`generate_diver_sequences`) and
-  {recipe["terrestrial_sequences"]} terrestrial land motions (`generate_terrestrial_sequences`),
-  {opts.frames} frames each at {opts.camera_rate_hz:g} Hz; seed stream SeedSequence([{opts.seed}, 0]).
-* Cameras: {recipe["views_per_action"]} `VirtualCamera` placements per motion ({recipe["views"]} views):
-  {K.width}×{K.height} px, vertical FOV {K.fovy_deg:g}°, range {camera.range_m} m, elevation
-  {camera.elevation_deg}°, roll ±{camera.roll_deg:g}°, image margin {camera.image_margin:g}, follow time
-  constant {camera.follow_time_constant_s:g} s. {recipe["views_dropped_too_close"]} views whose diver came within
-  {MIN_JOINT_DEPTH_M} m of the camera plane (the lagging rig was overtaken) were dropped.
-* Detector noise (`DetectorNoiseModel`): {", ".join(f"{k} = {v}" for k, v in noise.items())}.
-* Augmentation (training split only): {augment}; {recipe["sequences_after_augmentation"]} sequences after it.
-* Windows: {train_windows} receptive-field windows (frame stride {opts.frame_stride}); per epoch
-  {"all of them" if opts.samples_per_epoch == 0 else f"{opts.samples_per_epoch} drawn without replacement"},
-  batch {opts.batch_size}.
-* Validation: {opts.val_sequences} new divers (seed stream SeedSequence([{opts.seed}, 1]): different
-  bodies, motions and placements), one view each, same camera and noise models, no augmentation.
-
-## Training
-
-Adam, lr {opts.lr:g}, ×{opts.lr_decay:g} per epoch; loss {loss_text}; dropout {opts.dropout:g}; single-output strided form on
-{rf}-frame windows.
-
-## Machine
-
-{_machine()}
-"""
-
-
-def _parameter_count(widths: Sequence[int], channels: int) -> int:
-    model = TemporalLifter(filter_widths=widths, channels=channels)
-    return sum(p.numel() for p in model.parameters())
-
-
-def final_samples(history: list[EpochRecord]) -> int:
-    return sum(r.samples for r in history)
-
-
 # --------------------------------------------------------------------------- training
-def _lineage(init_weights: str) -> list[dict[str, Any]]:
-    """The training runs behind a weights file, oldest first: its own ``lineage`` and then itself.
-
-    Files written before the lineage was recorded give only their own run (their card names
-    the run before it).
-    """
-    training = torch.load(init_weights, map_location="cpu", weights_only=False).get("training", {})
-    own = {
-        "command": training.get("command") or "(command not recorded in that file)",
-        "wall_seconds": float(training.get("wall_seconds", math.nan)),
-    }
-    return [*training.get("lineage", []), own]
+def _describe_model(model: TemporalLifter) -> str:
+    widths = ",".join(str(w) for w in model.filter_widths)
+    kind = "videopose5ch" if model.out_features == 5 else f"{model.out_features}-channel"
+    return f"{kind} {model.channels}-channel, filter widths {widths}"
 
 
 def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
@@ -665,6 +350,9 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
     out_dir = Path(opts.out)
     ckpt_dir = Path(opts.checkpoint_dir) if opts.checkpoint_dir else out_dir / "checkpoints"
 
+    # The start weights are read (safely) and checked before any data is generated.
+    start_model = load_lifter(opts.init_weights, camera_rate_hz=opts.camera_rate_hz) if opts.init_weights else None
+    lineage = training_lineage(opts.init_weights) if opts.init_weights else []
     train_views, recipe = build_training_views(opts)
     if not train_views:
         raise ValueError("every training view was dropped (diver too close to the camera); use more --train-sequences")
@@ -677,15 +365,17 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         filter_widths=opts.widths, channels=opts.channels, dropout=opts.dropout, causal=True,
         out_features=OUT_FEATURES[opts.architecture],
     )  # fmt: skip
-    lineage = _lineage(opts.init_weights) if opts.init_weights else []
-    if opts.init_weights:
-        start_model = load_lifter(opts.init_weights, camera_rate_hz=opts.camera_rate_hz)
+    if start_model is not None:
         try:
             model.load_state_dict(start_model.state_dict())
-        except RuntimeError as exc:
-            raise ValueError(f"--init-weights {opts.init_weights!r} does not fit this architecture and size ({exc})") from None
+        except RuntimeError:
+            raise WeightsFileError(
+                opts.init_weights, f"--init-weights is a {_describe_model(start_model)} model; these options build a "
+                f"{_describe_model(model)} one (same --architecture, --channels and --filter-widths needed)",
+            ) from None
     parameters = sum(p.numel() for p in model.parameters())
-    config = _model_config(model, opts.dropout)
+    device = describe_device(next(model.parameters()).device)
+    config = model_config(model, opts.dropout)
     optimiser = torch.optim.Adam(model.parameters(), lr=opts.lr)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=opts.lr_decay)
     batch_order = torch.Generator().manual_seed(opts.seed)
@@ -723,11 +413,12 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
                 stopped_early = True
                 break
         bar.close()
+        train_seconds = time.monotonic() - epoch_start
         scheduler.step()
         val_start = time.monotonic()
         val = validate(model, val_views)
         validation_seconds = time.monotonic() - val_start
-        record = EpochRecord(epoch, total / max(seen, 1), seen, lr, val, time.monotonic() - epoch_start)
+        record = EpochRecord(epoch, total / max(seen, 1), seen, lr, val, time.monotonic() - epoch_start, train_seconds)
         history.append(record)
         if not opts.quiet:
             tqdm.write(
@@ -739,10 +430,10 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
             "epoch": epoch, "val_mpjpe_mm": val.mpjpe_mm, "val_refined_2d_px": val.refined_2d_px,
             "val_limb_ratio": val.limb_ratio,
         }  # fmt: skip
-        _save_torch(
+        save_weights(
             ckpt_dir / "last.pt",
             {
-                **_weights_payload(model.state_dict(), config, opts.camera_rate_hz, summary),
+                **weights_payload(model.state_dict(), config, opts.camera_rate_hz, summary),
                 "optimiser": optimiser.state_dict(),
                 "options": dataclasses.asdict(opts),
             },
@@ -750,7 +441,7 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         if best is None or val.mpjpe_mm < best.val.mpjpe_mm:
             best = record
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            _save_torch(ckpt_dir / "best.pt", _weights_payload(best_state, config, opts.camera_rate_hz, summary))
+            save_weights(ckpt_dir / "best.pt", weights_payload(best_state, config, opts.camera_rate_hz, summary))
         if stopped_early or time.monotonic() - start + validation_seconds + 10.0 > budget:
             stopped_early = stopped_early or epoch < opts.epochs
             break
@@ -767,12 +458,16 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         "final_val_mpjpe_mm": history[-1].val.mpjpe_mm,
         "wall_seconds": wall,
         "parameters": parameters,
+        "device": device,
+        "train_windows": sum(r.samples for r in history),
+        "train_loop_seconds": sum(r.train_seconds for r in history),
         "lineage": lineage,
     }
-    _save_torch(weights_path, _weights_payload(best_state, config, opts.camera_rate_hz, summary))
-    card = _model_card(
-        opts, command, recipe, history, best, wall, parameters, len(windows), weights_path.name, stopped_early,
-        lineage,
+    save_weights(weights_path, weights_payload(best_state, config, opts.camera_rate_hz, summary))
+    card = model_card(
+        opts, command=command, recipe=recipe, history=history, best=best, wall_seconds=wall, parameters=parameters,
+        train_windows=len(windows), weights_name=weights_path.name, stopped_early=stopped_early, lineage=lineage,
+        device=device,
     )  # fmt: skip
     card_path = out_dir / "README.md"
     write_atomic(card_path, card.encode())
@@ -791,7 +486,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"train_lifter: error: {exc}", file=sys.stderr)
         return 2
     command = " ".join(shlex.quote(a) for a in ["python", "-m", "diverfollow.perception.train_lifter", *args])
-    result = train(opts, command)
+    try:
+        result = train(opts, command)
+    except WeightsFileError as exc:  # a bad --init-weights: one line, no traceback
+        print(f"train_lifter: error: {exc}", file=sys.stderr)
+        return 2
     best = result.history[result.best_epoch - 1]
     print(
         f"wrote {result.weights_path} (best epoch {result.best_epoch}: val MPJPE {best.val.mpjpe_mm:.1f} mm, "

@@ -8,19 +8,11 @@ import math
 import numpy as np
 import pytest
 import torch
-from diverfollow.perception.lifter import (
-    StreamingLifter,
-    TemporalLifter,
-    bone_length_loss,
-    denormalise_keypoints,
-    lift_sequence,
-    lifter_loss,
-    mpjpe,
-    normalise_keypoints,
-    pad_edges,
-)
+from diverfollow.perception.lifter import TemporalLifter, lift_sequence, pad_edges
+from diverfollow.perception.losses import bone_length_loss, lifter_loss, mpjpe
+from diverfollow.perception.streaming import StreamingLifter
 
-from diverfollow.camera import CameraIntrinsics
+from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised
 
 SMALL: dict[str, object] = {"channels": 64, "filter_widths": (3, 3, 3)}  # receptive field 27
 
@@ -261,16 +253,15 @@ def test_push_rejects_bad_input() -> None:
 # --- coordinates and loss ---------------------------------------------------------------
 
 
-def test_normalise_round_trip() -> None:
+def test_lifter_input_normalisation_round_trip() -> None:
+    # The lifter's input convention is the camera module's normalisation (the one implementation).
     cam = CameraIntrinsics(640, 480, 64.0)
     rng = np.random.default_rng(0)
     pixels = rng.uniform(0, 640, size=(3, 16, 2))
-    norm = normalise_keypoints(pixels, cam)
-    np.testing.assert_allclose(denormalise_keypoints(norm, cam), pixels, atol=1e-9)
+    norm = normalise_pixels(pixels, cam)
+    np.testing.assert_allclose(pixels_from_normalised(norm, cam), pixels, atol=1e-9)
     centre = np.tile([cam.cx + cam.fx, cam.cy], (16, 1))
-    np.testing.assert_allclose(normalise_keypoints(centre, cam), np.tile([1.0, 0.0], (16, 1)), atol=1e-12)
-    with pytest.raises(ValueError, match="16, 2"):
-        normalise_keypoints(np.zeros((15, 2)), cam)
+    np.testing.assert_allclose(normalise_pixels(centre, cam), np.tile([1.0, 0.0], (16, 1)), atol=1e-12)
 
 
 def test_lifter_loss_hand_computed() -> None:

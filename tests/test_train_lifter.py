@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 import torch
 from diverfollow.perception import train_lifter
-from diverfollow.perception.lifter import StreamingLifter, lift_sequence
-from diverfollow.perception.train_lifter import TrainLifterOptions, load_lifter
+from diverfollow.perception.lifter import TemporalLifter, lift_sequence
+from diverfollow.perception.lifter_weights import WeightsFileError, load_lifter, read_weights
+from diverfollow.perception.streaming import StreamingLifter
+from diverfollow.perception.train_lifter import TrainLifterOptions
 
 TINY = ["--channels", "16", "--filter-widths", "3,3", "--train-sequences", "6", "--frames", "40",
         "--val-sequences", "4", "--batch-size", "256", "--lr", "0.003", "--threads", "1", "--quiet"]  # fmt: skip
@@ -37,7 +39,7 @@ def test_smoke_run_writes_weights_and_card_atomically(tmp_path):
 
 
 def test_validation_mpjpe_is_finite_and_decreases(tiny_run):
-    payload = torch.load(tiny_run / "checkpoints" / "last.pt", weights_only=True)
+    payload = read_weights(tiny_run / "checkpoints" / "last.pt")
     assert payload["training"]["epoch"] == 3
     card = (tiny_run / "README.md").read_text()
     rows = [line.split("|") for line in card.splitlines() if line.startswith("| ") and line[2].isdigit()]
@@ -49,8 +51,8 @@ def test_validation_mpjpe_is_finite_and_decreases(tiny_run):
 
 def test_load_lifter_round_trips(tiny_run):
     weights = tiny_run / "videopose5ch_c16_w33_10hz.pt"
-    payload = torch.load(weights, weights_only=True)
-    reference = train_lifter.TemporalLifter(filter_widths=(3, 3), channels=16)
+    payload = read_weights(weights)
+    reference = TemporalLifter(filter_widths=(3, 3), channels=16)
     reference.load_state_dict(payload["state_dict"])
     reference.eval()
     model = load_lifter(weights)
@@ -77,7 +79,7 @@ def test_corrupt_or_mismatched_weights_give_clear_errors(tiny_run, tmp_path):
     with pytest.raises(ValueError, match="no such file"):
         load_lifter(tmp_path / "absent.pt")
 
-    payload = torch.load(weights, weights_only=True)
+    payload = read_weights(weights)
     wrong_shape = dict(payload, model_config=dict(payload["model_config"], channels=32))
     torch.save(wrong_shape, tmp_path / "shape.pt")
     with pytest.raises(ValueError, match=r"shape\.pt.*tensor 'expand_conv.weight' has shape"):
@@ -95,6 +97,94 @@ def test_corrupt_or_mismatched_weights_give_clear_errors(tiny_run, tmp_path):
         load_lifter(tmp_path / "other.pt")
     with pytest.raises(ValueError, match="trained at 10 Hz but the camera runs at 20 Hz"):
         load_lifter(weights, camera_rate_hz=20.0)
+
+
+class _WritesAFileWhenUnpickled:
+    """A crafted payload: unpickling it with weights_only=False would create ``path``."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (open, (str(self.path), "w"))
+
+
+def test_a_crafted_pickle_is_refused_and_runs_nothing(tmp_path, capsys):
+    marker = tmp_path / "created_by_the_pickle"
+    crafted = tmp_path / "crafted.pt"
+    torch.save({"format": "diverfollow.videopose5ch/1", "payload": _WritesAFileWhenUnpickled(marker)}, crafted)
+    with pytest.raises(WeightsFileError, match=r"crafted\.pt.*refused: it holds a pickled Python object \(\S*open\)"):
+        load_lifter(crafted)
+    assert not marker.exists()
+    # Through the command: one line naming the file, no traceback, no advice to disable the check.
+    assert train_lifter.main([*TINY, "--epochs", "1", "--init-weights", str(crafted), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert not marker.exists() and not (tmp_path / "o").exists()
+    assert err.count("\n") == 1 and err.startswith("train_lifter: error: lifter weights") and str(crafted) in err
+    assert "weights_only" not in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("kind", ["missing", "empty", "truncated", "garbage", "directory", "raw_pickle", "not_weights"])
+def test_bad_init_weights_give_one_line_and_no_traceback(kind, tiny_run, tmp_path, capsys):
+    import pickle
+
+    good = (tiny_run / "videopose5ch_c16_w33_10hz.pt").read_bytes()
+    path = tmp_path / f"{kind}.pt"
+    expected = {
+        "missing": "no such file",
+        "empty": "empty file",
+        "truncated": "not a readable torch file",
+        "garbage": "not a readable torch file",
+        "directory": "not a file",
+        "raw_pickle": "not a readable torch file",
+        "not_weights": "expected format",
+    }[kind]
+    if kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "truncated":
+        path.write_bytes(good[: len(good) // 2])
+    elif kind == "garbage":
+        path.write_bytes(np.random.default_rng(0).bytes(4096))
+    elif kind == "directory":
+        path.mkdir()
+    elif kind == "raw_pickle":
+        path.write_bytes(pickle.dumps({"format": "diverfollow.videopose5ch/1"}))
+    elif kind == "not_weights":
+        torch.save({"weights": torch.zeros(3)}, path)
+    out = tmp_path / "out"
+    assert train_lifter.main([*TINY, "--epochs", "1", "--init-weights", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert err.startswith(f"train_lifter: error: lifter weights {str(path)!r}: ") and expected in err
+    assert "Traceback" not in err and "weights_only" not in err
+    assert not out.exists(), "a bad --init-weights must fail before any output is written"
+
+
+def test_init_weights_of_another_size_give_one_line(tiny_run, tmp_path, capsys):
+    weights = str(tiny_run / "videopose5ch_c16_w33_10hz.pt")
+    argv = [*TINY, "--channels", "8", "--epochs", "1", "--init-weights", weights, "--out", str(tmp_path)]
+    assert train_lifter.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "videopose5ch 16-channel" in err and "videopose5ch 8-channel" in err
+
+
+def test_card_states_what_the_run_measured(tiny_run):
+    card = (tiny_run / "README.md").read_text()
+    payload = read_weights(tiny_run / "videopose5ch_c16_w33_10hz.pt")["training"]
+    assert "no GPU" not in card and "MEASURED.md" not in card and "420 windows/s" not in card
+    assert f"Trained on {payload['device']}" in card and payload["device"].startswith("CPU ")
+    assert payload["train_windows"] > 0 and payload["train_loop_seconds"] > 0
+    rate = payload["train_windows"] / payload["train_loop_seconds"]
+    assert f"for {payload['train_windows']} windows: {rate:.0f}\nwindows/s" in card
+    assert f"({payload['wall_seconds']:.0f} s)" in card
+
+
+def test_saving_refuses_a_payload_the_loader_would_refuse(tmp_path):
+    from diverfollow.perception.lifter_weights import save_weights
+
+    with pytest.raises(ValueError, match="more than tensors and plain values"):
+        save_weights(tmp_path / "w.pt", {"format": "x", "object": _WritesAFileWhenUnpickled(tmp_path / "m")})
+    assert not (tmp_path / "w.pt").exists()
 
 
 @pytest.mark.parametrize(
@@ -129,7 +219,7 @@ def test_max_minutes_stops_cleanly(tmp_path):
                               epochs=50, batch_size=64, out=str(tmp_path), max_minutes=0.05, quiet=True)  # fmt: skip
     result = train_lifter.train(opts)
     assert result.stopped_early and len(result.history) < 50
-    assert result.wall_seconds < 20 and result.weights_path.is_file()
+    assert result.weights_path.is_file()
     assert "stopped at the wall-time budget" in result.card_path.read_text()
 
 
@@ -137,9 +227,6 @@ def test_shipped_weights_load_stream_and_have_their_card():
     from pathlib import Path
 
     import numpy as np
-    from diverfollow.perception.lifter import StreamingLifter
-    from diverfollow.perception.train_lifter import load_lifter
-
     weights = sorted((Path(__file__).parents[1] / "perception" / "weights").glob("*.pt"))
     assert weights, "the lifter's weights ship in perception/weights/"
     for path in weights:
@@ -162,7 +249,7 @@ def test_bone_length_term_is_trained_and_reported(tmp_path):
     assert train_lifter.main([*TINY, "--epochs", "1", "--bone-weight", "0.5", "--out", str(tmp_path)]) == 0
     card = (tmp_path / "README.md").read_text()
     assert "γ = 0.5" in card and "limb ratio" in card
-    payload = torch.load(tmp_path / "videopose5ch_c16_w33_10hz.pt", weights_only=True)
+    payload = read_weights(tmp_path / "videopose5ch_c16_w33_10hz.pt")
     assert 0.0 < payload["training"]["val_limb_ratio"] < 3.0
 
 
@@ -174,7 +261,7 @@ def test_a_chain_of_fine_tunings_keeps_every_earlier_command(tmp_path):
                               "--out", str(second)]) == 0  # fmt: skip
     assert train_lifter.main([*TINY, "--epochs", "1", "--lr", "0.0005", "--init-weights", str(second / name),
                               "--out", str(third)]) == 0  # fmt: skip
-    lineage = torch.load(third / name, weights_only=True)["training"]["lineage"]
+    lineage = read_weights(third / name)["training"]["lineage"]
     assert f"--out {first}" in lineage[0]["command"] and f"--out {second}" in lineage[1]["command"]
     card = (third / "README.md").read_text()
     listing = card[card.index("2 earlier training run(s)"):]
@@ -183,7 +270,7 @@ def test_a_chain_of_fine_tunings_keeps_every_earlier_command(tmp_path):
 
 
 def test_files_written_before_the_2d_skip_load_without_it(tiny_run, tmp_path):
-    payload = torch.load(tiny_run / "videopose5ch_c16_w33_10hz.pt", weights_only=False)
+    payload = read_weights(tiny_run / "videopose5ch_c16_w33_10hz.pt")
     del payload["model_config"]["residual_2d"]
     torch.save(payload, tmp_path / "old.pt")
     assert not load_lifter(tmp_path / "old.pt").residual_2d

@@ -1,0 +1,102 @@
+"""Training losses of the lifter, in torch (differentiable): the paper's loss and a bone-length term.
+
+* :func:`mpjpe` — mean per-joint position error (m) of root-relative 3D joints;
+* :func:`lifter_loss` — VideoPose5CH's L = λ·MPJPE(3D) + (1 − λ)·SmoothL1_β(2D) (Wang et al. 2026);
+* :func:`bone_length_loss` — mean absolute bone-length error (m), an optional term this project adds.
+
+The numpy metrics reported by the evaluation live in :mod:`diverfollow.perception.metrics`.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from diverfollow.skeleton import PARENTS
+
+__all__ = ["PAPER_BETA", "PAPER_LAMBDA", "bone_length_loss", "lifter_loss", "mpjpe"]
+
+#: Paper's loss weights (Wang et al. 2026): L = λ·MPJPE + (1 − λ)·SmoothL1_β.
+PAPER_LAMBDA = 0.46
+PAPER_BETA = 0.2
+
+
+def mpjpe(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean per-joint position error: mean over all joints and frames of ‖p̂ − p‖ (metres).
+
+    Args:
+        predicted, target: (…, J, 3) root-relative 3D joints.
+    """
+    if predicted.shape != target.shape or predicted.shape[-1] != 3:
+        raise ValueError(
+            f"mpjpe takes two (..., J, 3) tensors of equal shape, got {tuple(predicted.shape)} and {tuple(target.shape)}"
+        )
+    return torch.linalg.vector_norm(predicted - target, dim=-1).mean()
+
+
+def lifter_loss(
+    pred: torch.Tensor,
+    target_3d: torch.Tensor,
+    target_2d: torch.Tensor,
+    lam: float = PAPER_LAMBDA,
+    beta: float = PAPER_BETA,
+) -> torch.Tensor:
+    """VideoPose5CH training loss L = λ·MPJPE(3D) + (1 − λ)·SmoothL1_β(2D) (Wang et al. 2026).
+
+    SmoothL1_β(e) = 0.5·e²/β for |e| < β, else |e| − 0.5·β, averaged over every 2D
+    coordinate (``torch.nn.functional.smooth_l1_loss``). The 3D term is in metres, the 2D
+    term in normalised image coordinates, as the network's outputs are.
+
+    Args:
+        pred: (B, 16, 5) network output for the current frame (x, y, z, u, v).
+        target_3d: (B, 16, 3) root-relative camera-frame joints (m).
+        target_2d: (B, 16, 2) camera-frame joints projected with the camera model,
+            normalised image coordinates.
+        lam: λ ∈ [0, 1], the weight of the 3D term (paper: 0.46).
+        beta: β > 0 of the smooth-L1 term (paper: 0.2).
+
+    Returns:
+        Scalar loss tensor.
+    """
+    if pred.ndim != 3 or pred.shape[-1] != 5:
+        raise ValueError(f"lifter_loss takes pred of shape (B, J, 5) (x, y, z, u, v), got {tuple(pred.shape)}")
+    if target_3d.shape != pred.shape[:-1] + (3,) or target_2d.shape != pred.shape[:-1] + (2,):
+        raise ValueError(
+            f"lifter_loss targets must be (B, J, 3) and (B, J, 2) matching pred {tuple(pred.shape)}, "
+            f"got {tuple(target_3d.shape)} and {tuple(target_2d.shape)}"
+        )
+    if not (0.0 <= lam <= 1.0):
+        raise ValueError(f"lifter_loss lam must be in [0, 1], got {lam!r}")
+    if not beta > 0.0:
+        raise ValueError(f"lifter_loss beta must be > 0, got {beta!r}")
+    loss_3d = mpjpe(pred[..., :3], target_3d)
+    loss_2d = F.smooth_l1_loss(pred[..., 3:5], target_2d, beta=beta)
+    return lam * loss_3d + (1.0 - lam) * loss_2d
+
+
+#: (child, parent) of the 15 bones of the 16-joint skeleton.
+_BONES = torch.tensor([(j, p) for j, p in enumerate(PARENTS) if p >= 0], dtype=torch.long)
+
+
+def bone_length_loss(pred_3d: torch.Tensor, target_3d: torch.Tensor) -> torch.Tensor:
+    """Mean absolute error (m) of the lengths of the skeleton's 15 bones.
+
+    MPJPE alone lets a lifter that is unsure of a limb's direction in depth pull the
+    joint towards the mean and so shorten the limb; the limb-length scale correction
+    (eqs 4–5) then scales the whole pose up by the shortfall and the pose solver puts the
+    diver too far away. This term penalises the shortening directly (a bone-length
+    consistency loss in the sense of Chen et al., "Anatomy-aware 3D human pose
+    estimation", 2021); it is not the paper's and is off unless asked for.
+
+    Args:
+        pred_3d, target_3d: (..., 16, 3) joints (m), any root.
+    """
+    if pred_3d.shape != target_3d.shape or pred_3d.shape[-2:] != (len(PARENTS), 3):
+        raise ValueError(
+            f"bone_length_loss takes two (..., {len(PARENTS)}, 3) tensors of one shape, "
+            f"got {tuple(pred_3d.shape)} and {tuple(target_3d.shape)}"
+        )
+    child, parent = _BONES[:, 0], _BONES[:, 1]
+    pred_len = torch.linalg.vector_norm(pred_3d[..., child, :] - pred_3d[..., parent, :], dim=-1)
+    true_len = torch.linalg.vector_norm(target_3d[..., child, :] - target_3d[..., parent, :], dim=-1)
+    return (pred_len - true_len).abs().mean()
