@@ -78,3 +78,15 @@ def test_runs_with_a_real_streaming_lifter_and_rejects_bad_input():
         pipeline.push(np.zeros((17, 2)), dt=0.1)
     with pytest.raises(ValueError, match="limb_lengths_m"):
         pipeline.reset(limb_lengths_m=np.zeros(8))
+
+
+def test_inference_does_not_import_the_training_code():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, diverfollow.perception.pipeline; "
+        "print(sorted(m for m in sys.modules if m.endswith(('train_lifter', 'lifter_card', 'augmentation'))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -292,3 +292,13 @@ def test_ablation_command_trains_scores_and_tabulates_every_arm(tmp_path):
         assert arm["perception"]["frames"] > 0 and Path(arm["weights"]).is_file()
     readme = (out / "README.md").read_text()
     assert "Table 7: ours | paper" in readme and "67.49" in readme  # the paper's VideoPose3D translation error
+
+
+def test_every_weights_read_goes_through_the_safe_loader():
+    root = Path(__file__).parents[1]
+    offenders = []
+    for folder in ("diverfollow", "envs", "perception", "policies"):
+        for path in (root / folder).rglob("*.py"):
+            if path.name != "lifter_weights.py" and "torch.load(" in path.read_text():
+                offenders.append(str(path.relative_to(root)))
+    assert not offenders, f"torch.load outside perception/lifter_weights.py: {offenders}"
