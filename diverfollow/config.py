@@ -14,7 +14,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
-from diverfollow.world.motion import BEHAVIOURS
+from diverfollow.world.diver import HEIGHT_RANGE_M
+from diverfollow.world.motion import BEHAVIOURS, MEAN_BEHAVIOUR_DURATION_RANGE_S, MIN_DEPTH_SPAN_M, SPEED_RANGE_MPS
 
 #: Jerlov water types, oceanic I–III and coastal 1C–9C, clearest to murkiest.
 JERLOV_TYPE_NAMES: tuple[str, ...] = ("I", "IA", "IB", "II", "III", "1C", "3C", "5C", "7C", "9C")
@@ -36,11 +37,11 @@ def _field(default: Any, doc: str, bounds: tuple[float, float] | None = None, ch
 
 @dataclass(frozen=True)
 class DiverConfig:
-    height_m: float = _field(1.75, "body height of the diver (m)", (1.55, 1.95))
+    height_m: float = _field(1.75, "body height of the diver (m)", HEIGHT_RANGE_M)
     height_variation: float = _field(0.03, "relative std of each body proportion between divers", (0.0, 0.08))
-    speed_mps: float = _field(0.35, "cruise speed of the diver (m/s)", (0.0, 1.0))
+    speed_mps: float = _field(0.35, "cruise speed of the diver (m/s)", SPEED_RANGE_MPS)
     behaviours: tuple[str, ...] = _field(BEHAVIOUR_NAMES, "behaviours the motion library draws from", choices=BEHAVIOUR_NAMES)
-    behaviour_duration_s: float = _field(8.0, "mean duration of one behaviour (s)", (1.0, 120.0))
+    behaviour_duration_s: float = _field(8.0, "mean duration of one behaviour (s)", MEAN_BEHAVIOUR_DURATION_RANGE_S)
     depth_min_m: float = _field(4.0, "shallowest depth the diver swims at (m)", (1.0, 50.0))
     depth_max_m: float = _field(20.0, "deepest depth the diver swims at (m)", (1.0, 50.0))
     suit_colour: str = _field("black", "wetsuit colour", choices=tuple(SUIT_COLOURS))
@@ -246,9 +247,10 @@ def parse_set_args(pairs: Sequence[str]) -> dict[str, str]:
 
 
 def _check_consistency(s: Scenario) -> None:
-    if s.diver.depth_min_m >= s.diver.depth_max_m:
+    if s.diver.depth_max_m - s.diver.depth_min_m < MIN_DEPTH_SPAN_M:
         raise ValueError(
-            f"diver.depth_min_m ({s.diver.depth_min_m:g}) must be below diver.depth_max_m ({s.diver.depth_max_m:g})"
+            f"diver.depth_max_m ({s.diver.depth_max_m:g}) must be at least {MIN_DEPTH_SPAN_M:g} m deeper than "
+            f"diver.depth_min_m ({s.diver.depth_min_m:g}): the diver keeps inside that range by steering"
         )
     if s.diver.depth_max_m + 3.0 > s.water.seafloor_depth_m:
         raise ValueError(
@@ -268,8 +270,9 @@ def _check_consistency(s: Scenario) -> None:
         )
 
 
-# The paper's range bands (Wang et al. 2026, §4): close 2.64–3.50 m, medium 4.48–6.03 m,
-# long 10.07–11.48 m. Each preset keeps the standoff at the centre of its band.
+#: The paper's range bands (Wang et al. 2026, §4), (low, high) in metres of the true
+#: camera-to-diver range ‖t‖: close 2.64–3.50 m, medium 4.48–6.03 m, long 10.07–11.48 m.
+#: Each preset keeps the standoff at the centre of its band; the perception metrics bin by them.
 RANGE_BANDS_M: dict[str, tuple[float, float]] = {
     "close": (2.643, 3.499),
     "medium": (4.484, 6.029),

@@ -13,12 +13,9 @@ from __future__ import annotations
 
 from typing import Final
 
-#: Range bands of the paper's test sequences, (low, high) in metres of true range ‖t‖.
-RANGE_BANDS_M: Final[dict[str, tuple[float, float]]] = {
-    "close": (2.643, 3.499),
-    "medium": (4.484, 6.029),
-    "long": (10.070, 11.477),
-}
+# The range bands of the paper's test sequences live with the scenarios that use them;
+# re-exported here beside the tables they index.
+from diverfollow.config import RANGE_BANDS_M as RANGE_BANDS_M
 
 #: The keys of one Table-2 row, in the paper's column order.
 TABLE2_KEYS: Final[tuple[str, ...]] = (

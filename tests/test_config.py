@@ -1,8 +1,11 @@
 """Scenario presets, overrides and their validation messages."""
 
+import numpy as np
 import pytest
 
 from diverfollow.config import PRESET_NAMES, RANGE_BANDS_M, all_keys, make_scenario, parse_set_args
+from diverfollow.skeleton import SPINE
+from diverfollow.world.world import World
 
 REQUIRED_KEYS = ("diver.height_m", "diver.speed_mps", "camera.fovy_deg", "camera.width", "camera.height",
                  "water.turbidity", "current.speed_mps", "follow.standoff_m")
@@ -55,3 +58,29 @@ def test_cross_field_consistency():
         make_scenario("default", {"diver.depth_min_m": 25.0})
     with pytest.raises(ValueError, match="physics_hz"):
         make_scenario("default", {"episode.control_hz": 7.0})
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"diver.behaviour_duration_s": 1.5}, r"diver.behaviour_duration_s must be in \[2, 3600\], got 1.5"),
+    ({"diver.depth_min_m": 10.0, "diver.depth_max_m": 11.5},
+     r"diver.depth_max_m \(11.5\) must be at least 2 m deeper than diver.depth_min_m \(10\)"),
+    ({"diver.speed_mps": 1.2}, r"diver.speed_mps must be in \[0, 1\], got 1.2"),
+])
+def test_motion_bounds_fail_at_config_time_naming_the_real_key(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        make_scenario("default", overrides)
+
+
+@pytest.mark.parametrize("overrides", [
+    {"diver.behaviour_duration_s": 2.0, "diver.speed_mps": 1.0},
+    {"diver.behaviour_duration_s": 3600.0, "diver.speed_mps": 0.0},
+    {"diver.depth_min_m": 10.0, "diver.depth_max_m": 12.0},
+])
+def test_every_scenario_at_the_motion_bounds_builds_a_diver_motion(overrides):
+    """The config's bounds are MotionConfig's: a scenario that passes resets a world, no later error."""
+    scenario = make_scenario("default", overrides)
+    world = World(scenario)
+    world.reset(np.random.default_rng(0))
+    world.step(np.zeros(4))
+    depth = -world.diver_joints_world()[SPINE, 2]
+    assert scenario.diver.depth_min_m <= depth <= scenario.diver.depth_max_m

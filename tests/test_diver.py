@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from diverfollow.geometry import mat_to_quat, rotation_angle, quat_to_mat
+from diverfollow.geometry import mat_to_quat, quat_to_mat, rotation_angle, wrap_angle
 from diverfollow.skeleton import (
     HEAD,
     HIP,
@@ -35,7 +35,7 @@ from diverfollow.world.diver import (
     DiverKinematics,
     diver_xml,
 )
-from diverfollow.world.motion import BEHAVIOURS, DiverMotion, MotionConfig
+from diverfollow.world.motion import BEHAVIOUR_SPECS, BEHAVIOURS, DiverMotion, MotionConfig
 
 DT = 0.1
 PRIMITIVES = {
@@ -333,7 +333,7 @@ def test_turn_changes_heading_and_banks_into_the_turn(kinematics: DiverKinematic
         before = motion.heading_rad
         kinematics.set_qpos(motion.step(DT))
         J = kinematics.joints_world()
-        rates.append((motion.heading_rad - before + math.pi) % (2 * math.pi) - math.pi)
+        rates.append(wrap_angle(motion.heading_rad - before))
         shoulder_drop.append(J[RSHOULDER, 2] - J[LSHOULDER, 2])  # > 0: left shoulder lower
         headings.append(motion.heading_rad)
     assert abs(np.sum(rates)) > math.radians(45.0)
@@ -400,14 +400,35 @@ def test_each_behaviour_can_be_forced(kinematics: DiverKinematics, behaviour: st
     assert_smooth(qpos)
 
 
+@pytest.mark.parametrize("behaviour", BEHAVIOURS)
+def test_each_bout_starts_at_the_speed_and_climb_its_spec_draws(kinematics: DiverKinematics, behaviour: str) -> None:
+    """reset() starts the first bout established: its speed and climb are the spec's draws."""
+    spec = BEHAVIOUR_SPECS[behaviour]
+    cruise = MotionConfig().speed_mps
+    for seed in range(8):
+        motion = forced(kinematics, behaviour, seed=seed, depth=12.0)
+        v = motion.velocity_world
+        horizontal = math.hypot(v[0], v[1])
+        if spec.swims:
+            low, high = (cruise * spec.speed_factor * f for f in (2.0 - 1.15, 1.15))
+            climb = math.atan2(v[2], horizontal)  # the breathing bob is off while swimming
+            speed = math.hypot(horizontal, v[2])
+            assert low - 1e-12 <= speed <= high + 1e-12, (seed, speed, low, high)
+            drawn = (0.0, 0.0) if spec.climb_deg is None else sorted(spec.climb_sign * c for c in spec.climb_deg)
+            wander = 2.0 * spec.climb_wander_deg  # the wander is clipped at 2 sigma
+            assert drawn[0] - wander - 1e-9 <= math.degrees(climb) <= drawn[1] + wander + 1e-9, (seed, climb)
+        else:
+            assert horizontal < 1e-12, (seed, v)
+
+
 def test_config_and_reset_are_validated(kinematics: DiverKinematics) -> None:
-    with pytest.raises(ValueError, match=r"diver\.speed_mps must be in \[0, 1\] m/s, got 1.5"):
+    with pytest.raises(ValueError, match=r"MotionConfig\.speed_mps must be in \[0, 1\] m/s, got 1.5"):
         MotionConfig(speed_mps=1.5)
     with pytest.raises(ValueError, match="unknown behaviour 'dance'"):
         MotionConfig(behaviours=("swim", "dance"))
-    with pytest.raises(ValueError, match=r"diver\.kick_frequency_hz"):
+    with pytest.raises(ValueError, match=r"MotionConfig\.kick_frequency_hz must be in \[0.5, 1\] Hz, got 2.0"):
         MotionConfig(kick_frequency_hz=2.0)
-    with pytest.raises(ValueError, match=r"diver\.depth_range_m"):
+    with pytest.raises(ValueError, match=r"MotionConfig\.depth_range_m must be \(min, max\) m with .* max - min >= 2"):
         MotionConfig(depth_range_m=(10.0, 9.0))
     motion = DiverMotion(kinematics, MotionConfig(), np.random.default_rng(0))
     with pytest.raises(RuntimeError, match="before reset"):

@@ -12,8 +12,10 @@ own long axis and bank = −1.2 s · ψ̇ · sin(β − γ), which lowers the in
 turn. Swimming prone, the diver travels head-first along
 x_T = (cos γ cos ψ, cos γ sin ψ, sin γ) at its speed.
 
-Behaviours (:data:`BEHAVIOURS`) follow one another at random, each for a gamma-distributed
-time of mean ``MotionConfig.mean_behaviour_duration_s``; postures blend over
+Behaviours (:data:`BEHAVIOURS`, each a :class:`BehaviourSpec` of :data:`BEHAVIOUR_SPECS`:
+its posture, speed, path, rhythms and the ranges its random targets are drawn from)
+follow one another at random, each for a gamma-distributed time of mean
+``MotionConfig.mean_behaviour_duration_s``; postures blend over
 :data:`BLEND_S` with a smoothstep, while speed, turn rate, climb angle and roll rate
 follow first-order lags, so no coordinate jumps. Every random draw is made at a
 behaviour or wander event from the Generator given to :class:`DiverMotion`: the same seed
@@ -27,26 +29,13 @@ pitch the torso.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from diverfollow.geometry import wrap_angle
 from diverfollow.world.diver import HINGE_NAMES, ROOT_NQ, DiverKinematics
-
-BEHAVIOURS: tuple[str, ...] = (
-    "swim",
-    "turn",
-    "climb",
-    "descend",
-    "stop",
-    "hover",
-    "upright",
-    "head_down",
-    "roll",
-    "gesture",
-)
-#: Relative odds of each behaviour being chosen next (among those enabled): divers mostly swim.
-_BEHAVIOUR_WEIGHTS: dict[str, float] = {"swim": 4.0, "turn": 2.0}
 
 #: Shortest posture blend (s): a smoothstep from the old posture to the new one. Larger
 #: changes take longer, so that no hinge averages more than 1.5 rad/s over the blend, and
@@ -116,36 +105,145 @@ def _arm(side: str, **angles_deg: float) -> dict[str, float]:
 
 #: Posture pieces (degrees). Legs and trunk for prone swimming, the frog-kick rest
 #: position, upright hanging; arms along the body, folded under the chest, relaxed.
-_SWIM_BODY = dict(lumbar_flex=-8.0, neck_flex=-40.0, both_hip_abd=5.0, both_knee=12.0, both_ankle=45.0)
-_FROG_BODY = dict(
-    lumbar_flex=-10.0, neck_flex=-40.0, both_hip_abd=15.0, both_hip_rot=-20.0, both_knee=80.0, both_ankle=5.0
-)
-_UPRIGHT_BODY = dict(both_hip_flex=15.0, both_hip_abd=6.0, both_knee=30.0, both_ankle=35.0)
-_HEAD_DOWN_BODY = dict(lumbar_flex=5.0, neck_flex=-45.0, both_hip_abd=5.0, both_knee=10.0, both_ankle=50.0)
-_ARMS_ALONG = dict(both_shoulder_flex=-5.0, both_shoulder_abd=8.0, both_elbow=15.0)
-_ARMS_FOLDED = dict(both_shoulder_flex=35.0, both_shoulder_abd=10.0, both_shoulder_rot=65.0, both_elbow=105.0)
-_ARMS_RELAXED = dict(both_shoulder_flex=20.0, both_shoulder_abd=15.0, both_elbow=40.0)
-_ARMS_REACHING = dict(both_shoulder_flex=60.0, both_shoulder_abd=10.0, both_elbow=40.0)
+_SWIM_BODY = {"lumbar_flex": -8.0, "neck_flex": -40.0, "both_hip_abd": 5.0, "both_knee": 12.0, "both_ankle": 45.0}
+_FROG_BODY = {
+    "lumbar_flex": -10.0, "neck_flex": -40.0, "both_hip_abd": 15.0, "both_hip_rot": -20.0, "both_knee": 80.0,
+    "both_ankle": 5.0,
+}  # fmt: skip
+_UPRIGHT_BODY = {"both_hip_flex": 15.0, "both_hip_abd": 6.0, "both_knee": 30.0, "both_ankle": 35.0}
+_HEAD_DOWN_BODY = {"lumbar_flex": 5.0, "neck_flex": -45.0, "both_hip_abd": 5.0, "both_knee": 10.0, "both_ankle": 50.0}
+_ARMS_ALONG = {"both_shoulder_flex": -5.0, "both_shoulder_abd": 8.0, "both_elbow": 15.0}
+_ARMS_FOLDED = {"both_shoulder_flex": 35.0, "both_shoulder_abd": 10.0, "both_shoulder_rot": 65.0, "both_elbow": 105.0}
+_ARMS_RELAXED = {"both_shoulder_flex": 20.0, "both_shoulder_abd": 15.0, "both_elbow": 40.0}
+_ARMS_REACHING = {"both_shoulder_flex": 60.0, "both_shoulder_abd": 10.0, "both_elbow": 40.0}
 _GESTURES: dict[str, dict[str, float]] = {
-    "ok": dict(shoulder_flex=60.0, shoulder_abd=20.0, elbow=105.0, wrist=-20.0),
-    "point": dict(shoulder_flex=85.0, shoulder_abd=8.0, elbow=8.0),
-    "wave": dict(shoulder_abd=85.0, shoulder_rot=-65.0, elbow=95.0),
+    "ok": {"shoulder_flex": 60.0, "shoulder_abd": 20.0, "elbow": 105.0, "wrist": -20.0},
+    "point": {"shoulder_flex": 85.0, "shoulder_abd": 8.0, "elbow": 8.0},
+    "wave": {"shoulder_abd": 85.0, "shoulder_rot": -65.0, "elbow": 95.0},
 }
-_RELAXED_ARM = dict(shoulder_flex=10.0, shoulder_abd=10.0, elbow=25.0)
+_RELAXED_ARM = {"shoulder_flex": 10.0, "shoulder_abd": 10.0, "elbow": 25.0}
+#: The gesture that waves its forearm (about the shoulder's rotation axis, :data:`_WAVE_HZ`).
+_WAVING_GESTURE = "wave"
+#: Attitude β of a prone, horizontal body (rad).
+_PRONE = 0.5 * math.pi
+
+
+@dataclass(frozen=True)
+class BehaviourSpec:
+    """One behaviour of the motion library: what a bout of it asks of the diver.
+
+    Angles in degrees and rates in deg/s, as the table is written; shares are of the
+    full flutter kick, fin scull, breathing bob or forearm wave (0 none, 1 full).
+
+    Attributes:
+        name: the behaviour's name (a value of ``diver.behaviours``).
+        body: hinge angles (deg) of the legs and trunk; ``both_x`` sets ``l_x`` and ``r_x``.
+        arms: hinge angles (deg) of the arms; None: along the body or folded under the
+            chest, at even odds (that coin is tossed for every behaviour).
+        weight: relative odds of being chosen next, among the enabled behaviours.
+        swims: a flutter-kick swimming bout, at a speed drawn uniformly within
+            :data:`_MAX_SPEED_FACTOR` of the cruise speed; otherwise the diver's target
+            speed is 0.
+        speed_factor: the swimming speed's share of that drawn speed.
+        attitude_jitter_deg: standard deviation (deg) of a normal draw added to the prone
+            attitude of a swimming bout.
+        attitude_deg: (low, high) of a uniform draw of the attitude β (deg: 0 upright, 90
+            prone, 180 head-down); None: prone.
+        turn_rate_share: (low, high) of a uniform draw of the turn rate as a share of
+            ``max_turn_rate_dps``, turning either way at even odds; None: no turn.
+        climb_deg: (low, high) of a uniform draw of the climb angle's size (deg); None: level.
+        climb_sign: +1 climbs, −1 descends.
+        roll_rate_dps: (low, high) of a uniform draw of a steady roll rate's size (deg/s),
+            either way at even odds; None: the diver recovers to the nearest upright roll.
+        gesture: one arm, either at even odds, makes one of :data:`_GESTURES` (drawn
+            evenly) and the other relaxes; overrides ``arms``.
+        kick, scull, bob: shares of the flutter kick, fin scull and breathing bob.
+        turn_wander_share, turn_wander_dps: standard deviation of the path's wandering
+            turn rate, as a share of ``max_turn_rate_dps`` plus a fixed rate (deg/s).
+        climb_wander_deg: standard deviation (deg) of the wandering climb angle (clipped at 2σ).
+    """
+
+    name: str
+    body: Mapping[str, float]
+    arms: Mapping[str, float] | None = None
+    weight: float = 1.0
+    swims: bool = False
+    speed_factor: float = 1.0
+    attitude_jitter_deg: float = 0.0
+    attitude_deg: tuple[float, float] | None = None
+    turn_rate_share: tuple[float, float] | None = None
+    climb_deg: tuple[float, float] | None = None
+    climb_sign: float = 1.0
+    roll_rate_dps: tuple[float, float] | None = None
+    gesture: bool = False
+    kick: float = 0.0
+    scull: float = 0.0
+    bob: float = 0.0
+    turn_wander_share: float = 0.0
+    turn_wander_dps: float = 0.0
+    climb_wander_deg: float = 0.0
+
+
+#: Plain swimming, which the other swimming behaviours vary: flutter kick at a cruise-like
+#: speed, the prone attitude within a few degrees, a gently wandering path. Divers mostly swim.
+_SWIM = BehaviourSpec(
+    "swim", body=_SWIM_BODY, weight=4.0, swims=True, kick=1.0, attitude_jitter_deg=3.0, turn_wander_share=0.12,
+    climb_wander_deg=4.0,
+)  # fmt: skip
+
+#: The behaviour table, in the order of :data:`BEHAVIOURS`.
+BEHAVIOUR_SPECS: Mapping[str, BehaviourSpec] = {
+    spec.name: spec
+    for spec in (
+        _SWIM,
+        replace(_SWIM, name="turn", weight=2.0, speed_factor=0.85, turn_rate_share=(0.5, 1.0), turn_wander_share=0.05),
+        replace(_SWIM, name="climb", weight=1.0, climb_deg=(20.0, 35.0), climb_wander_deg=2.0),
+        replace(_SWIM, name="descend", weight=1.0, climb_deg=(20.0, 35.0), climb_sign=-1.0, climb_wander_deg=2.0,
+                kick=0.6, speed_factor=0.8),
+        BehaviourSpec("stop", body=_FROG_BODY, scull=0.3, bob=1.0, turn_wander_dps=3.0),
+        BehaviourSpec("hover", body=_FROG_BODY, scull=1.0, bob=1.0, turn_wander_dps=3.0),
+        BehaviourSpec("upright", body=_UPRIGHT_BODY, arms=_ARMS_RELAXED, attitude_deg=(0.0, 12.0), kick=0.35,
+                      scull=0.5, bob=1.0, turn_wander_dps=4.0),
+        BehaviourSpec("head_down", body=_HEAD_DOWN_BODY, arms=_ARMS_REACHING, attitude_deg=(150.0, 170.0), kick=0.3,
+                      bob=0.5, turn_wander_dps=3.0),
+        replace(_SWIM, name="roll", weight=1.0, arms=_ARMS_ALONG, roll_rate_dps=(25.0, 45.0), kick=0.7,
+                speed_factor=0.6),
+        BehaviourSpec("gesture", body=_UPRIGHT_BODY, gesture=True, attitude_deg=(15.0, 45.0), scull=0.6, bob=1.0),
+    )
+}  # fmt: skip
+BEHAVIOURS: tuple[str, ...] = tuple(BEHAVIOUR_SPECS)
+
+
+#: Allowed values of the motion settings. ``diverfollow.config`` validates the scenario's
+#: ``diver.*`` keys against these same bounds, so a scenario that passes builds a motion.
+SPEED_RANGE_MPS: tuple[float, float] = (0.0, 1.0)
+#: Mean behaviour duration (s): at least the longest posture blend, so that most bouts
+#: settle into their posture before the next begins.
+MEAN_BEHAVIOUR_DURATION_RANGE_S: tuple[float, float] = (2.0, 3600.0)
+#: Smallest depth range (max − min, m): the diver steers to stay :data:`_DEPTH_MARGIN_M`
+#: inside each limit, and the world starts it at least 1 m inside them.
+MIN_DEPTH_SPAN_M = 2.0
+MAX_TURN_RATE_RANGE_DPS: tuple[float, float] = (0.0, 90.0)  # exclusive at 0
+KICK_FREQUENCY_RANGE_HZ: tuple[float, float] = (0.5, 1.0)
 
 
 @dataclass(frozen=True)
 class MotionConfig:
     """Settings of the diver's motion (SI units; depth = −z, in m).
 
-    speed_mps: cruise speed (m/s), in [0, 1]; each swimming bout draws its own speed
-        around it.
+    speed_mps: cruise speed (m/s), in :data:`SPEED_RANGE_MPS`; each swimming bout draws
+        its own speed around it.
     behaviours: the behaviours to choose from (names in :data:`BEHAVIOURS`).
-    mean_behaviour_duration_s: mean time (s) spent in one behaviour, in [2, 3600].
-    depth_range_m: (min, max) depth (m) the diver keeps inside, by steering; max − min ≥ 2.
+    mean_behaviour_duration_s: mean time (s) spent in one behaviour, in
+        :data:`MEAN_BEHAVIOUR_DURATION_RANGE_S`.
+    depth_range_m: (min, max) depth (m) the diver keeps inside, by steering; 0 ≤ min and
+        max − min ≥ :data:`MIN_DEPTH_SPAN_M`.
     max_turn_rate_dps: largest heading rate (deg/s), in (0, 90].
     kick_frequency_hz: flutter-kick frequency (Hz) at 0.35 m/s, in [0.5, 1.0]; it scales
         with the square root of speed.
+
+    Errors name the field as ``MotionConfig.<field>``; a scenario's ``diver.*`` keys are
+    checked against the same bounds by ``diverfollow.config`` before a motion is built.
     """
 
     speed_mps: float = 0.35
@@ -156,26 +254,60 @@ class MotionConfig:
     kick_frequency_hz: float = 0.8
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.speed_mps) and 0.0 <= self.speed_mps <= 1.0):
-            raise ValueError(f"diver.speed_mps must be in [0, 1] m/s, got {self.speed_mps!r}")
+        lo, hi = SPEED_RANGE_MPS
+        if not (math.isfinite(self.speed_mps) and lo <= self.speed_mps <= hi):
+            raise ValueError(f"MotionConfig.speed_mps must be in [{lo:g}, {hi:g}] m/s, got {self.speed_mps!r}")
         if not self.behaviours:
-            raise ValueError(f"diver.behaviours must name at least one of {BEHAVIOURS}, got ()")
+            raise ValueError(f"MotionConfig.behaviours must name at least one of {BEHAVIOURS}, got ()")
         for name in self.behaviours:
             if name not in BEHAVIOURS:
-                raise ValueError(f"diver.behaviours: unknown behaviour {name!r}; choose from {BEHAVIOURS}")
-        if not (math.isfinite(self.mean_behaviour_duration_s) and 2.0 <= self.mean_behaviour_duration_s <= 3600.0):
+                raise ValueError(f"MotionConfig.behaviours: unknown behaviour {name!r}; choose from {BEHAVIOURS}")
+        lo, hi = MEAN_BEHAVIOUR_DURATION_RANGE_S
+        if not (math.isfinite(self.mean_behaviour_duration_s) and lo <= self.mean_behaviour_duration_s <= hi):
             raise ValueError(
-                f"diver.mean_behaviour_duration_s must be in [2, 3600] s, got {self.mean_behaviour_duration_s!r}"
+                f"MotionConfig.mean_behaviour_duration_s must be in [{lo:g}, {hi:g}] s, "
+                f"got {self.mean_behaviour_duration_s!r}"
             )
-        lo, hi = self.depth_range_m
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo and hi - lo >= 2.0):
+        shallow, deep = self.depth_range_m
+        finite = math.isfinite(shallow) and math.isfinite(deep)
+        if not (finite and shallow >= 0.0 and deep - shallow >= MIN_DEPTH_SPAN_M):
             raise ValueError(
-                f"diver.depth_range_m must be (min, max) m with 0 <= min and max - min >= 2, got {self.depth_range_m!r}"
+                f"MotionConfig.depth_range_m must be (min, max) m with 0 <= min and max - min >= "
+                f"{MIN_DEPTH_SPAN_M:g}, got {self.depth_range_m!r}"
             )
-        if not (math.isfinite(self.max_turn_rate_dps) and 0.0 < self.max_turn_rate_dps <= 90.0):
-            raise ValueError(f"diver.max_turn_rate_dps must be in (0, 90] deg/s, got {self.max_turn_rate_dps!r}")
-        if not (math.isfinite(self.kick_frequency_hz) and 0.5 <= self.kick_frequency_hz <= 1.0):
-            raise ValueError(f"diver.kick_frequency_hz must be in [0.5, 1.0] Hz, got {self.kick_frequency_hz!r}")
+        lo, hi = MAX_TURN_RATE_RANGE_DPS
+        if not (math.isfinite(self.max_turn_rate_dps) and lo < self.max_turn_rate_dps <= hi):
+            raise ValueError(
+                f"MotionConfig.max_turn_rate_dps must be in ({lo:g}, {hi:g}] deg/s, got {self.max_turn_rate_dps!r}"
+            )
+        lo, hi = KICK_FREQUENCY_RANGE_HZ
+        if not (math.isfinite(self.kick_frequency_hz) and lo <= self.kick_frequency_hz <= hi):
+            raise ValueError(
+                f"MotionConfig.kick_frequency_hz must be in [{lo:g}, {hi:g}] Hz, got {self.kick_frequency_hz!r}"
+            )
+
+
+@dataclass(frozen=True, slots=True)
+class _Blended:
+    """The scalars of a posture that blend with its hinge angles; shares are of the full rhythm."""
+
+    attitude: float  # β (rad): 0 upright, π/2 prone, π head-down
+    kick: float  # flutter-kick amplitude
+    scull: float
+    bob: float
+    wave_l: float  # waving amplitude of each forearm
+    wave_r: float
+
+    def toward(self, target: _Blended, w: float) -> _Blended:
+        """The blend ``self + w · (target − self)``, field by field."""
+        return _Blended(
+            attitude=self.attitude + w * (target.attitude - self.attitude),
+            kick=self.kick + w * (target.kick - self.kick),
+            scull=self.scull + w * (target.scull - self.scull),
+            bob=self.bob + w * (target.bob - self.bob),
+            wave_l=self.wave_l + w * (target.wave_l - self.wave_l),
+            wave_r=self.wave_r + w * (target.wave_r - self.wave_r),
+        )
 
 
 @dataclass(frozen=True)
@@ -187,18 +319,9 @@ class _Targets:
     climb: float
     roll_rate: float | None  # None: recover to the nearest upright roll
     posture: np.ndarray
-    attitude: float  # β: 0 upright, π/2 prone, π head-down
-    kick: float  # flutter-kick amplitude, as a share of the full kick
-    scull: float
-    bob: float
-    wave_l: float  # waving amplitude of each forearm, as a share of the full wave
-    wave_r: float
+    blended: _Blended
     turn_wander: float  # standard deviation of the wandering turn rate
     climb_wander: float  # standard deviation of the wandering climb angle
-
-
-#: The blended scalars of a posture, besides its hinge angles (fields of :class:`_Targets`).
-_BLENDED = ("attitude", "kick", "scull", "bob", "wave_l", "wave_r")
 
 _L_HIP, _R_HIP = _HINGE_INDEX["l_hip_flex"], _HINGE_INDEX["r_hip_flex"]
 _L_KNEE, _R_KNEE = _HINGE_INDEX["l_knee"], _HINGE_INDEX["r_knee"]
@@ -278,20 +401,36 @@ class DiverMotion:
         below, above = _dynamic_margins(self._max_turn)
         self._posture_lo = hinge_range[:, 0] + below
         self._posture_hi = hinge_range[:, 1] - above
-        weights = [_BEHAVIOUR_WEIGHTS.get(b, 1.0) for b in config.behaviours]
+        weights = [BEHAVIOUR_SPECS[b].weight for b in config.behaviours]
         self._behaviour_cdf = np.cumsum(weights) / sum(weights)
 
+        # The state, all of it set again by reset(); these values stand until then.
         self._qpos = np.zeros(model.nq)
         self._hinges = self._qpos[ROOT_NQ:]  # a view: postures are written straight into qpos
         n = len(HINGE_NAMES)
         self._posture, self._posture_from, self._posture_delta = np.zeros(n), np.zeros(n), np.zeros(n)
-        self._blend_from = dict.fromkeys(_BLENDED, 0.0)
+        self._base: list[float] = self._posture.tolist()  # the posture as floats, for the per-step arithmetic
+        still = _Blended(attitude=_PRONE, kick=0.0, scull=0.0, bob=0.0, wave_l=0.0, wave_r=0.0)
+        self._blended = self._blend_from = still
+        self._targets = _Targets(
+            speed_mps=0.0, turn_rate=0.0, climb=0.0, roll_rate=None, posture=np.zeros(n), blended=still,
+            turn_wander=0.0, climb_wander=0.0,
+        )  # fmt: skip
         self._position = [0.0, 0.0, 0.0]
         self._velocity = [0.0, 0.0, 0.0]
         self._heading = 0.0
+        self._speed = self._turn_rate = self._climb = 0.0
+        self._roll = self._roll_rate = self._roll_goal = 0.0
+        self._turn_target = self._climb_target = 0.0
+        self._phase_kick = 0.0
+        self._blend, self._blend_rate = 1.0, 1.0 / BLEND_S
+        # Per-step gains of the first-order lags, for the step length _lag_dt (see _set_lags).
+        self._lag_dt = -1.0
+        self._lag_accel = self._lag_glide = self._lag_turn = self._lag_climb = self._lag_roll = 0.0
         self._behaviour = config.behaviours[0]
         self._time = 0.0
         self._behaviour_end = -math.inf  # makes a step before reset() fail loudly
+        self._wander_next = math.inf
         self._started = False
 
     def __getstate__(self) -> dict[str, object]:
@@ -312,7 +451,7 @@ class DiverMotion:
     @property
     def heading_rad(self) -> float:
         """Heading ψ (rad, about world z, wrapped to [−π, π)): the direction of travel."""
-        return (self._heading + math.pi) % (2.0 * math.pi) - math.pi
+        return float(wrap_angle(self._heading))
 
     @property
     def behaviour(self) -> str:
@@ -329,7 +468,9 @@ class DiverMotion:
         p = [float(c) for c in np.asarray(position_world, dtype=np.float64).reshape(3)]
         lo, hi = self._config.depth_range_m
         if not lo <= -p[2] <= hi:
-            raise ValueError(f"diver reset depth must be in diver.depth_range_m [{lo}, {hi}] m, got {-p[2]!r}")
+            raise ValueError(
+                f"DiverMotion.reset: the depth must be in MotionConfig.depth_range_m [{lo}, {hi}] m, got {-p[2]!r}"
+            )
         self._position = p
         self._heading = float(heading_rad)
         self._time = 0.0
@@ -346,8 +487,7 @@ class DiverMotion:
         self._hinges[:] = t.posture
         self._base = self._posture.tolist()
         self._lag_dt = -1.0
-        for name in _BLENDED:
-            setattr(self, f"_{name}", getattr(t, name))
+        self._blended = t.blended
         self._blend = 1.0
         self._started = True
         return self.step(0.0)
@@ -408,11 +548,12 @@ class DiverMotion:
         # Flutter kick (legs in antiphase, each knee flexing most just after its hip's
         # upstroke, fins pitching with the hip's speed), fin sculling, waving, and the torso
         # bending, twisting and arching into a turn.
-        hinges, base, kick = self._hinges, self._base, self._kick
+        hinges, base, blended = self._hinges, self._base, self._blended
+        kick = blended.kick
         hip = kick * _KICK_HIP * math.sin(kick_phase)
         knee_mean = 0.5 * kick * _KICK_KNEE
         knee = knee_mean * math.cos(kick_phase + _KNEE_LAG)
-        ankle = kick * _KICK_ANKLE * math.cos(kick_phase) + self._scull * _SCULL_ANKLE * math.sin(scull_phase)
+        ankle = kick * _KICK_ANKLE * math.cos(kick_phase) + blended.scull * _SCULL_ANKLE * math.sin(scull_phase)
         wave = _WAVE_AMPLITUDE * math.sin(wave_phase)
         hinges[_L_HIP] = base[_L_HIP] + hip
         hinges[_R_HIP] = base[_R_HIP] - hip
@@ -420,8 +561,8 @@ class DiverMotion:
         hinges[_R_KNEE] = base[_R_KNEE] + knee_mean - knee
         hinges[_L_ANKLE] = base[_L_ANKLE] + ankle
         hinges[_R_ANKLE] = base[_R_ANKLE] - ankle
-        hinges[_L_SHOULDER_ROT] = base[_L_SHOULDER_ROT] + self._wave_l * wave
-        hinges[_R_SHOULDER_ROT] = base[_R_SHOULDER_ROT] + self._wave_r * wave
+        hinges[_L_SHOULDER_ROT] = base[_L_SHOULDER_ROT] + blended.wave_l * wave
+        hinges[_R_SHOULDER_ROT] = base[_R_SHOULDER_ROT] + blended.wave_r * wave
         cap = _TURN_POSE_MAX_RPS
         turn_pose = cap if turn_rate > cap else -cap if turn_rate < -cap else turn_rate
         hinges[_LUMBAR_LATERAL] = base[_LUMBAR_LATERAL] + _TURN_BEND_GAIN_S * turn_pose
@@ -431,7 +572,7 @@ class DiverMotion:
 
         # Root orientation R = Rz(ψ) · Ry(β − γ) · Rz(φ + bank) as a quaternion product;
         # banking into the turn lowers the inside shoulder.
-        pitch = self._attitude - climb
+        pitch = blended.attitude - climb
         roll = self._roll - _BANK_GAIN_S * turn_pose * math.sin(pitch)
         cz, sz = math.cos(0.5 * heading), math.sin(0.5 * heading)
         cy, sy = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
@@ -448,7 +589,7 @@ class DiverMotion:
         horizontal = speed * math.cos(climb)
         vel[0] = horizontal * math.cos(heading)
         vel[1] = horizontal * math.sin(heading)
-        vel[2] = speed * math.sin(climb) + self._bob * (_BOB_M * _BOB_OMEGA) * math.cos(bob_phase)
+        vel[2] = speed * math.sin(climb) + blended.bob * (_BOB_M * _BOB_OMEGA) * math.cos(bob_phase)
         pos[0] += vel[0] * dt
         pos[1] += vel[1] * dt
         pos[2] += vel[2] * dt
@@ -463,9 +604,7 @@ class DiverMotion:
         self._posture += self._posture_from
         self._hinges[:] = self._posture
         self._base = self._posture.tolist()
-        t, start = self._targets, self._blend_from
-        for name in _BLENDED:
-            setattr(self, f"_{name}", start[name] + w * (getattr(t, name) - start[name]))
+        self._blended = self._blend_from.toward(self._targets.blended, w)
 
     def _set_lags(self, dt: float) -> None:
         """Per-step gains 1 − exp(−dt/τ) of the first-order lags, cached for this ``dt``."""
@@ -495,7 +634,7 @@ class DiverMotion:
         mean = self._config.mean_behaviour_duration_s
         self._behaviour = name
         self._behaviour_end = self._time + max(0.25 * mean, float(self._rng.gamma(4.0, mean / 4.0)))
-        self._targets = self._draw_targets(name)
+        self._targets = self._draw_targets(BEHAVIOUR_SPECS[name])
         self._roll_goal = 2.0 * math.pi * round(self._roll / (2.0 * math.pi))
         self._draw_wander()
 
@@ -505,11 +644,10 @@ class DiverMotion:
         self._posture_from[:] = self._posture
         np.subtract(self._targets.posture, self._posture, out=self._posture_delta)
         hinge_change = float(np.abs(self._posture_delta).max())
-        attitude_change = abs(self._targets.attitude - self._attitude)
+        attitude_change = abs(self._targets.blended.attitude - self._blended.attitude)
         duration = max(BLEND_S, hinge_change / _BLEND_MAX_HINGE_RATE, attitude_change / _BLEND_MAX_ATTITUDE_RATE)
         self._blend_rate = 1.0 / duration
-        for name in _BLENDED:
-            self._blend_from[name] = getattr(self, f"_{name}")
+        self._blend_from = self._blended
 
     def _draw_wander(self) -> None:
         """Redraw the small random turn and climb terms that make the path meander."""
@@ -520,56 +658,38 @@ class DiverMotion:
         climb = t.climb + t.climb_wander * float(np.clip(rng.standard_normal(), -2.0, 2.0))
         self._climb_target = max(-_MAX_CLIMB, min(_MAX_CLIMB, climb))
 
-    def _draw_targets(self, name: str) -> _Targets:
-        """Random targets of one bout of behaviour ``name``."""
-        rng, cruise, max_turn = self._rng, self._config.speed_mps, self._max_turn
-        deg = math.radians
-        prone = 0.5 * math.pi
-        speed, turn, climb, roll_rate = 0.0, 0.0, 0.0, None
-        attitude, kick, scull, bob, wave_l, wave_r = prone, 0.0, 0.0, 0.0, 0.0, 0.0
-        turn_wander, climb_wander = 0.0, 0.0
-        arms = _ARMS_ALONG if rng.random() < 0.5 else _ARMS_FOLDED
-        if name in ("swim", "turn", "climb", "descend", "roll"):
-            body = _SWIM_BODY
-            kick = 1.0
-            speed = cruise * float(rng.uniform(2.0 - _MAX_SPEED_FACTOR, _MAX_SPEED_FACTOR))
-            attitude = prone + deg(3.0) * float(rng.standard_normal())
-            turn_wander, climb_wander = 0.12 * max_turn, deg(4.0)
-            if name == "turn":
-                speed *= 0.85
-                turn = float(rng.choice((-1.0, 1.0))) * float(rng.uniform(0.5, 1.0)) * max_turn
-                turn_wander = 0.05 * max_turn
-            elif name == "climb":
-                climb, climb_wander = deg(float(rng.uniform(20.0, 35.0))), deg(2.0)
-            elif name == "descend":
-                climb, climb_wander = -deg(float(rng.uniform(20.0, 35.0))), deg(2.0)
-                kick, speed = 0.6, 0.8 * speed
-            elif name == "roll":
-                roll_rate = float(rng.choice((-1.0, 1.0))) * deg(float(rng.uniform(25.0, 45.0)))
-                kick, speed, arms = 0.7, 0.6 * speed, _ARMS_ALONG
-        elif name in ("stop", "hover"):
-            body = _FROG_BODY
-            scull = 1.0 if name == "hover" else 0.3
-            bob = 1.0
-            turn_wander = deg(3.0)
-        elif name == "upright":
-            body, arms = _UPRIGHT_BODY, _ARMS_RELAXED
-            attitude = deg(float(rng.uniform(0.0, 12.0)))
-            kick, scull, bob, turn_wander = 0.35, 0.5, 1.0, deg(4.0)
-        elif name == "head_down":
-            body, arms = _HEAD_DOWN_BODY, _ARMS_REACHING
-            attitude = deg(float(rng.uniform(150.0, 170.0)))
-            kick, bob, turn_wander = 0.3, 0.5, deg(3.0)
-        else:  # gesture
+    def _draw_targets(self, spec: BehaviourSpec) -> _Targets:
+        """Random targets of one bout of the behaviour ``spec``.
+
+        The draws come in a fixed order, each only where the spec asks for it: the arms'
+        coin (always), the swimming speed and attitude jitter, the turn, the climb, the
+        roll, the gesture, the attitude, then the posture jitter.
+        """
+        rng, max_turn, deg = self._rng, self._max_turn, math.radians
+        along = rng.random() < 0.5
+        arms = spec.arms if spec.arms is not None else _ARMS_ALONG if along else _ARMS_FOLDED
+        speed, attitude, turn, climb, roll_rate = 0.0, _PRONE, 0.0, 0.0, None
+        if spec.swims:
+            speed = self._config.speed_mps * float(rng.uniform(2.0 - _MAX_SPEED_FACTOR, _MAX_SPEED_FACTOR))
+            speed *= spec.speed_factor
+        if spec.attitude_jitter_deg:
+            attitude = _PRONE + deg(spec.attitude_jitter_deg) * float(rng.standard_normal())
+        if spec.turn_rate_share is not None:
+            turn = float(rng.choice((-1.0, 1.0))) * float(rng.uniform(*spec.turn_rate_share)) * max_turn
+        if spec.climb_deg is not None:
+            climb = spec.climb_sign * deg(float(rng.uniform(*spec.climb_deg)))
+        if spec.roll_rate_dps is not None:
+            roll_rate = float(rng.choice((-1.0, 1.0))) * deg(float(rng.uniform(*spec.roll_rate_dps)))
+        wave_l = wave_r = 0.0
+        if spec.gesture:
             side, other = ("l", "r") if rng.random() < 0.5 else ("r", "l")
-            gesture = ("ok", "point", "wave")[int(rng.integers(3))]
-            body = _UPRIGHT_BODY
+            gesture = tuple(_GESTURES)[int(rng.integers(len(_GESTURES)))]
             arms = _arm(side, **_GESTURES[gesture]) | _arm(other, **_RELAXED_ARM)
-            attitude = deg(float(rng.uniform(15.0, 45.0)))
-            scull, bob = 0.6, 1.0
-            if gesture == "wave":
+            if gesture == _WAVING_GESTURE:
                 wave_l, wave_r = (1.0, 0.0) if side == "l" else (0.0, 1.0)
-        posture = _posture(**body, **arms) + _POSTURE_JITTER * rng.standard_normal(len(HINGE_NAMES))
+        if spec.attitude_deg is not None:
+            attitude = deg(float(rng.uniform(*spec.attitude_deg)))
+        posture = _posture(**spec.body, **arms) + _POSTURE_JITTER * rng.standard_normal(len(HINGE_NAMES))
         np.clip(posture, self._posture_lo, self._posture_hi, out=posture)
         return _Targets(
             speed_mps=speed,
@@ -577,12 +697,9 @@ class DiverMotion:
             climb=climb,
             roll_rate=roll_rate,
             posture=posture,
-            attitude=attitude,
-            kick=kick,
-            scull=scull,
-            bob=bob,
-            wave_l=wave_l,
-            wave_r=wave_r,
-            turn_wander=turn_wander,
-            climb_wander=climb_wander,
+            blended=_Blended(
+                attitude=attitude, kick=spec.kick, scull=spec.scull, bob=spec.bob, wave_l=wave_l, wave_r=wave_r
+            ),
+            turn_wander=spec.turn_wander_share * max_turn + deg(spec.turn_wander_dps),
+            climb_wander=deg(spec.climb_wander_deg),
         )

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from diverfollow.camera import CameraIntrinsics
+from diverfollow.camera import CameraIntrinsics, normalise_pixels
 
 RGB = tuple[float, float, float]
 
@@ -333,9 +333,10 @@ class UnderwaterImageModel:
     @staticmethod
     def _ray_length_per_z(intrinsics: CameraIntrinsics) -> NDArray[np.float64]:
         """Range per metre of z-depth of every pixel, sqrt(1 + x_n² + y_n²), shape (H, W)."""
-        x_n = (np.arange(intrinsics.width) - intrinsics.cx) / intrinsics.fx
-        y_n = (np.arange(intrinsics.height) - intrinsics.cy) / intrinsics.fy
-        return np.sqrt(1.0 + x_n[None, :] ** 2 + y_n[:, None] ** 2)
+        columns, rows = np.arange(intrinsics.width, dtype=np.float64), np.arange(intrinsics.height, dtype=np.float64)
+        u, v = np.meshgrid(columns, rows)
+        normalised = normalise_pixels(np.stack([u, v], axis=-1), intrinsics)
+        return np.sqrt(1.0 + normalised[..., 0] ** 2 + normalised[..., 1] ** 2)
 
     @property
     def optics(self) -> WaterOptics:
