@@ -11,26 +11,25 @@ Modes (DESIGN.md, "The observation an agent sees"):
 * ``full`` — rendered frames through the 2D detector; it arrives with the detector.
 
 Every mode returns the same :class:`DiverEstimate`, so one policy runs in all of them.
+Each mode imports the perception code it runs when it is built, so that the oracle and
+noise modes never load torch or the lifter (``import diverfollow.envs.follow`` stays cheap).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numpy as np
-from diverfollow.perception.datasets import DetectorNoiseModel, DetectorNoiseStream
-from diverfollow.perception.error_model import DEFAULT_ERROR_MODEL, PerceptionErrorModel
-from diverfollow.perception.kalman import FilterConfig
-from diverfollow.perception.pipeline import (
-    DEFAULT_LIFTER_WEIGHTS,
-    SHAPES_3D,
-    PerceptionPipeline,
-    PipelineStep,
-)
 
 from diverfollow.geometry import FloatArray, world_to_frame
 from diverfollow.world.world import World
+
+if TYPE_CHECKING:  # the learned stack (torch) loads only when a mode that needs it is built
+    from diverfollow.perception.detector_noise import DetectorNoiseModel, DetectorNoiseStream
+    from diverfollow.perception.error_model import PerceptionErrorModel
+    from diverfollow.perception.kalman import FilterConfig
+    from diverfollow.perception.pipeline import PerceptionPipeline, PipelineStep
 
 PERCEPTION_MODES: tuple[str, ...] = ("oracle", "noise", "synthetic", "full")
 AVAILABLE_MODES: tuple[str, ...] = ("oracle", "noise", "synthetic")
@@ -122,7 +121,7 @@ class SyntheticPerception:
     """The VideoPose5CH stack on the true 2D joints corrupted by a detector-noise model.
 
     Per camera frame: the world's projections of the 16 joints (with its in-image and
-    ray-cast occlusion flags) go through a :class:`~diverfollow.perception.datasets.DetectorNoiseStream`
+    ray-cast occlusion flags) go through a :class:`~diverfollow.perception.detector_noise.DetectorNoiseStream`
     (jitter, swaps, outliers, dropouts; joints outside the image or occluded are missing),
     then through :class:`~diverfollow.perception.pipeline.PerceptionPipeline` with the
     diver's known limb lengths. The estimate is the Kalman filter's: ``valid`` when this
@@ -160,6 +159,8 @@ class SyntheticPerception:
         points_2d: str = "refined",
         shape_3d: str = "lifter",
     ) -> None:
+        from diverfollow.perception.pipeline import DEFAULT_LIFTER_WEIGHTS, SHAPES_3D
+
         if shape_3d not in SHAPES_3D:
             raise ValueError(f"shape_3d must be one of {SHAPES_3D}, got {shape_3d!r}")
         self.shape_3d = shape_3d
@@ -174,6 +175,10 @@ class SyntheticPerception:
         self._period = 0.0
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
+        from diverfollow.perception.detector_noise import DetectorNoiseModel
+        from diverfollow.perception.kalman import FilterConfig
+        from diverfollow.perception.pipeline import PerceptionPipeline
+
         camera, keys = world.scenario.camera, world.scenario.perception
         self._period = 1.0 / camera.rate_hz
         filter_config = self.filter_config or FilterConfig(
@@ -242,6 +247,8 @@ class NoisePerception:
     needs_frame = False
 
     def __init__(self, model: PerceptionErrorModel | str | Path | None = None) -> None:
+        from diverfollow.perception.error_model import DEFAULT_ERROR_MODEL, PerceptionErrorModel
+
         if model is None:
             model = DEFAULT_ERROR_MODEL
         self.model = model if isinstance(model, PerceptionErrorModel) else PerceptionErrorModel.load(model)
@@ -278,6 +285,6 @@ def make_perception(mode: str) -> PerceptionMode:
     if mode == "noise":
         return NoisePerception()
     raise NotImplementedError(
-        f"perception mode {mode!r} is not available yet: it arrives with the VideoPose5CH perception stack; "
-        f"available now: {', '.join(AVAILABLE_MODES)}"
+        f"perception mode {mode!r} is not available yet: it needs the learned 2D detector, which has not "
+        f"landed (the rest of the VideoPose5CH stack runs in 'synthetic'); available now: {', '.join(AVAILABLE_MODES)}"
     )
