@@ -73,6 +73,22 @@ def pixels_from_normalised(normalised: ArrayLike, camera: PinholeCamera) -> Floa
     return np.stack([xy[..., 0] * camera.fx + camera.cx, xy[..., 1] * camera.fy + camera.cy], axis=-1)
 
 
+def project_to_pixels(points_cam: ArrayLike, camera: PinholeCamera) -> FloatArray:
+    """Pinhole projection of OpenCV camera-frame points (…, 3) (m) to pixels (…, 2).
+
+    u = fx·X/Z + cx, v = fy·Y/Z + cy, for any leading shape and for any pinhole camera,
+    also one whose fx ≠ fy (Human3.6M's). Points at or behind the camera plane
+    (Z ≤ 1e-6 m) get NaN; there are no image bounds (see :meth:`CameraIntrinsics.project`
+    for the in-image flags). The same compiled kernel as :meth:`CameraIntrinsics.project`.
+    """
+    P = np.ascontiguousarray(points_cam, dtype=np.float64)
+    if P.shape[-1] != 3:
+        raise ValueError(f"points_cam must have shape (..., 3) (m), got {P.shape}")
+    fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
+    pixels, _, _ = _project(P.reshape(-1, 3), fx, fy, cx, cy, math.inf, math.inf)
+    return pixels.reshape(P.shape[:-1] + (2,))
+
+
 class CameraIntrinsics:
     """Intrinsics of a MuJoCo camera of vertical field of view ``fovy_deg`` and image size."""
 

@@ -16,9 +16,9 @@ axes: x right, y down, z forward) together with the detector's 2D output (T, 16,
 and they transform the detector's output rather than re-project the 3D: the detector's
 errors (jitter, swaps, outliers, missing joints as NaN) travel with the pose, so the
 lifter still learns from detector-like input. The lifter's clean refined-2D labels are
-re-projected from the new 3D (:class:`datasets.LifterWindows`), so they stay exact.
+re-projected from the new 3D (:class:`~diverfollow.perception.lifter_windows.LifterWindows`), so they stay exact.
 
-:func:`augment_dataset` implements the paper's recipe on :class:`datasets.CameraSequence`.
+:func:`augment_dataset` implements the paper's recipe on :class:`~diverfollow.perception.sequences.CameraSequence`.
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
-from diverfollow.perception.datasets import CameraSequence
 from numpy.typing import ArrayLike
 
-from diverfollow.geometry import FloatArray
+from diverfollow.geometry import FloatArray, rot_z
+from diverfollow.perception.sequences import CameraSequence
 from diverfollow.skeleton import FLIP_PERMUTATION, NUM_JOINTS
 
 __all__ = [
@@ -180,8 +180,7 @@ def angle_augment(
     if not math.isfinite(theta_rad):
         raise ValueError(f"theta_rad must be finite, got {theta_rad!r}")
     f = np.ones(2) if focal_px is None else _check_point("focal_px", focal_px, positive=True)
-    cos, sin = math.cos(theta_rad), math.sin(theta_rad)
-    R2 = np.array([[cos, -sin], [sin, cos]])
+    R2 = rot_z(theta_rad)[:2, :2]
     P_new = P.copy()
     P_new[..., :2] = P[..., :2] @ R2.T
     normalised = (k - c) / f
@@ -255,8 +254,8 @@ def augment_dataset(
 
     How views and actions map onto our data: a Human3.6M action of one subject, seen by
     its 4 cameras, is 4 :class:`CameraSequence` sharing ``action`` with ``view`` 0–3; a
-    generated diver motion seen by 4 :class:`datasets.VirtualCamera` placements
-    (:func:`datasets.make_camera_sequences`) is the same. Actions are keyed by
+    generated diver motion seen by 4 :class:`~diverfollow.perception.virtual_camera.VirtualCamera` placements
+    (:func:`~diverfollow.perception.virtual_camera.make_camera_sequences`) is the same. Actions are keyed by
     (subject, action).
 
     Returns:

@@ -17,15 +17,12 @@ from diverfollow.perception.augmentation import (
     flip_augment,
     sample_angle,
 )
-from diverfollow.perception.datasets import (
-    CameraSequence,
-    DetectorNoiseModel,
-    generate_diver_sequences,
-    make_camera_sequences,
-    project_to_pixels,
-)
+from diverfollow.perception.detector_noise import DetectorNoiseModel
+from diverfollow.perception.motion_data import generate_diver_sequences
+from diverfollow.perception.sequences import CameraSequence
+from diverfollow.perception.virtual_camera import make_camera_sequences
 
-from diverfollow.camera import CameraIntrinsics
+from diverfollow.camera import CameraIntrinsics, project_to_pixels
 from diverfollow.skeleton import FLIP_PERMUTATION, JOINT_INDEX
 
 K = CameraIntrinsics(640, 480, 64.0)

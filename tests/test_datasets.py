@@ -1,43 +1,28 @@
 """Promises of the lifter's training data: seeded determinism, physically plausible motion at
-the camera rate, cameras that see the diver, a noise model whose statistics match its
-parameters, correct window cutting, and a Human3.6M loader with the right joint mapping."""
+the camera rate, cameras that see the diver, correct window cutting, and a Human3.6M loader
+with the right joint mapping. The detector-noise model has its own tests (test_detector_noise)."""
 
 from __future__ import annotations
-
-import dataclasses
 
 import numpy as np
 import pytest
 import torch
-from diverfollow.perception.datasets import (
+from diverfollow.perception.h36m import (
     H36M_17_JOINT_NAMES,
     H36M_17_TO_16,
     H36M_32_TO_17,
-    CameraSequence,
-    DetectorNoiseModel,
-    DiverSequence,
     H36MCamera,
-    LifterWindows,
-    VirtualCamera,
-    fill_missing_keypoints,
-    generate_diver_sequences,
-    generate_terrestrial_sequences,
     h36m_camera_sequences,
     load_h36m_2d,
     load_h36m_3d,
-    make_camera_sequences,
-    project_to_pixels,
 )
+from diverfollow.perception.lifter_windows import LifterWindows, fill_missing_keypoints
+from diverfollow.perception.motion_data import generate_diver_sequences, generate_terrestrial_sequences
+from diverfollow.perception.sequences import CameraSequence, DiverSequence
+from diverfollow.perception.virtual_camera import VirtualCamera, make_camera_sequences
 
-from diverfollow.camera import CameraIntrinsics
-from diverfollow.skeleton import (
-    FLIP_PERMUTATION,
-    HEAD,
-    HIP,
-    JOINT_NAMES,
-    LANKLE,
-    limb_lengths,
-)
+from diverfollow.camera import CameraIntrinsics, project_to_pixels
+from diverfollow.skeleton import HEAD, HIP, JOINT_NAMES, LANKLE, limb_lengths
 
 K = CameraIntrinsics(640, 480, 64.0)
 
@@ -140,109 +125,6 @@ def test_virtual_cameras_put_the_diver_in_view(divers: list[DiverSequence], land
     r = np.concatenate(ranges)
     assert r.min() > 1.5 and r.max() < 13.0 and r.max() - r.min() > 5.0
     assert {s.view for s in views} == {0, 1, 2, 3}
-
-
-# --------------------------------------------------------------------------- noise
-def _still_pose(frames: int) -> np.ndarray:
-    rng = np.random.default_rng(2)
-    pose = rng.uniform(200.0, 400.0, (16, 2))
-    return np.broadcast_to(pose, (frames, 16, 2)).copy()
-
-
-def test_noise_statistics_match_the_parameters() -> None:
-    clean = _still_pose(6000)
-    model = DetectorNoiseModel(
-        sigma0_px=1.5,
-        sigma_limb_fraction=0.02,
-        ar_coefficient=0.7,
-        swap_probability=0.0,
-        outlier_probability=0.0,
-        dropout_probability=0.0,
-    )
-    noisy = model.apply(clean, np.random.default_rng(3))
-    error = noisy - clean
-    sigma = model.sigma_px(clean)[0]
-    np.testing.assert_allclose(error.std(axis=0), np.stack([sigma, sigma], -1), rtol=0.12)
-    lag1 = np.mean([np.corrcoef(error[1:, j, a], error[:-1, j, a])[0, 1] for j in range(16) for a in range(2)])
-    assert lag1 == pytest.approx(0.7, abs=0.03)
-    assert sigma[3] == pytest.approx(1.5 * sigma[0])  # ankles are noisier than the hip
-
-
-def test_noise_stream_has_the_statistics_of_the_batch_form() -> None:
-    clean = _still_pose(5000)
-    model = DetectorNoiseModel(sigma0_px=1.5, sigma_limb_fraction=0.02, ar_coefficient=0.7,
-                               swap_probability=0.05, outlier_probability=0.0, dropout_probability=0.03)  # fmt: skip
-    stream = model.stream(np.random.default_rng(7))
-    online = np.stack([stream(frame, image_size=(640, 480)) for frame in clean])
-    batch = model.apply(clean, np.random.default_rng(8), image_size=(640, 480))
-    for noisy in (online, batch):
-        swapped = np.all(np.abs(noisy[:, 10] - clean[0, FLIP_PERMUTATION[10]]) < 15.0, axis=-1)
-        assert swapped.mean() == pytest.approx(0.05 * 0.97, abs=0.012)
-        assert np.isnan(noisy[..., 0]).mean() == pytest.approx(0.03, abs=0.006)
-    sigma = model.sigma_px(clean)[0]
-    keep = ~np.any(np.abs(online - clean) > 15.0, axis=(1, 2))  # frames without a swap
-    error = (online - clean)[keep]
-    finite = np.isfinite(error).all(axis=(1, 2))
-    np.testing.assert_allclose(np.nanstd(error, axis=0), np.stack([sigma, sigma], -1), rtol=0.12)
-    lag1 = np.nanmean([np.corrcoef(error[1:, j, a][finite[1:] & finite[:-1]], error[:-1, j, a][finite[1:] & finite[:-1]])[0, 1]
-                       for j in range(16) for a in range(2)])  # fmt: skip
-    assert lag1 == pytest.approx(0.7, abs=0.05)
-    stream.reset()
-    occluded = np.zeros(16, dtype=bool)
-    occluded[HEAD] = True
-    plain = DetectorNoiseModel(swap_probability=0.0, outlier_probability=0.0, dropout_probability=0.0)
-    stream = plain.stream(np.random.default_rng(9))
-    hidden = np.stack([stream(frame, occluded=occluded) for frame in clean[:3000]]) - clean[:3000]
-    assert np.isnan(hidden[:, HEAD, 0]).mean() == pytest.approx(plain.occluded_dropout_probability, abs=0.03)
-    assert not np.isnan(hidden[:, HIP]).any()
-    ratio = np.nanstd(hidden[:, HEAD]) / np.nanstd(hidden[:, HIP])
-    sigma = plain.sigma_px(clean[:1])[0]
-    assert ratio == pytest.approx(plain.occluded_sigma_factor * sigma[HEAD] / sigma[HIP], rel=0.1)
-    with pytest.raises(ValueError, match="keypoints_2d must have shape"):
-        stream(clean[:2])
-
-
-def test_noise_swaps_outliers_and_missing_joints() -> None:
-    clean = _still_pose(4000)
-    clean[:, 1, 0] = 800.0  # RHip outside a 640-wide image
-    model = DetectorNoiseModel(
-        sigma0_px=0.0,
-        sigma_limb_fraction=0.0,
-        swap_probability=0.05,
-        outlier_probability=0.02,
-        dropout_probability=0.03,
-    )
-    noisy = model.apply(clean, np.random.default_rng(4), image_size=(640, 480))
-    assert np.isnan(noisy[:, 1]).all()
-    others = [j for j in range(16) if j not in (1, 4)]  # RHip and its mirror LHip aside
-    missing = np.isnan(noisy[:, others, 0]).mean()
-    assert missing == pytest.approx(0.03, abs=0.006)
-    swapped = np.all(np.isclose(noisy[:, 10], clean[0, FLIP_PERMUTATION[10]]), axis=-1)
-    assert swapped.mean() == pytest.approx(0.05 * (1 - 0.02) * (1 - 0.03), abs=0.012)
-    seen = np.isfinite(noisy[..., 0])
-    at_own = np.isclose(noisy, clean).all(-1)
-    at_mirror = np.isclose(noisy, clean[:, list(FLIP_PERMUTATION)]).all(-1)
-    outlier = seen & ~at_own & ~at_mirror  # with σ = 0 only an outlier lands elsewhere
-    assert outlier.sum() / seen.sum() == pytest.approx(0.02, abs=0.005)
-    occluded = np.zeros((4000, 16), dtype=bool)
-    occluded[:, HEAD] = True
-    hidden = dataclasses.replace(model, occluded_dropout_probability=1.0)
-    assert np.isnan(hidden.apply(clean, np.random.default_rng(5), occluded=occluded)[:, HEAD]).all()
-    exact = DetectorNoiseModel.noiseless().apply(clean, np.random.default_rng(6))
-    np.testing.assert_array_equal(exact, clean)
-
-
-def test_noise_model_validation() -> None:
-    with pytest.raises(ValueError, match="swap_probability"):
-        DetectorNoiseModel(swap_probability=1.5)
-    with pytest.raises(ValueError, match="ar_coefficient"):
-        DetectorNoiseModel(ar_coefficient=1.0)
-    with pytest.raises(ValueError, match="joint_sigma_factors"):
-        DetectorNoiseModel(joint_sigma_factors=(1.0,) * 15)
-    with pytest.raises(ValueError, match="keypoints_2d"):
-        DetectorNoiseModel().apply(np.zeros((5, 17, 2)), np.random.default_rng(0))
-    with pytest.raises(ValueError, match="occluded"):
-        DetectorNoiseModel().apply(np.zeros((5, 16, 2)), np.random.default_rng(0), occluded=np.zeros((4, 16)))
 
 
 # --------------------------------------------------------------------------- windows
@@ -366,6 +248,10 @@ def test_h36m_camera_sequences(tmp_path: object) -> None:
     assert (from_table.cx, from_table.fy, from_table.height) == (512.0, 1148.0, 1002)
     cam = H36MCamera(R, np.array([0.0, -40.0, 0.0]), 1150.0, 1148.0, 512.0, 515.0, 1000, 1002)
     np.testing.assert_allclose(cam.world_to_camera([0.0, 0.0, 1.0]), [0.0, -1.0, 40.0])
+    # fx != fy: u = fx·X/Z + cx, v = fy·Y/Z + cy; behind the camera plane there is no pixel.
+    pixels = project_to_pixels([[0.4, -1.0, 40.0], [0.0, 0.0, -1.0]], cam)
+    np.testing.assert_allclose(pixels[0], [512.0 + 1150.0 * 0.01, 515.0 - 1148.0 / 40.0], rtol=0, atol=1e-12)
+    assert np.isnan(pixels[1]).all()
     seqs = h36m_camera_sequences(poses, kp, {"S1": [cam] * 4, "S5": [cam] * 4}, rate_hz=50.0)
     assert len(seqs) == 3 * 4 and {s.view for s in seqs} == {0, 1, 2, 3}
     assert seqs[0].action == "S1/Walking" and seqs[0].subject == "S1"

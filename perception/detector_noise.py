@@ -1,0 +1,235 @@
+"""The runtime detector-noise model: what a 2D pose detector does to the true 2D joints (px).
+
+:class:`DetectorNoiseModel` turns exact projections of the diver's joints into what an
+HRNet-class detector would report: size-scaled jitter that drifts over a few frames
+(AR(1)), left/right swaps, gross outliers, missed and occluded joints. It is used in two
+places: the ``synthetic`` perception mode corrupts the world's true 2D joints with it one
+frame at a time (:class:`DetectorNoiseStream`), and the lifter's training data
+(:mod:`.virtual_camera`) corrupts whole generated sequences (:meth:`DetectorNoiseModel.apply`),
+so the lifter is trained on the errors it meets at run time.
+
+Pixels follow OpenCV's convention of :mod:`diverfollow.camera`; joints are the 16 of
+:data:`diverfollow.skeleton.JOINT_NAMES`. Every draw comes from the ``numpy.random.Generator``
+passed in. This module imports neither torch nor the training-data generators.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.signal import lfilter  # type: ignore[import-untyped]
+
+from diverfollow.geometry import FloatArray
+from diverfollow.perception.sequences import check_joint_array
+from diverfollow.skeleton import FLIP_PERMUTATION, LIMBS, NUM_JOINTS
+
+__all__ = ["DetectorNoiseModel", "DetectorNoiseStream"]
+
+
+@dataclass(frozen=True)
+class DetectorNoiseModel:
+    """A parametric model of a 2D pose detector's errors, applied to true 2D joints (px).
+
+    Per frame t and joint j (all draws from the Generator passed to :meth:`apply`):
+
+    1. **Scale.** The frame's apparent size L_t (px) is the mean 2D length of the 8
+       :data:`~diverfollow.skeleton.LIMBS` of the true pose; the joint's noise level is
+       σ_tj = (sigma0_px + sigma_limb_fraction · L_t) · joint_sigma_factors[j]. A detector's
+       heatmap error is a roughly constant fraction of the person's size in its input
+       crop (the crop is resized to the person), plus a floor from the image resolution.
+    2. **Temporal correlation.** The error follows a stationary AR(1) process,
+       e_t = ρ·e_{t−1} + sqrt(1 − ρ²)·σ_t·ξ_t, ξ ~ N(0, I), e_0 = σ_0·ξ_0, with
+       ρ = ``ar_coefficient``: per-frame std σ, lag-1 autocorrelation ρ (jitter that drifts
+       over a few frames, as a per-frame detector's does on video).
+    3. **Left/right swaps.** With probability ``swap_probability`` per frame the whole
+       frame's left and right joints trade places (:data:`FLIP_PERMUTATION`).
+    4. **Gross outliers.** With probability ``outlier_probability`` per joint and frame the
+       joint lands uniformly in a disc of radius ``outlier_radius_limbs`` · L_t around its
+       true position.
+    5. **Missing joints** are NaN: joints behind the camera or outside the image, and each
+       joint with probability ``dropout_probability`` per frame (a low-confidence
+       detection that is discarded).
+    6. **Occluded joints** (a mask from the caller, e.g. the world's ray casts, which flag
+       joints hidden by the diver's own body or tank too) are still found, as a heatmap
+       detector infers a hidden joint from the rest of the body, but with σ ×
+       ``occluded_sigma_factor``, and they are dropped with probability
+       ``occluded_dropout_probability`` (1 makes every occluded joint missing).
+
+    The defaults are placeholders of the right order for HRNet-class detectors on a
+    ~100 px person (≈2–3 px jitter); the detector's calibration replaces them.
+    """
+
+    sigma0_px: float = 1.0
+    sigma_limb_fraction: float = 0.04
+    joint_sigma_factors: tuple[float, ...] = (
+        1.0, 1.0, 1.2, 1.5, 1.0, 1.2, 1.5, 1.0, 1.0, 1.0, 1.0, 1.2, 1.5, 1.0, 1.2, 1.5,
+    )  # fmt: skip
+    ar_coefficient: float = 0.6
+    swap_probability: float = 0.01
+    outlier_probability: float = 0.005
+    outlier_radius_limbs: float = 2.0
+    dropout_probability: float = 0.01
+    occluded_sigma_factor: float = 2.0
+    occluded_dropout_probability: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name in ("sigma0_px", "sigma_limb_fraction", "outlier_radius_limbs", "occluded_sigma_factor"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"DetectorNoiseModel.{name} must be finite and >= 0, got {value!r}")
+        for name in ("swap_probability", "outlier_probability", "dropout_probability", "occluded_dropout_probability"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+                raise ValueError(f"DetectorNoiseModel.{name} must be a probability in [0, 1], got {value!r}")
+        if not (math.isfinite(self.ar_coefficient) and 0.0 <= self.ar_coefficient < 1.0):
+            raise ValueError(f"DetectorNoiseModel.ar_coefficient must be in [0, 1), got {self.ar_coefficient!r}")
+        f = self.joint_sigma_factors
+        if len(f) != NUM_JOINTS or not all(math.isfinite(x) and x >= 0.0 for x in f):
+            raise ValueError(f"DetectorNoiseModel.joint_sigma_factors must be {NUM_JOINTS} values >= 0, got {f!r}")
+
+    @classmethod
+    def noiseless(cls) -> DetectorNoiseModel:
+        """A model that returns the true 2D (still NaN outside the image)."""
+        return cls(
+            sigma0_px=0.0, sigma_limb_fraction=0.0, joint_sigma_factors=(1.0,) * NUM_JOINTS, ar_coefficient=0.0,
+            swap_probability=0.0, outlier_probability=0.0, dropout_probability=0.0, occluded_dropout_probability=0.0,
+        )  # fmt: skip
+
+    def apparent_size_px(self, keypoints_2d: ArrayLike) -> FloatArray:
+        """(T,) mean 2D length (px) of the 8 limbs of each frame (NaN limbs ignored; 0 if none)."""
+        k = check_joint_array("keypoints_2d", keypoints_2d, 2)
+        a, b = np.array([i for i, _ in LIMBS]), np.array([j for _, j in LIMBS])
+        lengths = np.linalg.norm(k[:, a] - k[:, b], axis=-1)
+        valid = np.isfinite(lengths)
+        counts = valid.sum(axis=1)
+        total = np.where(valid, lengths, 0.0).sum(axis=1)
+        return np.where(counts > 0, total / np.maximum(counts, 1), 0.0)
+
+    def sigma_px(self, keypoints_2d: ArrayLike) -> FloatArray:
+        """(T, 16) per-joint noise standard deviation σ_tj (px) per axis."""
+        size = self.apparent_size_px(keypoints_2d)
+        return (self.sigma0_px + self.sigma_limb_fraction * size)[:, None] * np.asarray(self.joint_sigma_factors)
+
+    def apply(
+        self,
+        keypoints_2d: ArrayLike,
+        rng: np.random.Generator,
+        image_size: tuple[int, int] | None = None,
+        occluded: ArrayLike | None = None,
+    ) -> FloatArray:
+        """The detector's output (T, 16, 2) (px) for true 2D joints ``keypoints_2d`` (T, 16, 2) (px).
+
+        Args:
+            keypoints_2d: true projections (px); NaN for joints behind the camera.
+            rng: the source of every draw.
+            image_size: (width, height) px; joints whose true position lies outside the
+                image are NaN in the output. None: no image bounds.
+            occluded: optional (T, 16) bool mask of occluded joints (step 6).
+        """
+        k = check_joint_array("keypoints_2d", keypoints_2d, 2)
+        T = k.shape[0]
+        occ = _check_mask("occluded", occluded, (T, NUM_JOINTS))
+        sigma = self.sigma_px(k)
+        if occ is not None:
+            sigma = np.where(occ, self.occluded_sigma_factor * sigma, sigma)
+        xi = rng.standard_normal((T, NUM_JOINTS, 2))
+        rho = self.ar_coefficient
+        innovation = math.sqrt(1.0 - rho * rho)
+        drive = innovation * sigma[..., None] * xi
+        drive[0] = sigma[0, :, None] * xi[0]  # start in the stationary distribution
+        error = lfilter([1.0], [1.0, -rho], drive, axis=0)  # e_t = ρ·e_{t−1} + drive_t
+        return self._corrupt(k, k + error, rng, image_size, occ)
+
+    def _corrupt(
+        self,
+        k: FloatArray,
+        out: FloatArray,
+        rng: np.random.Generator,
+        image_size: tuple[int, int] | None,
+        occluded: np.ndarray | None,
+    ) -> FloatArray:
+        """Steps 3–6 (swaps, outliers, missing joints) on ``out`` = true 2D ``k`` + jitter, (T, 16, 2)."""
+        T = k.shape[0]
+        swap = rng.random(T) < self.swap_probability
+        out[swap] = out[swap][:, list(FLIP_PERMUTATION)]
+
+        size = self.apparent_size_px(k)
+        outlier = rng.random((T, NUM_JOINTS)) < self.outlier_probability
+        radius = self.outlier_radius_limbs * size[:, None] * np.sqrt(rng.random((T, NUM_JOINTS)))
+        angle = rng.uniform(0.0, 2.0 * math.pi, (T, NUM_JOINTS))
+        jump = np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=-1)
+        out = np.where(outlier[..., None], k + jump, out)
+
+        missing = ~np.isfinite(k).all(axis=-1) | (rng.random((T, NUM_JOINTS)) < self.dropout_probability)
+        if image_size is not None:
+            w, h = image_size
+            with np.errstate(invalid="ignore"):
+                inside = (k[..., 0] >= -0.5) & (k[..., 0] <= w - 0.5) & (k[..., 1] >= -0.5) & (k[..., 1] <= h - 0.5)
+            missing |= ~inside
+        if occluded is not None:
+            missing |= occluded & (rng.random((T, NUM_JOINTS)) < self.occluded_dropout_probability)
+        out[missing] = np.nan
+        return out
+
+    def stream(self, rng: np.random.Generator) -> DetectorNoiseStream:
+        """The same model applied online, one frame at a time (see :class:`DetectorNoiseStream`)."""
+        return DetectorNoiseStream(self, rng)
+
+
+class DetectorNoiseStream:
+    """:class:`DetectorNoiseModel` one frame at a time, for a detector in the loop.
+
+    Keeps the AR(1) jitter state between calls, so a stream of frames has the same
+    statistics as :meth:`DetectorNoiseModel.apply` on the whole sequence: per-frame std σ,
+    lag-1 autocorrelation ρ, the same swap, outlier and dropout rates (tested). The draws
+    come in another order, so the two forms are equal in distribution, not bit for bit.
+    :meth:`reset` starts a new track (the next error is drawn from the stationary law).
+    """
+
+    def __init__(self, model: DetectorNoiseModel, rng: np.random.Generator) -> None:
+        self.model = model
+        self.rng = rng
+        self._error: FloatArray | None = None
+
+    def reset(self) -> None:
+        self._error = None
+
+    def __call__(
+        self,
+        keypoints_2d: ArrayLike,
+        image_size: tuple[int, int] | None = None,
+        occluded: ArrayLike | None = None,
+    ) -> FloatArray:
+        """The detector's output (16, 2) px for this frame's true 2D joints (16, 2) px.
+
+        Arguments as :meth:`DetectorNoiseModel.apply` for one frame; ``occluded`` is (16,) bool.
+        """
+        k = np.asarray(keypoints_2d, dtype=np.float64)
+        if k.shape != (NUM_JOINTS, 2):
+            raise ValueError(f"keypoints_2d must have shape ({NUM_JOINTS}, 2) px, got {k.shape}")
+        k = k[None]
+        occ = _check_mask("occluded", occluded, (NUM_JOINTS,))
+        sigma = self.model.sigma_px(k)[0][:, None]
+        if occ is not None:
+            sigma = np.where(occ[:, None], self.model.occluded_sigma_factor * sigma, sigma)
+        xi = self.rng.standard_normal((NUM_JOINTS, 2))
+        if self._error is None:
+            error = sigma * xi
+        else:
+            rho = self.model.ar_coefficient
+            error = rho * self._error + math.sqrt(1.0 - rho * rho) * sigma * xi
+        self._error = error
+        return self.model._corrupt(k, k + error[None], self.rng, image_size, None if occ is None else occ[None])[0]
+
+
+def _check_mask(name: str, mask: ArrayLike | None, shape: tuple[int, ...]) -> np.ndarray | None:
+    if mask is None:
+        return None
+    arr = np.asarray(mask, dtype=bool)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    return arr
+

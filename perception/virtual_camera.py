@@ -1,0 +1,152 @@
+"""Virtual following cameras: random views of generated motions, with detector noise.
+
+A :class:`VirtualCamera` places a camera around a moving diver as a following AUV would
+(a lagging rig at 2–12 m, the diver anywhere in the frame) and turns a world-frame
+:class:`~diverfollow.perception.sequences.DiverSequence` into a
+:class:`~diverfollow.perception.sequences.CameraSequence`: joints in the OpenCV camera frame
+(m) and the detector's 2D output (px) from :mod:`.detector_noise`.
+:func:`make_camera_sequences` takes several views of every motion, as Human3.6M has four
+cameras per action.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.signal import lfilter  # type: ignore[import-untyped]
+
+from diverfollow.camera import CameraIntrinsics, normalise_pixels, project_to_pixels
+from diverfollow.geometry import FloatArray, rot_z
+from diverfollow.perception.detector_noise import DetectorNoiseModel
+from diverfollow.perception.sequences import CameraSequence, DiverSequence
+from diverfollow.skeleton import HIP
+
+__all__ = ["VirtualCamera", "make_camera_sequences"]
+
+
+def _look_at(forward_world: FloatArray) -> FloatArray:
+    """R_world_cam of an OpenCV camera looking along ``forward_world`` with no roll (x level)."""
+    z = forward_world / np.linalg.norm(forward_world)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)  # down in the image
+    return np.stack([x, y, z], axis=1)
+
+
+def _rotation_taking(a: FloatArray, b: FloatArray) -> FloatArray:
+    """The smallest rotation taking unit vector ``a`` to unit vector ``b`` (Rodrigues)."""
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+@dataclass(frozen=True)
+class VirtualCamera:
+    """Random camera placements around a moving diver, as a following AUV would see it.
+
+    For each view: a range d ~ U(range_m) (m) from the camera to the diver's root, an
+    azimuth ~ U(0, 2π) and an elevation ~ U(elevation_deg) of the camera above the diver
+    (positive: camera above, looking down), a target pixel (u0, v0) uniform in the image
+    shrunk by ``image_margin`` on every side (so the diver may sit anywhere in the frame),
+    and a roll ~ U(±roll_deg) about the optical axis. The camera rig follows the diver:
+    its anchor a_t is a first-order lag (time constant ``follow_time_constant_s``) of the
+    diver's root, a_0 = root_0; the camera sits at a_t + d·(cos e cos az, cos e sin az,
+    sin e) and is oriented so that the anchor projects to (u0, v0). The diver itself
+    drifts about that pixel as it outruns or turns away from the lagging rig, like a
+    target held by a real follower.
+
+    The default intrinsics are the project's ROV camera, CameraIntrinsics(640, 480, 64).
+    """
+
+    intrinsics: CameraIntrinsics = field(default_factory=lambda: CameraIntrinsics(640, 480, 64.0))
+    range_m: tuple[float, float] = (2.0, 12.0)
+    elevation_deg: tuple[float, float] = (-30.0, 60.0)
+    image_margin: float = 0.2
+    roll_deg: float = 10.0
+    follow_time_constant_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        lo, hi = self.range_m
+        if not (0.5 <= lo <= hi):
+            raise ValueError(f"VirtualCamera.range_m must be (min, max) m with 0.5 <= min <= max, got {self.range_m!r}")
+        lo, hi = self.elevation_deg
+        if not (-80.0 <= lo <= hi <= 80.0):
+            raise ValueError(f"VirtualCamera.elevation_deg must lie in [-80, 80] degrees, got {self.elevation_deg!r}")
+        if not (0.0 <= self.image_margin < 0.5):
+            raise ValueError(f"VirtualCamera.image_margin must be in [0, 0.5), got {self.image_margin!r}")
+        if not (0.0 <= self.follow_time_constant_s):
+            raise ValueError(
+                f"VirtualCamera.follow_time_constant_s must be >= 0 s, got {self.follow_time_constant_s!r}"
+            )
+
+    def view(self, sequence: DiverSequence, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
+        """One random placement for ``sequence``: (R_world_cam (T, 3, 3), camera position (T, 3) m, world)."""
+        K = self.intrinsics
+        distance = float(rng.uniform(*self.range_m))
+        azimuth = float(rng.uniform(0.0, 2.0 * math.pi))
+        elevation = math.radians(float(rng.uniform(*self.elevation_deg)))
+        m = self.image_margin
+        u0 = float(rng.uniform(m * K.width, (1.0 - m) * K.width)) - 0.5
+        v0 = float(rng.uniform(m * K.height, (1.0 - m) * K.height)) - 0.5
+        roll = math.radians(float(rng.uniform(-self.roll_deg, self.roll_deg)))
+
+        root = sequence.joints_world[:, HIP]
+        T = root.shape[0]
+        gain = (
+            1.0
+            if self.follow_time_constant_s == 0.0
+            else 1.0 - math.exp(-1.0 / (sequence.rate_hz * self.follow_time_constant_s))
+        )
+        # a_t = a_{t−1} + g·(root_t − a_{t−1}), a_0 = root_0, as a linear filter of root − root_0.
+        anchor = root[0] + lfilter([gain], [1.0, gain - 1.0], root - root[0], axis=0)
+        offset = distance * np.array(
+            [math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)]
+        )
+        position = anchor + offset
+        # The ray through (u0, v0) must point at the anchor: R = R_lookat · Rz(roll) · Q, Q ray → e_z.
+        ray = np.append(normalise_pixels((u0, v0), K), 1.0)
+        ray /= np.linalg.norm(ray)
+        aim = rot_z(roll) @ _rotation_taking(ray, np.array([0.0, 0.0, 1.0]))
+        R0 = _look_at(-offset)  # the offset is constant, so is the rotation
+        R = np.broadcast_to(R0 @ aim, (T, 3, 3)).copy()
+        return R, position
+
+    def observe(
+        self,
+        sequence: DiverSequence,
+        rng: np.random.Generator,
+        noise: DetectorNoiseModel,
+        view: int = 0,
+    ) -> CameraSequence:
+        """A random view of ``sequence`` with detector noise: a :class:`CameraSequence`."""
+        R, position = self.view(sequence, rng)
+        joints_cam = np.einsum("tji,tik->tjk", sequence.joints_world - position[:, None], R)
+        true_2d = project_to_pixels(joints_cam, self.intrinsics)
+        noisy = noise.apply(true_2d, rng, image_size=(self.intrinsics.width, self.intrinsics.height))
+        subject = f"{sequence.source}-h{sequence.height_m:.3f}"
+        return CameraSequence(joints_cam, noisy, self.intrinsics, sequence.rate_hz, sequence.action, view, subject)
+
+
+def make_camera_sequences(
+    sequences: Sequence[DiverSequence],
+    rng: np.random.Generator,
+    views_per_action: int = 4,
+    camera: VirtualCamera | None = None,
+    noise: DetectorNoiseModel | None = None,
+) -> list[CameraSequence]:
+    """``views_per_action`` random views of every sequence (Human3.6M has 4 cameras per action).
+
+    The views of one motion share its ``action`` and are numbered 0 … views − 1, so that the
+    paper's "2 of the 4 views of each action" recipe (:func:`~diverfollow.perception.augmentation.augment_dataset`)
+    applies to generated data as it does to Human3.6M.
+    """
+    if not (isinstance(views_per_action, int) and views_per_action >= 1):
+        raise ValueError(f"views_per_action must be an integer >= 1, got {views_per_action!r}")
+    camera = camera or VirtualCamera()
+    noise = noise or DetectorNoiseModel()
+    return [camera.observe(seq, rng, noise, view) for seq in sequences for view in range(views_per_action)]
+

@@ -1,0 +1,114 @@
+"""Promises of the runtime detector-noise model: statistics that match its parameters, the
+online stream equal in distribution to the batch form, swaps, outliers, missing and occluded
+joints at their rates, and validation that names the field."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from diverfollow.perception.detector_noise import DetectorNoiseModel
+
+from diverfollow.skeleton import FLIP_PERMUTATION, HEAD, HIP
+
+def _still_pose(frames: int) -> np.ndarray:
+    rng = np.random.default_rng(2)
+    pose = rng.uniform(200.0, 400.0, (16, 2))
+    return np.broadcast_to(pose, (frames, 16, 2)).copy()
+
+
+def test_noise_statistics_match_the_parameters() -> None:
+    clean = _still_pose(6000)
+    model = DetectorNoiseModel(
+        sigma0_px=1.5,
+        sigma_limb_fraction=0.02,
+        ar_coefficient=0.7,
+        swap_probability=0.0,
+        outlier_probability=0.0,
+        dropout_probability=0.0,
+    )
+    noisy = model.apply(clean, np.random.default_rng(3))
+    error = noisy - clean
+    sigma = model.sigma_px(clean)[0]
+    np.testing.assert_allclose(error.std(axis=0), np.stack([sigma, sigma], -1), rtol=0.12)
+    lag1 = np.mean([np.corrcoef(error[1:, j, a], error[:-1, j, a])[0, 1] for j in range(16) for a in range(2)])
+    assert lag1 == pytest.approx(0.7, abs=0.03)
+    assert sigma[3] == pytest.approx(1.5 * sigma[0])  # ankles are noisier than the hip
+
+
+def test_noise_stream_has_the_statistics_of_the_batch_form() -> None:
+    clean = _still_pose(5000)
+    model = DetectorNoiseModel(sigma0_px=1.5, sigma_limb_fraction=0.02, ar_coefficient=0.7,
+                               swap_probability=0.05, outlier_probability=0.0, dropout_probability=0.03)  # fmt: skip
+    stream = model.stream(np.random.default_rng(7))
+    online = np.stack([stream(frame, image_size=(640, 480)) for frame in clean])
+    batch = model.apply(clean, np.random.default_rng(8), image_size=(640, 480))
+    for noisy in (online, batch):
+        swapped = np.all(np.abs(noisy[:, 10] - clean[0, FLIP_PERMUTATION[10]]) < 15.0, axis=-1)
+        assert swapped.mean() == pytest.approx(0.05 * 0.97, abs=0.012)
+        assert np.isnan(noisy[..., 0]).mean() == pytest.approx(0.03, abs=0.006)
+    sigma = model.sigma_px(clean)[0]
+    keep = ~np.any(np.abs(online - clean) > 15.0, axis=(1, 2))  # frames without a swap
+    error = (online - clean)[keep]
+    finite = np.isfinite(error).all(axis=(1, 2))
+    np.testing.assert_allclose(np.nanstd(error, axis=0), np.stack([sigma, sigma], -1), rtol=0.12)
+    lag1 = np.nanmean([np.corrcoef(error[1:, j, a][finite[1:] & finite[:-1]], error[:-1, j, a][finite[1:] & finite[:-1]])[0, 1]
+                       for j in range(16) for a in range(2)])  # fmt: skip
+    assert lag1 == pytest.approx(0.7, abs=0.05)
+    stream.reset()
+    occluded = np.zeros(16, dtype=bool)
+    occluded[HEAD] = True
+    plain = DetectorNoiseModel(swap_probability=0.0, outlier_probability=0.0, dropout_probability=0.0)
+    stream = plain.stream(np.random.default_rng(9))
+    hidden = np.stack([stream(frame, occluded=occluded) for frame in clean[:3000]]) - clean[:3000]
+    assert np.isnan(hidden[:, HEAD, 0]).mean() == pytest.approx(plain.occluded_dropout_probability, abs=0.03)
+    assert not np.isnan(hidden[:, HIP]).any()
+    ratio = np.nanstd(hidden[:, HEAD]) / np.nanstd(hidden[:, HIP])
+    sigma = plain.sigma_px(clean[:1])[0]
+    assert ratio == pytest.approx(plain.occluded_sigma_factor * sigma[HEAD] / sigma[HIP], rel=0.1)
+    with pytest.raises(ValueError, match="keypoints_2d must have shape"):
+        stream(clean[:2])
+
+
+def test_noise_swaps_outliers_and_missing_joints() -> None:
+    clean = _still_pose(4000)
+    clean[:, 1, 0] = 800.0  # RHip outside a 640-wide image
+    model = DetectorNoiseModel(
+        sigma0_px=0.0,
+        sigma_limb_fraction=0.0,
+        swap_probability=0.05,
+        outlier_probability=0.02,
+        dropout_probability=0.03,
+    )
+    noisy = model.apply(clean, np.random.default_rng(4), image_size=(640, 480))
+    assert np.isnan(noisy[:, 1]).all()
+    others = [j for j in range(16) if j not in (1, 4)]  # RHip and its mirror LHip aside
+    missing = np.isnan(noisy[:, others, 0]).mean()
+    assert missing == pytest.approx(0.03, abs=0.006)
+    swapped = np.all(np.isclose(noisy[:, 10], clean[0, FLIP_PERMUTATION[10]]), axis=-1)
+    assert swapped.mean() == pytest.approx(0.05 * (1 - 0.02) * (1 - 0.03), abs=0.012)
+    seen = np.isfinite(noisy[..., 0])
+    at_own = np.isclose(noisy, clean).all(-1)
+    at_mirror = np.isclose(noisy, clean[:, list(FLIP_PERMUTATION)]).all(-1)
+    outlier = seen & ~at_own & ~at_mirror  # with σ = 0 only an outlier lands elsewhere
+    assert outlier.sum() / seen.sum() == pytest.approx(0.02, abs=0.005)
+    occluded = np.zeros((4000, 16), dtype=bool)
+    occluded[:, HEAD] = True
+    hidden = dataclasses.replace(model, occluded_dropout_probability=1.0)
+    assert np.isnan(hidden.apply(clean, np.random.default_rng(5), occluded=occluded)[:, HEAD]).all()
+    exact = DetectorNoiseModel.noiseless().apply(clean, np.random.default_rng(6))
+    np.testing.assert_array_equal(exact, clean)
+
+
+def test_noise_model_validation() -> None:
+    with pytest.raises(ValueError, match="swap_probability"):
+        DetectorNoiseModel(swap_probability=1.5)
+    with pytest.raises(ValueError, match="ar_coefficient"):
+        DetectorNoiseModel(ar_coefficient=1.0)
+    with pytest.raises(ValueError, match="joint_sigma_factors"):
+        DetectorNoiseModel(joint_sigma_factors=(1.0,) * 15)
+    with pytest.raises(ValueError, match="keypoints_2d"):
+        DetectorNoiseModel().apply(np.zeros((5, 17, 2)), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="occluded"):
+        DetectorNoiseModel().apply(np.zeros((5, 16, 2)), np.random.default_rng(0), occluded=np.zeros((4, 16)))
