@@ -41,7 +41,9 @@ class DiverConfig:
     height_variation: float = _field(0.03, "relative std of each body proportion between divers", (0.0, 0.08))
     speed_mps: float = _field(0.35, "cruise speed of the diver (m/s)", SPEED_RANGE_MPS)
     behaviours: tuple[str, ...] = _field(BEHAVIOUR_NAMES, "behaviours the motion library draws from", choices=BEHAVIOUR_NAMES)
-    behaviour_duration_s: float = _field(8.0, "mean duration of one behaviour (s)", MEAN_BEHAVIOUR_DURATION_RANGE_S)
+    behaviour_duration_s: float = _field(
+        8.0, "mean duration of one behaviour (s)", MEAN_BEHAVIOUR_DURATION_RANGE_S
+    )
     depth_min_m: float = _field(4.0, "shallowest depth the diver swims at (m)", (1.0, 50.0))
     depth_max_m: float = _field(20.0, "deepest depth the diver swims at (m)", (1.0, 50.0))
     suit_colour: str = _field("black", "wetsuit colour", choices=tuple(SUIT_COLOURS))

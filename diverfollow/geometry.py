@@ -49,34 +49,14 @@ def frame_to_world(points_frame: ArrayLike, R_world_frame: ArrayLike, p_world_fr
 
 
 def quat_to_mat(q: ArrayLike) -> FloatArray:
-    """Rotation matrix of a unit quaternion (w, x, y, z); the quaternion is normalised."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """Rotation matrix of a quaternion (w, x, y, z), normalised first (SciPy's ``Rotation``)."""
+    quat = np.asarray(q, dtype=np.float64).reshape(4)
+    return np.asarray(Rotation.from_quat(quat, scalar_first=True).as_matrix(), dtype=np.float64)
 
 
 def mat_to_quat(R: ArrayLike) -> FloatArray:
-    """Unit quaternion (w, x, y, z) with w ≥ 0 of a rotation matrix (Shepperd's method)."""
-    M = np.asarray(R, dtype=np.float64).reshape(3, 3)
-    trace = M[0, 0] + M[1, 1] + M[2, 2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(trace + 1.0)
-        q = np.array([0.25 * s, (M[2, 1] - M[1, 2]) / s, (M[0, 2] - M[2, 0]) / s, (M[1, 0] - M[0, 1]) / s])
-    elif M[0, 0] > M[1, 1] and M[0, 0] > M[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + M[0, 0] - M[1, 1] - M[2, 2])
-        q = np.array([(M[2, 1] - M[1, 2]) / s, 0.25 * s, (M[0, 1] + M[1, 0]) / s, (M[0, 2] + M[2, 0]) / s])
-    elif M[1, 1] > M[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + M[1, 1] - M[0, 0] - M[2, 2])
-        q = np.array([(M[0, 2] - M[2, 0]) / s, (M[0, 1] + M[1, 0]) / s, 0.25 * s, (M[1, 2] + M[2, 1]) / s])
-    else:
-        s = 2.0 * math.sqrt(1.0 + M[2, 2] - M[0, 0] - M[1, 1])
-        q = np.array([(M[1, 0] - M[0, 1]) / s, (M[0, 2] + M[2, 0]) / s, (M[1, 2] + M[2, 1]) / s, 0.25 * s])
-    q /= np.linalg.norm(q)
+    """Unit quaternion (w, x, y, z) with w ≥ 0 of a rotation matrix (SciPy's ``Rotation``)."""
+    q = np.asarray(Rotation.from_matrix(np.asarray(R, dtype=np.float64).reshape(3, 3)).as_quat(scalar_first=True))
     return -q if q[0] < 0 else q
 
 
@@ -131,13 +111,8 @@ def rotation_angle(R_a: ArrayLike, R_b: ArrayLike) -> float:
 
 
 def mat_from_rotvec(phi: ArrayLike) -> FloatArray:
-    """Rotation matrix exp([φ]×) of a rotation vector φ (rad), by Rodrigues' formula."""
-    x, y, z = np.asarray(phi, dtype=np.float64).tolist()
-    angle = math.sqrt(x * x + y * y + z * z)
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    if angle < 1e-8:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + (math.sin(angle) / angle) * K + ((1.0 - math.cos(angle)) / angle**2) * K @ K
+    """Rotation matrix exp([φ]×) of a rotation vector φ (rad) (SciPy's ``Rotation``)."""
+    return np.asarray(Rotation.from_rotvec(np.asarray(phi, dtype=np.float64).reshape(3)).as_matrix(), dtype=np.float64)
 
 
 def rotvec_from_mat(R: ArrayLike) -> FloatArray:

@@ -158,8 +158,9 @@ def _substep_loop(mj_step: Callable[[Any, Any], None]) -> Callable[..., None]:
             if hold:
                 roll_torque, pitch_torque = _attitude_hold_torque(qpos, qvel, gains)
             allocate_into(
-                thrusts, pilot, unit_thrusts, max_wrench, command, roll_torque, pitch_torque, forward_limit, reverse_limit
-            )
+                thrusts, pilot, unit_thrusts, max_wrench, command, roll_torque, pitch_torque, forward_limit,
+                reverse_limit,
+            )  # fmt: skip
             wrench_into(matrix, thrusts, tau)
             fossen_xfrc(qpos, qvel, xfrc, tau, current_world, current_accel_world, coefficients)
             mj_step(model, data)
