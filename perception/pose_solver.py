@@ -74,7 +74,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from diverfollow.camera import CameraIntrinsics
+from diverfollow.camera import CameraIntrinsics, project_to_pixels
 from diverfollow.geometry import FloatArray, world_to_frame
 from diverfollow.skeleton import LIMBS, NUM_JOINTS, BodyFrame, body_frame, limb_lengths
 
@@ -319,18 +319,19 @@ class PoseSolver:
         R: FloatArray,
         t: FloatArray,
     ) -> FloatArray:
-        """Reprojection error (px) of every joint under the plain pinhole formula.
+        """Reprojection error (px) of every joint under the camera's pinhole projection.
 
-        A joint behind the camera projects mirrored through the centre, as in
-        ``cv2.projectPoints``; the cheirality check, not this error, rejects such a pose.
+        A joint behind the camera is imaged mirrored through the camera centre (−P projects
+        where P would under the plain formula), as ``cv2.projectPoints`` and so the LM
+        refinement do: a pose behind the camera is then found and refused by the cheirality
+        check, not this error. A joint within 1e-6 m of the camera plane has no pixel: its
+        error is infinite.
         """
         P = points_body @ R.T + t
-        z = P[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = self.intrinsics.fx * P[:, 0] / z + self.intrinsics.cx
-            v = self.intrinsics.fy * P[:, 1] / z + self.intrinsics.cy
-            error = np.hypot(u - points_2d[:, 0], v - points_2d[:, 1])
-        return np.where(np.abs(z) > 1e-9, error, np.inf)
+        pixels = project_to_pixels(np.where(P[:, 2:3] < 0.0, -P, P), self.intrinsics)
+        with np.errstate(invalid="ignore"):
+            error = np.hypot(pixels[:, 0] - points_2d[:, 0], pixels[:, 1] - points_2d[:, 1])
+        return np.where(np.isfinite(pixels).all(axis=1), error, np.inf)
 
     def _refine_lm(
         self,
