@@ -59,27 +59,42 @@ def _nearest_existing(path: Path) -> Path:
     return probe
 
 
-def check_output_dir(path: Path | str, field: str) -> Path:
-    """Check that ``path`` is, or can be created as, a writable folder; raise :class:`OutputPathError`.
-
-    Nothing is created: the check looks at the nearest existing ancestor. ``field`` names
-    the option in the message (``--out``).
-    """
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise OutputPathError(f"{field} must be a folder, got {str(path)!r}, which is an existing file")
-    base = _nearest_existing(path)
+def _check_can_create_in(folder: Path, path: Path, field: str) -> None:
+    """Files can be created in ``folder`` or, where it does not exist yet, its nearest existing ancestor."""
+    base = _nearest_existing(folder)
     if not base.is_dir():
         raise OutputPathError(f"{field} {str(path)!r} cannot be created: {str(base)!r} is a file, not a folder")
     if not os.access(base, os.W_OK | os.X_OK):
         raise OutputPathError(f"{field} {str(path)!r} is not writable: no write permission on {str(base)!r}")
+    try:  # the permission bits do not tell for root, read-only mounts or ACLs: try it
+        with tempfile.TemporaryFile(dir=base, prefix=".write-probe-"):
+            pass
+    except OSError as error:
+        raise OutputPathError(
+            f"{field} {str(path)!r} is not writable: cannot create a file in {str(base)!r} ({error.strerror})"
+        ) from None
+
+
+def check_output_dir(path: Path | str, field: str) -> Path:
+    """Check that ``path`` is, or can be created as, a writable folder; raise :class:`OutputPathError`.
+
+    Nothing is left behind: the check creates and removes a temporary file in ``path``
+    or its nearest existing ancestor. ``field`` names the option in the message (``--out``).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"{field} must be a folder, got {str(path)!r}, which is an existing file")
+    _check_can_create_in(path, path, field)
     return path
 
 
 def check_output_file(path: Path | str, field: str) -> Path:
-    """Check that the file ``path`` can be written (created or replaced); raise :class:`OutputPathError`."""
+    """Check that the file ``path`` can be written (created or replaced); raise :class:`OutputPathError`.
+
+    Nothing is left behind (see :func:`check_output_dir`).
+    """
     path = Path(path)
     if path.is_dir():
         raise OutputPathError(f"{field} must be a file path, got {str(path)!r}, which is a folder")
-    check_output_dir(path.parent if str(path.parent) else Path("."), field)
+    _check_can_create_in(path.parent, path, field)
     return path
