@@ -571,7 +571,9 @@ class DiverMotion:
         hinges[_NECK_TWIST] = base[_NECK_TWIST] + _NECK_TURN_GAIN_S * turn_pose
 
         # Root orientation R = Rz(ψ) · Ry(β − γ) · Rz(φ + bank) as a quaternion product;
-        # banking into the turn lowers the inside shoulder.
+        # banking into the turn lowers the inside shoulder. Written out in scalars rather
+        # than through mju_mulQuat or SciPy: this runs every step, where each library call
+        # on small arrays costs about as much as the whole product.
         pitch = blended.attitude - climb
         roll = self._roll - _BANK_GAIN_S * turn_pose * math.sin(pitch)
         cz, sz = math.cos(0.5 * heading), math.sin(0.5 * heading)
