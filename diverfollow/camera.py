@@ -133,9 +133,5 @@ class CameraIntrinsics:
         P = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
         return Projection(*_project(P, self.fx, self.fy, self.cx, self.cy, self.width - 0.5, self.height - 0.5))
 
-    def normalise(self, pixels: ArrayLike) -> FloatArray:
-        """Normalised image coordinates ((u − cx)/fx, (v − cy)/fy) of pixels (…, 2)."""
-        return normalise_pixels(pixels, self)
-
     def __repr__(self) -> str:
         return f"CameraIntrinsics(width={self.width}, height={self.height}, fovy_deg={self.fovy_deg:g})"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from diverfollow import geometry as G
-from diverfollow.camera import CameraIntrinsics
+from diverfollow.camera import CameraIntrinsics, normalise_pixels
 from diverfollow.skeleton import FLIP_PERMUTATION, JOINT_NAMES, LIMBS, body_frame, limb_lengths
 
 
@@ -68,7 +68,7 @@ def test_camera_intrinsics_and_projection_round_trip():
     rng = np.random.default_rng(4)
     points = np.column_stack([rng.uniform(-2, 2, 50), rng.uniform(-1.5, 1.5, 50), rng.uniform(1, 12, 50)])
     proj = cam.project(points)
-    rays = np.column_stack([cam.normalise(proj.pixels), np.ones(50)])
+    rays = np.column_stack([normalise_pixels(proj.pixels, cam), np.ones(50)])
     assert np.allclose(rays * points[:, 2:3], points, atol=1e-9)
     behind = cam.project([[0.0, 0.0, -1.0]])
     assert not behind.in_front[0] and not behind.in_image[0]
