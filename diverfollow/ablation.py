@@ -29,9 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from diverfollow.cli import option, parse_options
-from diverfollow.io import write_atomic, write_json
+from diverfollow.cli import error_exit, option, parse_options
 from diverfollow.eval import EvalOptions, evaluate
+from diverfollow.io import check_output_dir, write_atomic, write_json
 from diverfollow.perception.metrics import format_table
 from diverfollow.perception.paper_results import TABLE7_ABLATION_OVERALL, TABLE9_AUGMENTATION_OVERALL
 from diverfollow.perception.train_lifter import TrainLifterOptions, train
@@ -138,7 +138,8 @@ def _readme(options: AblationOptions, command: str, rows: list[dict[str, Any]], 
         table,
         "```",
         "",
-        "| arm | lifter | augmentation | PnP 2D | val MPJPE (mm) | epochs | coverage | follow RMS range error (m) | lost episodes |",
+        "| arm | lifter | augmentation | PnP 2D | val MPJPE (mm) | epochs | coverage "
+        "| follow RMS range error (m) | lost episodes |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in rows:
@@ -156,14 +157,16 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     try:
         options = parse_options(AblationOptions, args, __doc__.splitlines()[0])
-    except ValueError as exc:
-        print(f"ablation: error: {exc}", file=sys.stderr)
-        return 2
+        out = check_output_dir(options.out, "--out")
+    except ValueError as error:  # a setting __post_init__ refuses, an unwritable --out
+        raise error_exit(error) from None
     command = " ".join(shlex.quote(a) for a in ["python", "-m", "diverfollow.ablation", *args])
     started = time.monotonic()
-    rows = [run_arm(options, name, command) for name in ARMS[options.table]]
+    try:
+        rows = [run_arm(options, name, command) for name in ARMS[options.table]]
+    except (ValueError, OSError) as error:  # a training setting that cannot run, weights that do not load
+        raise error_exit(error) from None
     wall = time.monotonic() - started
-    out = Path(options.out)
     write_json(out / "report.json", {"command": command, "options": dataclasses.asdict(options), "arms": rows,
                                      "wall_s": wall})  # fmt: skip
     readme = _readme(options, command, rows, wall)

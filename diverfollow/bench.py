@@ -6,9 +6,9 @@ and ``oracle_render`` to the same with the onboard camera rendered every step (n
 uses the frame yet, so rendering costs the same in each); ``render_fps`` is the onboard frame
 rate (MuJoCo render + water model) at the scenario's resolution; ``reset_ms`` the time of
 one reset (a new diver model is compiled); ``lifter_ms_per_frame`` the VideoPose5CH
-lifter at the paper's size on one thread, streaming vs recomputing the window. Step figures time ``step`` alone, resets are
-outside the clock. Every figure is the median of ``--repeats`` runs. By default the
-process is pinned to one CPU core.
+lifter at the paper's size on one thread, streaming vs recomputing the window. Step
+figures time ``step`` alone, resets are outside the clock. Every figure is the median of
+``--repeats`` runs. By default the process is pinned to one CPU core.
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ from typing import Any
 import gymnasium as gym
 
 import diverfollow  # noqa: F401  (registers the environments)
-from diverfollow.cli import option, parse_options
-from diverfollow.io import write_json
+from diverfollow.cli import error_exit, option, parse_options
 from diverfollow.config import PRESET_NAMES
 from diverfollow.envs.perception_modes import AVAILABLE_MODES
+from diverfollow.io import check_output_file, write_json
 from diverfollow.policies.scripted import ScriptedFollower
 
 
@@ -101,7 +101,9 @@ def run(options: BenchOptions) -> dict[str, Any]:
         runs = [_timed_rollout(env, options.steps, options.seed + r, render=False) for r in range(options.repeats)]
         figures["env_steps_per_s"][mode] = statistics.median(runs)
         if mode == "oracle":
-            runs = [_timed_rollout(env, options.render_steps, options.seed + r, render=True) for r in range(options.repeats)]
+            runs = [
+                _timed_rollout(env, options.render_steps, options.seed + r, render=True) for r in range(options.repeats)
+            ]
             figures["env_steps_per_s"]["oracle_render"] = statistics.median(runs)
             figures["reset_ms"] = _reset_ms(env, options.seed, 5 * options.repeats)
             scenario = env.unwrapped.scenario  # type: ignore[attr-defined]
@@ -109,7 +111,7 @@ def run(options: BenchOptions) -> dict[str, Any]:
             figures["render_fps"] = statistics.median(fps)
             figures["render_size"] = [scenario.camera.width, scenario.camera.height]
         env.close()
-    from diverfollow.perception.lifter import time_streaming_step
+    from diverfollow.perception.streaming import time_streaming_step
 
     timing = time_streaming_step(repeats=options.lifter_frames, threads=1, seed=options.seed)
     figures["lifter_ms_per_frame"] = {"stream": timing.streaming_ms, "window": timing.window_ms}
@@ -125,13 +127,21 @@ def run(options: BenchOptions) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     options = parse_options(BenchOptions, argv, __doc__.splitlines()[0])
-    if options.steps < 1 or options.render_steps < 1 or options.repeats < 1:
-        raise SystemExit("--steps, --render-steps and --repeats must be at least 1")
-    figures = run(options)
+    for name in ("steps", "render_steps", "repeats", "lifter_frames"):
+        if getattr(options, name) < 1:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be at least 1, got {getattr(options, name)}")
+    try:
+        if options.out:
+            check_output_file(options.out, "--out")
+        figures = run(options)
+    except (ValueError, OSError) as error:  # an unwritable --out, damaged shipped weights or error model
+        raise error_exit(error) from None
     print(f"\n{'figure':<28}{'median':>12}")
     for key, value in figures["env_steps_per_s"].items():
         print(f"{'env_steps_per_s.' + key:<28}{value:>12.1f}")
-    print(f"{'render_fps':<28}{figures['render_fps']:>12.1f}  ({figures['render_size'][0]}x{figures['render_size'][1]})")
+    print(
+        f"{'render_fps':<28}{figures['render_fps']:>12.1f}  ({figures['render_size'][0]}x{figures['render_size'][1]})"
+    )
     print(f"{'reset_ms':<28}{figures['reset_ms']:>12.2f}")
     for key, value in figures["lifter_ms_per_frame"].items():
         print(f"{'lifter_ms_per_frame.' + key:<28}{value:>12.2f}  (243 frames, 1024 channels, 1 thread)")

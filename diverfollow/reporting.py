@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Any
 
@@ -10,13 +11,15 @@ import numpy as np
 
 from diverfollow.camera import CameraIntrinsics
 from diverfollow.geometry import FloatArray
+from diverfollow.io import write_atomic
 
 AXIS_LENGTH_M = 0.4
 _AXIS_COLOURS = ((255, 60, 60), (60, 255, 60), (80, 140, 255))  # x red, y green, z blue (RGB)
 
 
-def draw_axes(image: np.ndarray, intrinsics: CameraIntrinsics, rotation: FloatArray, origin: FloatArray,
-              thickness: int) -> None:
+def draw_axes(
+    image: np.ndarray, intrinsics: CameraIntrinsics, rotation: FloatArray, origin: FloatArray, thickness: int
+) -> None:
     """Draw a frame's x, y, z axes (camera-frame pose) onto an RGB image in place."""
     points = np.vstack([origin, origin + AXIS_LENGTH_M * rotation.T])
     projection = intrinsics.project(points)
@@ -57,10 +60,20 @@ class VideoRecorder:
         self._writer.append_data(frame)
 
     def close(self) -> None:
+        """Finish the video and move it to :attr:`path`."""
         if self._writer is not None:
             self._writer.close()
             self._writer = None
             self._tmp.replace(self.path)
+
+    def discard(self) -> None:
+        """Drop an unfinished video (its temporary file); nothing happens once :meth:`close` has run."""
+        if self._writer is not None:
+            try:
+                self._writer.close()
+            finally:
+                self._writer = None
+                self._tmp.unlink(missing_ok=True)
 
 
 def write_plots(out: Path, log: Any, scenario: Any) -> list[Path]:
@@ -120,9 +133,9 @@ def write_plots(out: Path, log: Any, scenario: Any) -> list[Path]:
 def _save(fig: Any, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
-    tmp = path.with_name(f".{path.stem}.partial.png")
+    buffer = io.BytesIO()
     fig.tight_layout()
-    fig.savefig(tmp, dpi=110)
+    fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
-    tmp.replace(path)
+    write_atomic(path, buffer.getvalue())
     return path
