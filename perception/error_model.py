@@ -61,13 +61,33 @@ MAX_DEPTH_M = 30.0
 MIN_DEPTH_SPREAD_M = 0.5
 #: Channels of the model, with whether a single-depth fit takes them as proportional to depth.
 CHANNELS: dict[str, bool] = {"position_m": True, "rotation_rad": False, "velocity_mps": True}
+#: The largest plausible error of each channel (limit, unit): at every depth in
+#: [MIN_DEPTH_M, MAX_DEPTH_M] both the bias line b₀ + b₁·z and the spread line s₀ + s₁·z must
+#: stay within ±limit. The bounds are generous — a fit of a working stack passes them by an
+#: order of magnitude (the shipped model's largest position bias is 1.7 m and spread 2.6 m,
+#: both at 30 m; its largest rotation spread 0.2 rad) — and they keep every drawn error
+#: finite, so no coefficient that passes can turn an estimate into inf or NaN (a slope of
+#: 1e308 passed a finiteness check and did). Why each limit:
+#:
+#: * position 30 m (:data:`MAX_DEPTH_M`): an error beyond the farthest depth the model
+#:   covers is no estimate of where the diver is;
+#: * rotation π rad: a rotation-vector error beyond a half turn is the same rotation the
+#:   other way round, and a spread of π already means an orientation drawn at random;
+#: * velocity 10 m/s: ten times a diver's sprint (about 1 m/s) or the vehicle's top speed.
+CHANNEL_LIMITS: dict[str, tuple[float, str]] = {
+    "position_m": (MAX_DEPTH_M, "m"),
+    "rotation_rad": (math.pi, "rad"),
+    "velocity_mps": (10.0, "m/s"),
+}
 
 
 @dataclass(frozen=True)
 class ChannelError:
     """One 3-axis error channel at true depth z (m): e = bias + bias_slope·z + max(std + std_slope·z, 0)·η.
 
-    η is a unit AR(1) process with lag-1 coefficient ``ar``; ``*_slope`` are per metre of depth.
+    η is a unit AR(1) process with lag-1 coefficient ``ar`` in (−1, 1) (a stationary
+    process; a fit gives [0, 0.999]); ``*_slope`` are per metre of depth. Units are the
+    channel's (:data:`CHANNEL_LIMITS`); :meth:`check_magnitudes` bounds the lines.
     """
 
     bias: tuple[float, float, float]
@@ -79,7 +99,9 @@ class ChannelError:
     def __post_init__(self) -> None:
         for name in ("bias", "std", "ar", "bias_slope", "std_slope"):
             values = getattr(self, name)
-            if len(values) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+            if len(values) != 3 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values
+            ):
                 raise ValueError(f"error channel {name} must be three finite numbers, got {values!r}")
         for axis, s0, s1 in zip("xyz", self.std, self.std_slope):
             if s0 + s1 * MIN_DEPTH_M < 0.0 and s0 + s1 * MAX_DEPTH_M < 0.0:
@@ -87,8 +109,25 @@ class ChannelError:
                     f"error channel spread std + std_slope·z of axis {axis} must be >= 0 somewhere in "
                     f"[{MIN_DEPTH_M}, {MAX_DEPTH_M}] m, got std {s0!r}, std_slope {s1!r}"
                 )
-        if not all(0.0 <= a < 1.0 for a in self.ar):
-            raise ValueError(f"error channel ar must be in [0, 1), got {self.ar!r}")
+        if not all(-1.0 < a < 1.0 for a in self.ar):
+            raise ValueError(
+                f"error channel ar must be in (-1, 1) (the lag-1 correlation of a stationary AR(1)), got {self.ar!r}"
+            )
+
+    def check_magnitudes(self, limit: float, unit: str) -> None:
+        """ValueError unless the bias and the spread lines stay within ±``limit`` (``unit``) over
+        depths [:data:`MIN_DEPTH_M`, :data:`MAX_DEPTH_M`] m, naming the axis, the fields and values."""
+        for axis in range(3):
+            for line, intercept, slope in (("bias", self.bias, self.bias_slope), ("std", self.std, self.std_slope)):
+                b0, b1 = intercept[axis], slope[axis]
+                # An affine line takes its extremes at the ends of the depth range.
+                worst = max(abs(b0 + b1 * MIN_DEPTH_M), abs(b0 + b1 * MAX_DEPTH_M))
+                if not worst <= limit:
+                    raise ValueError(
+                        f"error channel {line} + {line}_slope·z of axis {'xyz'[axis]} must stay within "
+                        f"±{limit:g} {unit} over depths [{MIN_DEPTH_M:g}, {MAX_DEPTH_M:g}] m, got {line} {b0!r}, "
+                        f"{line}_slope {b1!r} {unit}/m (reaching {worst:.3g} {unit})"
+                    )
 
 
 @dataclass(frozen=True)
@@ -104,6 +143,14 @@ class PerceptionErrorModel:
     source: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        for name, (limit, unit) in CHANNEL_LIMITS.items():
+            channel = getattr(self, name)
+            if not isinstance(channel, ChannelError):
+                raise ValueError(f"error model {name} must be a ChannelError, got {type(channel).__name__}")  # noqa: TRY004 (one error type for every bad field)
+            try:
+                channel.check_magnitudes(limit, unit)
+            except ValueError as exc:
+                raise ValueError(f"error model {name}: {exc}") from None
         for name in ("miss_after_hit", "hit_after_miss"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 1.0):
@@ -132,10 +179,7 @@ class PerceptionErrorModel:
             found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
             raise ValueError(f"error model {where!r}: expected format {ERROR_MODEL_FORMAT!r}, found {found!r}")
         try:
-            channels = {
-                name: ChannelError(**{k: tuple(v) for k, v in payload[name].items()})
-                for name in CHANNELS
-            }
+            channels = {name: _load_channel(name, payload[name]) for name in CHANNELS}
             return cls(
                 **channels,
                 miss_after_hit=float(payload["miss_after_hit"]),
@@ -185,6 +229,14 @@ Depths of the fit: {src.get("depth_range_m", "?")} m.
 Missed estimates: P(miss | estimate) = {self.miss_after_hit:.4f}, P(estimate | miss) = {self.hit_after_miss:.4f}
 (stationary coverage {self.hit_after_miss / (self.hit_after_miss + self.miss_after_hit):.3f}).
 {fitted_to}"""
+
+
+def _load_channel(name: str, fields: dict[str, Any]) -> ChannelError:
+    """The :class:`ChannelError` of a file's channel ``name``; its ValueErrors name the channel."""
+    try:
+        return ChannelError(**{k: tuple(v) for k, v in fields.items()})
+    except ValueError as exc:
+        raise ValueError(f"{name}: {exc}") from None
 
 
 class NoisyPose(NamedTuple):

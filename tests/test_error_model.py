@@ -1,5 +1,7 @@
-"""The noise mode's error model: fitting recovers known parameters, files round-trip, bad files fail clearly."""
+"""The noise mode's error model: fitting recovers known parameters, files round-trip, bad files fail clearly,
+and coefficients outside physically plausible ranges are refused, so no model that loads can give a non-finite pose."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -7,7 +9,10 @@ import pytest
 
 from diverfollow.geometry import mat_from_euler, rotation_angle
 from diverfollow.perception.error_model import (
+    CHANNEL_LIMITS,
     DEFAULT_ERROR_MODEL,
+    MAX_DEPTH_M,
+    MIN_DEPTH_M,
     ChannelError,
     EpisodeErrors,
     PerceptionErrorModel,
@@ -120,7 +125,7 @@ def test_files_round_trip_and_bad_files_fail_clearly(tmp_path):
     payload = json.loads(path.read_text())
     payload["rotation_rad"]["ar"] = [0.5, 1.5, 0.5]
     (tmp_path / "bad.json").write_text(json.dumps(payload))
-    with pytest.raises(ValueError, match=r"bad.json.*ar must be in \[0, 1\)"):
+    with pytest.raises(ValueError, match=r"bad.json': rotation_rad: error channel ar must be in \(-1, 1\)"):
         PerceptionErrorModel.load(tmp_path / "bad.json")
     with pytest.raises(ValueError, match="no such file"):
         PerceptionErrorModel.load(tmp_path / "missing.json")
@@ -132,3 +137,53 @@ def test_the_shipped_model_loads_and_names_its_lifter():
     model = PerceptionErrorModel.load(DEFAULT_ERROR_MODEL)
     assert model.camera_rate_hz == 10.0
     assert model.source["lifter_weights"].endswith(".pt") and model.source["measured_frames"] >= 1000
+    # Every channel of the shipped model lies well inside the plausible ranges.
+    for name, (limit, _) in CHANNEL_LIMITS.items():
+        for depth in (MIN_DEPTH_M, MAX_DEPTH_M):
+            bias, std = channel_at(getattr(model, name), depth)
+            assert np.abs(bias).max() < 0.5 * limit and std.max() < 0.5 * limit, (name, depth)
+
+
+def with_channel(model, name, **fields):
+    """``model`` with some fields of channel ``name`` replaced (validation runs again)."""
+    return dataclasses.replace(model, **{name: dataclasses.replace(getattr(model, name), **fields)})
+
+
+@pytest.mark.parametrize(
+    ("name", "fields", "message"),
+    [
+        # The slope that once passed validation and made the env return NaN.
+        ("position_m", {"bias_slope": (0.0, 0.0, 1e308)}, r"position_m: .*bias \+ bias_slope·z of axis z must stay within ±30 m"),
+        ("position_m", {"std_slope": (2.0, 0.0, 0.0)}, r"position_m: .*std \+ std_slope·z of axis x .*reaching 60 m\)"),
+        ("position_m", {"bias": (0.0, -31.0, 0.0)}, r"axis y must stay within ±30 m.*got bias -31\.0"),
+        ("rotation_rad", {"std": (0.1, 3.5, 0.1)}, r"rotation_rad: .*within ±3\.14159 rad"),
+        ("rotation_rad", {"bias_slope": (0.0, 0.0, 0.2)}, r"rotation_rad: .*bias_slope 0\.2 rad/m"),
+        ("velocity_mps", {"std": (0.0, 0.0, 1.0), "std_slope": (0.0, 0.0, -0.5)}, r"velocity_mps: .*within ±10 m/s.*reaching 14 m/s"),
+        ("velocity_mps", {"ar": (0.5, -1.0, 0.5)}, r"ar must be in \(-1, 1\)"),
+        ("position_m", {"ar": (0.5, 0.5, 1.0)}, r"ar must be in \(-1, 1\)"),
+        ("rotation_rad", {"bias": (0.0, float("nan"), 0.0)}, r"bias must be three finite numbers"),
+    ],
+)
+def test_implausible_coefficients_are_refused_naming_field_value_and_range(name, fields, message):
+    with pytest.raises(ValueError, match=message):
+        with_channel(TRUE_MODEL, name, **fields)
+
+
+def test_a_negative_lag1_correlation_is_a_valid_stationary_model():
+    model = with_channel(TRUE_MODEL, "velocity_mps", ar=(-0.6, 0.0, 0.6))
+    stream = model.stream(np.random.default_rng(5))
+    errors = np.array([stream(np.array([0.0, 0.0, 5.0]), np.eye(3), np.zeros(3)).velocity for _ in range(4000)])
+    lag1 = [np.corrcoef(errors[1:, a], errors[:-1, a])[0, 1] for a in range(3)]
+    np.testing.assert_allclose(lag1, [-0.6, 0.0, 0.6], atol=0.05)
+    _, std = channel_at(model.velocity_mps, 5.0)
+    np.testing.assert_allclose(errors.std(axis=0), std, rtol=0.1)
+
+
+def test_a_file_with_an_implausible_slope_fails_to_load_naming_the_file(tmp_path):
+    path = tmp_path / "model.json"
+    TRUE_MODEL.save(path)
+    payload = json.loads(path.read_text())
+    payload["position_m"]["bias_slope"] = [0.0, 0.0, 1e308]
+    path.write_text(json.dumps(payload))
+    with pytest.raises(ValueError, match=r"model.json.*position_m: .*bias_slope 1e\+308 m/m \(reaching inf m\)"):
+        PerceptionErrorModel.load(path)
