@@ -194,6 +194,15 @@ class DiverBody:
         """Distance (m) between the hip joint centres (the LHip and RHip keypoints)."""
         return self.hip_width_m - 2.0 * self.thigh_radius_m
 
+    @property
+    def stature_m(self) -> float:
+        """Standing height (m) of this body, sole to crown: the sum of its drawn segments.
+
+        ``height_m`` is the nominal height the proportions were drawn from; with
+        per-diver variation the body itself is up to a few percent taller or shorter.
+        """
+        return self.ankle_height_m + self.shank_m + self.thigh_m + self.torso_m + self.neck_m + self.head_m
+
     def limb_lengths(self) -> FloatArray:
         """(8,) true limb lengths (m) in :data:`diverfollow.skeleton.LIMBS` order.
 

@@ -353,7 +353,8 @@ class World:
 
     @property
     def diver_height_m(self) -> float:
-        return self._diver.body.height_m
+        """This episode's diver's actual body height (m, sole to crown), not the scenario's nominal one."""
+        return self._diver.body.stature_m
 
     def camera_pose_world(self) -> Pose:
         """Onboard camera in the world: R_world_cam (OpenCV axes) and its position."""
