@@ -141,4 +141,6 @@ def test_scripted_follower_keeps_the_standoff():
         obs, _, terminated, truncated, info = env.step(policy(obs))
         errors.append(info["range_error_m"])
         assert not terminated, info
-    assert np.sqrt(np.mean(np.square(errors))) < 0.5
+    # Measured 0.112 m RMS on this seed over these 300 steps (README: 0.089 m over 10 full
+    # episodes on medium); the bound is that plus 20 %, so a real regression crosses it.
+    assert np.sqrt(np.mean(np.square(errors))) < 0.135
