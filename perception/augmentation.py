@@ -27,9 +27,12 @@ import math
 from collections.abc import Sequence
 from dataclasses import replace
 
+from typing import NamedTuple
+
 import numpy as np
 from numpy.typing import ArrayLike
 
+from diverfollow.camera import normalise_pixels, pixels_from_normalised
 from diverfollow.geometry import FloatArray, rot_z
 from diverfollow.perception.sequences import CameraSequence
 from diverfollow.skeleton import FLIP_PERMUTATION, NUM_JOINTS
@@ -56,6 +59,15 @@ def _check_pair(joints_3d: ArrayLike, keypoints_2d: ArrayLike) -> tuple[FloatArr
     if k.shape != P.shape[:2] + (2,):
         raise ValueError(f"keypoints_2d must have shape {P.shape[:2] + (2,)} to match joints_3d, got {k.shape}")
     return P, k
+
+
+class _Pinhole(NamedTuple):
+    """A :class:`~diverfollow.camera.PinholeCamera` from a principal point and focal lengths (px)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
 
 
 def _check_point(name: str, value: ArrayLike, positive: bool = False) -> FloatArray:
@@ -183,8 +195,8 @@ def angle_augment(
     R2 = rot_z(theta_rad)[:2, :2]
     P_new = P.copy()
     P_new[..., :2] = P[..., :2] @ R2.T
-    normalised = (k - c) / f
-    return P_new, c + (normalised @ R2.T) * f
+    camera = _Pinhole(float(f[0]), float(f[1]), float(c[0]), float(c[1]))
+    return P_new, pixels_from_normalised(normalise_pixels(k, camera) @ R2.T, camera)
 
 
 def sample_angle(rng: np.random.Generator, phi_step_deg: float = 30.0, jitter_deg: float = 5.0) -> float:
