@@ -7,7 +7,7 @@ __version__ = "0.1.0"
 register(
     id="diverfollow/Follow-v0",
     entry_point="diverfollow.envs.follow:FollowEnv",
-    # The default scenario's 60 s at 10 Hz; pass scenario.max_episode_steps to
-    # gymnasium.make when a scenario changes the duration or the control rate.
-    max_episode_steps=600,
+    # No TimeLimit here: the env truncates itself after its scenario's
+    # episode.duration_s (scenario.max_episode_steps), whatever the rate.
+    max_episode_steps=None,
 )

@@ -8,12 +8,19 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.error import ResetNeeded
 
 from diverfollow.config import Scenario, make_scenario, with_overrides
 from diverfollow.geometry import FloatArray, rotation_angle
 from diverfollow.skeleton import SPINE
 from diverfollow.world.world import CHASE_CAMERA, CHASE_SIZE, ONBOARD_CAMERA, World
-from diverfollow.envs.observation import OBSERVATION_HIGH, OBSERVATION_LOW, OBSERVATION_SIZE, build_observation
+from diverfollow.envs.observation import (
+    OBSERVATION_FIELDS,
+    OBSERVATION_HIGH,
+    OBSERVATION_LOW,
+    OBSERVATION_SIZE,
+    build_observation,
+)
 from diverfollow.envs.perception_modes import (
     MIN_VISIBLE_JOINTS,
     DiverEstimate,
@@ -35,6 +42,17 @@ class Truth(NamedTuple):
     joints_in_image: int
 
 
+#: The keys ``reset(options=...)`` accepts (none yet: every episode setting is a scenario key).
+RESET_OPTIONS: tuple[str, ...] = ()
+
+
+def _is_finite(estimate: DiverEstimate) -> bool:
+    return bool(
+        np.isfinite(estimate.position).all() and np.isfinite(estimate.rotation).all()
+        and np.isfinite(estimate.velocity).all() and math.isfinite(estimate.age_s)
+    )  # fmt: skip
+
+
 class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     """Follow a swimming diver at a standoff, seeing it through the onboard camera.
 
@@ -48,6 +66,9 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     true 2D joints through a detector-noise model; ``noise`` draws the stack's errors from
     a model fitted to measured ``synthetic`` errors (:mod:`diverfollow.envs.perception_modes`).
     The estimate is refreshed once per camera frame (``info["camera_frame"]``). Ground truth and estimation errors go to ``info`` only.
+    An estimate with a non-finite entry (NaN or inf, from any mode) is treated as no
+    estimate: ``estimate_valid`` is 0, the last finite estimate is held with its age, and
+    ``info["estimate_nonfinite"]`` is set on that step; the observation is always finite.
 
     ## Action space
     ``Box(-1, 1, (4,), float32)``: normalised body command (surge, sway, heave, yaw),
@@ -70,14 +91,21 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Starting state
     A new diver (height ± proportion variation), depth and heading are drawn; the AUV
-    starts at the follow goal (standoff behind the diver) plus ``follow.start_jitter_m``
-    noise, facing the diver, at rest.
+    starts level and at rest, facing the diver, with its onboard camera at the follow goal
+    (:meth:`~diverfollow.world.world.World.follow_goal_world`: ``follow.standoff_m`` from the
+    Spine joint, where the range is measured, ``follow.vertical_offset_m`` above it, at
+    ``follow.bearing_deg`` around the diver's heading) plus Gaussian noise of
+    ``follow.start_jitter_m`` (m, per axis). ``reset(options=...)`` accepts no keys
+    (:data:`RESET_OPTIONS`); an unknown key is a ``ValueError``.
 
     ## Episode end
     ``terminated`` when the AUV hits the diver, the seafloor or the surface, or has had no
-    valid estimate for ``follow.lost_timeout_s``. Truncation comes from the ``TimeLimit``
-    of the registration (``max_episode_steps``; pass ``scenario.max_episode_steps`` to
-    ``gymnasium.make`` when you change ``episode.duration_s`` or ``episode.control_hz``).
+    valid estimate for ``follow.lost_timeout_s``. ``truncated`` at the time limit, which the
+    env keeps itself: after ``scenario.max_episode_steps`` steps, ``episode.duration_s`` ×
+    ``episode.control_hz`` rounded up (600 for the presets: 60 s at 10 Hz). The registration
+    has no ``max_episode_steps``, so the limit follows the scenario; pass one to
+    ``gymnasium.make`` only for a shorter ``TimeLimit``. Stepping before :meth:`reset`
+    raises :class:`gymnasium.error.ResetNeeded`.
 
     ## Arguments
     ``perception`` ("oracle", "synthetic", "noise", or a configured
@@ -89,7 +117,8 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     (``gymnasium.make(..., overrides={"diver.height_m": 1.8})``).
 
     ## Version history
-    * v0: first release.
+    * v0: first release (before its first tagged release: the camera, not the centre of
+      gravity, starts at the goal; the time limit follows ``episode.duration_s``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -130,43 +159,57 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
         self._renderer: Any = None
         self._image_model: Any = None
         self._estimate: DiverEstimate | None = None
+        self._last_finite: DiverEstimate | None = None
+        self._last_finite_time = 0.0
         self._steps = 0
         self._image_rng = np.random.default_rng(0)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        unknown = sorted(set(options or {}) - set(RESET_OPTIONS))
+        if unknown:
+            raise ValueError(
+                f"reset(options=...) got unknown key(s) {', '.join(map(repr, unknown))}; accepted keys: "
+                f"{', '.join(RESET_OPTIONS) or 'none'} (episode settings are scenario keys, set at gymnasium.make)"
+            )
         super().reset(seed=seed)
         world_seed, perception_seed, image_seed = np.random.SeedSequence(int(self.np_random.integers(2**63))).spawn(3)
         self._image_rng = np.random.default_rng(image_seed)
         self.world.reset(np.random.default_rng(world_seed))
         self.perception.reset(self.world, np.random.default_rng(perception_seed))
         self._steps = 0
-        self._estimate = self.perception.update(self.world, self._frame_for_perception())
+        self._last_finite, self._last_finite_time = None, self.world.time
+        estimate, nonfinite = self._perceive()
         truth = self._truth()
-        info = self._info(truth, {}, False, None)
+        info = self._info(estimate, truth, {}, False, None)
         info["camera_frame"] = True
-        return self._get_obs(self._estimate), info
+        info["estimate_nonfinite"] = nonfinite
+        return self._get_obs(estimate), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if self._estimate is None:
+            raise ResetNeeded("call reset() before step(): the episode has not started")
         command, action_invalid = self._sanitise(action)
         self.world.step(command)
         self._steps += 1
         camera_frame = self._steps % self._frames_per_image == 0
+        nonfinite = False
         if camera_frame:
-            self._estimate = self.perception.update(self.world, self._frame_for_perception())
+            estimate, nonfinite = self._perceive()
         else:
-            assert self._estimate is not None
-            self._estimate = self._estimate._replace(valid=False, age_s=self._estimate.age_s + self.world.dt)
-        observation = self._get_obs(self._estimate)
+            estimate = self._estimate = self._estimate._replace(valid=False, age_s=self._estimate.age_s + self.world.dt)
+        observation = self._get_obs(estimate)
         truth = self._truth()
         reward, terms = self._get_rew(truth, command)
         collision = self.world.collision()
-        lost = self._estimate.age_s > self.scenario.follow.lost_timeout_s
+        lost = estimate.age_s > self.scenario.follow.lost_timeout_s
         terminated = collision is not None or lost
-        info = self._info(truth, terms, action_invalid, collision)
+        truncated = self._steps >= self.scenario.max_episode_steps
+        info = self._info(estimate, truth, terms, action_invalid, collision)
         info["lost"] = lost
         info["camera_frame"] = camera_frame
-        return observation, reward, terminated, False, info
+        info["estimate_nonfinite"] = nonfinite
+        return observation, reward, terminated, truncated, info
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
@@ -207,9 +250,28 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     def _frame_for_perception(self) -> np.ndarray | None:
         return self.render_camera(ONBOARD_CAMERA) if self.perception.needs_frame else None
 
+    def _perceive(self) -> tuple[DiverEstimate, bool]:
+        """This camera frame's estimate, and whether the mode's answer was non-finite.
+
+        A non-finite answer becomes an invalid estimate: the last finite one, held, with its
+        age counted from that estimate's measurement (or from the reset if there was none).
+        """
+        estimate = self.perception.update(self.world, self._frame_for_perception())
+        nonfinite = not _is_finite(estimate)
+        if nonfinite:
+            age = self.world.time - self._last_finite_time
+            if self._last_finite is None:
+                estimate = DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, age)
+            else:
+                estimate = self._last_finite._replace(valid=False, age_s=self._last_finite.age_s + age)
+        else:
+            self._last_finite, self._last_finite_time = estimate, self.world.time
+        self._estimate = estimate
+        return estimate, nonfinite
+
     def _get_obs(self, estimate: DiverEstimate) -> np.ndarray:
         v_body, w_body = self.world.auv_velocity_body()
-        return build_observation(
+        observation = build_observation(
             np.empty(OBSERVATION_SIZE, dtype=np.float32),
             self._R_body_cam,
             self._p_body_cam,
@@ -223,6 +285,13 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
             self.world.auv_depth(),
             self.world.auv_pose_world().rotation,
         )
+        if not np.isfinite(observation).all():  # the estimate is finite here: the vehicle's state is not
+            bad = [name for name, part in OBSERVATION_FIELDS.items() if not np.isfinite(observation[part]).all()]
+            raise RuntimeError(
+                f"the vehicle's simulated state became non-finite at t = {self.world.time:.2f} s "
+                f"(observation fields {', '.join(bad)}); the physics diverged"
+            )
+        return observation
 
     def _truth(self) -> Truth:
         pose = self.world.diver_pose_camera()
@@ -248,9 +317,9 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
             self.reward_weights,
         )
 
-    def _info(self, truth: Truth, terms: dict[str, float], action_invalid: bool, collision: str | None) -> dict:
-        estimate = self._estimate
-        assert estimate is not None
+    def _info(
+        self, estimate: DiverEstimate, truth: Truth, terms: dict[str, float], action_invalid: bool, collision: str | None
+    ) -> dict:
         return {
             "time_s": self.world.time,
             "reward_terms": terms,

@@ -24,7 +24,7 @@ from numba import njit
 
 from diverfollow.camera import CameraIntrinsics, Projection, _project
 from diverfollow.config import SUIT_COLOURS, Scenario
-from diverfollow.geometry import FloatArray, cross3, opencv_camera_rotation, quat_to_mat
+from diverfollow.geometry import FloatArray, cross3, opencv_camera_rotation, quat_to_mat, rot_z
 from diverfollow.skeleton import NUM_JOINTS, SPINE, BodyFrame, _body_axes, body_frame
 from diverfollow.world.auv import AUVParams, Hydrodynamics, auv_body_xml, auv_default_classes_xml
 from diverfollow.world.diver import DiverAppearance, DiverBody, DiverKinematics
@@ -239,10 +239,11 @@ class World:
         f = s.follow
         goal = self.follow_goal_world()
         jitter = rng.normal(0.0, f.start_jitter_m, size=3) if f.start_jitter_m > 0 else np.zeros(3)
-        start = goal + jitter
-        to_diver = self._diver.joints_world()[SPINE] - start
+        camera_start = goal + jitter
+        to_diver = self._diver.joints_world()[SPINE] - camera_start
         yaw = math.atan2(to_diver[1], to_diver[0])
-        self.physics_data.qpos[0:3] = start
+        # Level and facing the diver; the CG sits behind the camera by the mount offset.
+        self.physics_data.qpos[0:3] = camera_start - rot_z(yaw) @ self._camera_mount.translation
         self.physics_data.qpos[3:7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
         self._copy_vehicle_state()
         self.time = 0.0
@@ -251,12 +252,19 @@ class World:
         self._refresh_truth()
 
     def follow_goal_world(self) -> FloatArray:
-        """Where the AUV should be: ``standoff`` from the diver's Spine joint at ``bearing`` around its heading."""
+        """Where the onboard camera should be (world frame, m), as the env's range is measured.
+
+        At ``follow.bearing_deg`` around the diver's heading, ``follow.vertical_offset_m`` above
+        its Spine joint and ``follow.standoff_m`` from it along the sight line: the horizontal
+        leg is √(standoff² − offset²), at least 0.5 m. :meth:`reset` puts the camera (not the
+        centre of gravity) there, plus ``follow.start_jitter_m``.
+        """
         assert self.motion is not None, "reset() first"
         f = self.scenario.follow
         angle = self.motion.heading_rad + math.radians(f.bearing_deg)
         spine = self._diver.joints_world()[SPINE]
-        return spine + np.array([f.standoff_m * math.cos(angle), f.standoff_m * math.sin(angle), f.vertical_offset_m])
+        horizontal = math.sqrt(max(f.standoff_m**2 - f.vertical_offset_m**2, 0.25))
+        return spine + np.array([horizontal * math.cos(angle), horizontal * math.sin(angle), f.vertical_offset_m])
 
     def _current_at(self, t: float) -> FloatArray:
         """Water current (m/s, world frame) at time ``t``: a constant flow plus a slow seeded variation."""
