@@ -49,11 +49,18 @@ _FIELD_BOUNDS: dict[str, tuple[float, float]] = {
     "auv_depth": (-5.0, 250.0),
     "auv_roll_pitch": (-math.pi, math.pi),
 }
-OBSERVATION_LOW = np.zeros(OBSERVATION_SIZE, dtype=np.float32)
-OBSERVATION_HIGH = np.zeros(OBSERVATION_SIZE, dtype=np.float32)
-for _name, (_low, _high) in _FIELD_BOUNDS.items():
-    OBSERVATION_LOW[OBSERVATION_FIELDS[_name]] = _low
-    OBSERVATION_HIGH[OBSERVATION_FIELDS[_name]] = _high
+
+
+def _bounds_array(side: int) -> np.ndarray:
+    """The lower (``side`` 0) or upper (1) bound of every observation entry, float32."""
+    bounds = np.zeros(OBSERVATION_SIZE, dtype=np.float32)
+    for name, limits in _FIELD_BOUNDS.items():
+        bounds[OBSERVATION_FIELDS[name]] = limits[side]
+    return bounds
+
+
+OBSERVATION_LOW = _bounds_array(0)
+OBSERVATION_HIGH = _bounds_array(1)
 
 
 def observation_field(observation: np.ndarray, name: str) -> np.ndarray:

@@ -205,7 +205,8 @@ class SyntheticPerception:
         self.last_step = None
 
     def update(self, world: World, frame: np.ndarray | None) -> DiverEstimate:
-        assert self.pipeline is not None and self._noise is not None, "reset() first"
+        if self.pipeline is None or self._noise is None:
+            raise RuntimeError("SyntheticPerception.update() before reset(): call reset(world, rng) first")
         truth = world.diver_keypoints_2d()
         intrinsics = world.intrinsics
         detected = self._noise(truth.pixels, (intrinsics.width, intrinsics.height), truth.occluded)
