@@ -13,15 +13,15 @@ import math
 from collections.abc import Mapping
 
 import numpy as np
+from numpy.typing import ArrayLike
+from scipy.spatial.transform import Rotation
+
+from diverfollow.geometry import FloatArray, rotation_angle
 from diverfollow.perception.paper_results import (
     RANGE_BANDS_M,
     TABLE2_KEYS,
     TABLE2_VIDEOPOSE5CH,
 )
-from numpy.typing import ArrayLike
-from scipy.spatial.transform import Rotation
-
-from diverfollow.geometry import FloatArray, rotation_angle
 from diverfollow.skeleton import NUM_JOINTS
 
 __all__ = [
@@ -183,7 +183,7 @@ def add_accuracy(add: ArrayLike, body_height: ArrayLike, fraction: float = 0.5) 
         raise ValueError(
             f"body_height must be a finite length > 0 in metres, one or one per frame ({a.size}), got {body_height!r}"
         )
-    if not (0 < fraction):
+    if not (fraction > 0):
         raise ValueError(f"fraction must be > 0, got {fraction!r}")
     return float(np.mean(a < fraction * h))
 
@@ -277,7 +277,7 @@ def pose_error_table(
     for band in BANDS:
         mask = np.ones(len(t), dtype=bool) if band == "overall" else bands == band
         if not mask.any():
-            table[band] = {key: math.nan for key in TABLE2_KEYS}
+            table[band] = dict.fromkeys(TABLE2_KEYS, math.nan)
             continue
         row = {key: float(np.mean(values[mask])) for key, values in per_frame.items()}
         heights = np.asarray(body_height, dtype=np.float64)

@@ -4,6 +4,9 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
+from diverfollow.geometry import mat_from_euler, rot_x, rot_y, rot_z
 from diverfollow.perception import metrics as M
 from diverfollow.perception.paper_results import (
     RANGE_BANDS_M,
@@ -12,10 +15,6 @@ from diverfollow.perception.paper_results import (
     TABLE7_ABLATION_OVERALL,
     TABLE9_AUGMENTATION_OVERALL,
 )
-
-from scipy.spatial.transform import Rotation
-
-from diverfollow.geometry import mat_from_euler, rot_x, rot_y, rot_z
 
 
 def skeleton(rng=None):
@@ -111,7 +110,8 @@ def test_add_metric_invariant_cases():
     # Per-frame skeletons and one shared skeleton agree.
     Rs, ts = np.stack([R, G]), np.stack([t, t])
     R_hats, t_hats = np.stack([R_hat, G @ rot_x(0.1)]), np.stack([t_hat, t])
-    np.testing.assert_allclose(M.add_metric(P, Rs, ts, R_hats, t_hats), M.add_metric(np.stack([P, P]), Rs, ts, R_hats, t_hats))
+    per_frame = M.add_metric(np.stack([P, P]), Rs, ts, R_hats, t_hats)
+    np.testing.assert_allclose(M.add_metric(P, Rs, ts, R_hats, t_hats), per_frame)
     # Rotating a single joint at the origin changes nothing; one at 1 m by 180° moves it 2 m.
     P1 = np.zeros((16, 3))
     P1[0] = [1.0, 0.0, 0.0]
@@ -153,7 +153,8 @@ def test_pose_error_table_keys_bands_and_units():
     assert table["medium"]["rte"] == pytest.approx(0.02)
     assert table["overall"]["trans_err_cm"] == pytest.approx(10.0)
     assert table["overall"]["orient_err_deg"] == pytest.approx(90.0)
-    assert [table["overall"][f"{k}_err_deg"] for k in ("roll", "pitch", "yaw")] == pytest.approx([90.0, 0.0, 0.0], abs=1e-9)
+    per_axis = [table["overall"][f"{axis}_err_deg"] for axis in ("roll", "pitch", "yaw")]
+    assert per_axis == pytest.approx([90.0, 0.0, 0.0], abs=1e-9)
     assert table["overall"]["rte"] == pytest.approx(np.mean([0.1 / r for r in ranges]))
     add = M.add_metric(P, R, t, R_hat, t_hat)
     assert table["overall"]["add_0_5"] == pytest.approx(np.mean(add < 0.9))
