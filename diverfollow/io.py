@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 
 class OutputPathError(ValueError):
@@ -98,3 +102,58 @@ def check_output_file(path: Path | str, field: str) -> Path:
         raise OutputPathError(f"{field} must be a file path, got {str(path)!r}, which is a folder")
     _check_can_create_in(path.parent, path, field)
     return path
+
+
+#: The only globals a pickled numpy object array of dicts and arrays needs (both numpy
+#: module layouts: ``numpy.core`` before 2.0, ``numpy._core`` after).
+_NUMPY_PICKLE_GLOBALS: frozenset[tuple[str, str]] = frozenset(
+    {(module, name) for module in ("numpy.core.multiarray", "numpy._core.multiarray")
+     for name in ("_reconstruct", "scalar")}
+    | {("numpy", "ndarray"), ("numpy", "dtype"), ("collections", "OrderedDict"),
+       ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer")}
+)
+
+
+class _NumpyOnlyUnpickler(pickle.Unpickler):
+    """An unpickler that builds numpy arrays, dicts, lists and scalars, and refuses every other global."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _NUMPY_PICKLE_GLOBALS:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"refused: the file asks for the Python object {module}.{name}")
+
+
+def load_npz_object(path: Path | str, key: str, *, missing_ok: bool = False) -> Any:
+    """The pickled object stored under ``key`` in the ``.npz`` file ``path``, unpickled safely.
+
+    ``numpy.load(..., allow_pickle=True)`` runs whatever a crafted file asks for; this reads
+    the member's ``.npy`` header with numpy and unpickles its body with an unpickler that
+    admits only numpy arrays, dtypes and plain containers (the payload of files such as
+    VideoPose3D's ``data_3d_h36m.npz``). Returns a 0-d object array's item, else the array;
+    ``None`` for a missing ``key`` when ``missing_ok``. Raises ``ValueError`` naming the file
+    and the problem.
+    """
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = {name.removesuffix(".npy"): name for name in archive.namelist()}
+            if key not in members:
+                if missing_ok:
+                    return None
+                raise ValueError(f"{str(path)!r} has no key {key!r} (keys: {sorted(members)})")
+            with archive.open(members[key]) as handle:
+                version = np.lib.format.read_magic(handle)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read_header(handle)
+                if not dtype.hasobject:
+                    array = np.lib.format.read_array(archive.open(members[key]), allow_pickle=False)
+                else:
+                    array = _NumpyOnlyUnpickler(handle).load()
+    except (OSError, zipfile.BadZipFile, EOFError, pickle.UnpicklingError, AttributeError, ImportError) as exc:
+        raise ValueError(f"{str(path)!r}: not a readable .npz file ({exc})") from None
+    if not isinstance(array, np.ndarray):
+        raise ValueError(f"{str(path)!r}: member {key!r} is not an array")
+    if dtype.hasobject and array.shape != shape:
+        array = array.reshape(shape)
+    return array.item() if array.dtype.hasobject and array.shape == () else array

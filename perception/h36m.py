@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike
 
 from diverfollow.camera import project_to_pixels
 from diverfollow.geometry import FloatArray, quat_to_mat
+from diverfollow.io import load_npz_object
 from diverfollow.perception.sequences import CameraSequence
 
 __all__ = [
@@ -47,19 +48,18 @@ H36M_32_TO_17: tuple[int, ...] = (0, 1, 2, 3, 6, 7, 8, 12, 13, 14, 15, 17, 18, 1
 H36M_17_TO_16: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7, 8, 10, 11, 12, 13, 14, 15, 16)
 
 
-def _load_npz_dict(path: str | Path, key: str) -> tuple[Mapping[str, Mapping[str, object]], np.lib.npyio.NpzFile]:
+def _load_npz_dict(path: str | Path, key: str) -> Mapping[str, Mapping[str, object]]:
+    """The dict ``subject → action → data`` under ``key`` of a VideoPose3D ``.npz`` (read safely)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"path_npz: no such file {str(path)!r}")
-    archive = np.load(path, allow_pickle=True)
-    if key not in archive.files:
-        raise ValueError(
-            f"path_npz: {str(path)!r} has no key {key!r} (keys: {archive.files}); is it a VideoPose3D file?"
-        )
-    data = archive[key].item()
+    try:
+        data = load_npz_object(path, key)
+    except ValueError as exc:
+        raise ValueError(f"path_npz: {exc}; is it a VideoPose3D file?") from None
     if not isinstance(data, Mapping):
         raise ValueError(f"path_npz: {key!r} in {str(path)!r} must hold a dict subject → action → data")  # noqa: TRY004 (a bad file, not a bad type)
-    return data, archive
+    return data
 
 
 def load_h36m_3d(path_npz: str | Path) -> dict[str, dict[str, FloatArray]]:
@@ -70,7 +70,7 @@ def load_h36m_3d(path_npz: str | Path) -> dict[str, dict[str, FloatArray]]:
     :data:`H36M_32_TO_17` are kept, then the 16 of :data:`H36M_17_TO_16`. Already-17-joint
     arrays are accepted too. Use :meth:`H36MCamera.world_to_camera` for camera frames.
     """
-    data, _ = _load_npz_dict(path_npz, "positions_3d")
+    data = _load_npz_dict(path_npz, "positions_3d")
     out: dict[str, dict[str, FloatArray]] = {}
     for subject, actions in data.items():
         out[subject] = {}
@@ -92,8 +92,8 @@ def load_h36m_2d(path_npz: str | Path) -> tuple[dict[str, dict[str, list[FloatAr
     (``num_joints`` 17, ``keypoints_symmetry``). Only the 17-joint "h36m" layout is
     accepted; the joints are mapped to our 16 with :data:`H36M_17_TO_16`.
     """
-    data, archive = _load_npz_dict(path_npz, "positions_2d")
-    metadata: dict[str, object] = archive["metadata"].item() if "metadata" in archive.files else {}
+    data = _load_npz_dict(path_npz, "positions_2d")
+    metadata: dict[str, object] = load_npz_object(path_npz, "metadata", missing_ok=True) or {}
     if metadata.get("num_joints", 17) != 17:
         raise ValueError(
             f"path_npz: metadata num_joints must be 17 (the 'h36m' layout), got {metadata.get('num_joints')!r}"

@@ -238,6 +238,33 @@ def test_h36m_loader_maps_17_to_16_joints(tmp_path: object) -> None:
     assert cam2[0, JOINT_NAMES.index("Head"), 0] - 200 == H36M_17_JOINT_NAMES.index("Head")
 
 
+class _RunsCode:
+    """Pickles to a call of ``os.system``: what a crafted VideoPose3D file could hold."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple[object, tuple[str]]:
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_h36m_loader_refuses_a_crafted_pickle_and_runs_nothing(tmp_path: object) -> None:
+    from pathlib import Path
+
+    marker = Path(f"{tmp_path}/ran")
+    path = f"{tmp_path}/data_3d_h36m.npz"
+    np.savez(path, positions_3d=np.array({"S1": {"Walking": _RunsCode(str(marker))}}, dtype=object))
+    with pytest.raises(ValueError, match=r"path_npz: .*refused: .*system"):
+        load_h36m_3d(path)
+    assert not marker.exists()
+    garbage = Path(f"{tmp_path}/garbage.npz")
+    garbage.write_bytes(b"not a zip archive")
+    with pytest.raises(ValueError, match="not a readable .npz file"):
+        load_h36m_3d(garbage)
+
+
 def test_h36m_camera_sequences(tmp_path: object) -> None:
     path_3d, path_2d, _ = _write_h36m(tmp_path)
     poses, (kp, _) = load_h36m_3d(path_3d), load_h36m_2d(path_2d)
