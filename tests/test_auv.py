@@ -221,7 +221,7 @@ def test_velocity_response_matches_independent_fossen_integration(
     [
         ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0)),
         ((0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0)),
-        ((0.6, 0.3, 0.2, 0.3), (0.2, 0.1, 0.0), (0.0, 0.0)),
+        pytest.param((0.6, 0.3, 0.2, 0.3), (0.2, 0.1, 0.0), (0.0, 0.0), marks=pytest.mark.slow),
         ((0.3, 0.0, -0.2, 0.0), (0.0, 0.0, 0.0), (6.0, -5.0)),
     ],
     ids=["full-surge", "full-sway", "mixed-in-current", "levelling-from-a-tilt"],

@@ -22,6 +22,8 @@ SUMMARY_KEYS = {
 }
 
 
+@pytest.mark.gl
+@pytest.mark.slow
 def test_eval_writes_report_plots_and_video(tmp_path):
     out = tmp_path / "run"
     video = tmp_path / "onboard.mp4"
@@ -66,12 +68,15 @@ def test_eval_rejects_bad_settings_clearly(args, message, tmp_path):
     assert not (tmp_path / "report.json").exists()
 
 
+@pytest.mark.slow
 def test_eval_help_lists_scenario_keys():
     result = subprocess.run([sys.executable, "-m", "diverfollow.eval", "--help"], capture_output=True, text=True)
     assert result.returncode == 0
     assert "follow.standoff_m" in result.stdout
 
 
+@pytest.mark.gl
+@pytest.mark.slow
 def test_bench_prints_and_writes_figures(tmp_path, capsys):
     out = tmp_path / "bench.json"
     argv = ["--steps", "50", "--render-steps", "3", "--repeats", "1", "--cores", "0", "--lifter-frames", "3"]
@@ -112,6 +117,7 @@ def test_a_slower_camera_is_not_counted_as_lost_track(tmp_path):
     assert summary["in_view_fraction"] == 1.0
 
 
+@pytest.mark.slow
 def test_eval_scores_synthetic_perception_per_band_and_fits_the_noise_model(tmp_path):
     from diverfollow.perception.error_model import PerceptionErrorModel
 
@@ -205,6 +211,7 @@ def test_bench_and_ablation_refuse_bad_output_paths_before_any_work(tmp_path, mo
         ablation.main(["--out", str(existing)])
 
 
+@pytest.mark.gl
 def test_files_a_run_writes_get_the_umask_mode(tmp_path):
     import os
     import stat
@@ -221,6 +228,7 @@ def test_files_a_run_writes_get_the_umask_mode(tmp_path):
         assert stat.S_IMODE(path.stat().st_mode) == 0o640, path
 
 
+@pytest.mark.gl
 def test_a_failed_run_leaves_no_partial_video(tmp_path, monkeypatch):
     from diverfollow.policies.scripted import ScriptedFollower
 
@@ -282,6 +290,7 @@ def test_eval_tells_a_bad_weights_file_in_one_line(kind, bad_weights, tmp_path):
     assert not (tmp_path / "run" / "report.json").exists()
 
 
+@pytest.mark.gl
 def test_bench_tells_a_bad_shipped_weights_file_in_one_line(bad_weights, monkeypatch):
     import diverfollow.perception.pipeline as pipeline
 
@@ -312,6 +321,7 @@ def test_ablation_tells_a_bad_weights_file_in_one_line(bad_weights, tmp_path, mo
     assert "\n" not in text
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("module", ["diverfollow.eval", "diverfollow.bench", "diverfollow.ablation"])
 def test_help_reads_as_a_user_meets_it(module):
     result = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True)

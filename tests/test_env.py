@@ -31,7 +31,7 @@ def rollout(env, seed, steps=60):
     return np.array(observations), np.array(rewards)
 
 
-@pytest.mark.parametrize("render_mode", [None, "rgb_array"])
+@pytest.mark.parametrize("render_mode", [None, pytest.param("rgb_array", marks=pytest.mark.gl)])
 def test_check_env_passes_without_warnings(render_mode):
     env = make(render_mode=render_mode)
     with warnings.catch_warnings():
@@ -190,7 +190,7 @@ def test_env_pickles_and_continues_identically():
     assert np.array_equal(a, b)
 
 
-@pytest.mark.parametrize("vec_cls", ["DummyVecEnv", "SubprocVecEnv"])
+@pytest.mark.parametrize("vec_cls", ["DummyVecEnv", pytest.param("SubprocVecEnv", marks=pytest.mark.slow)])
 def test_runs_under_sb3_vector_envs(vec_cls):
     from stable_baselines3.common import vec_env
 

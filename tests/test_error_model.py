@@ -56,6 +56,7 @@ def channel_at(channel, depth):
     return bias, np.maximum(np.add(channel.std, np.multiply(channel.std_slope, depth)), 0.0)
 
 
+@pytest.mark.slow
 def test_fitting_recovers_the_parameters_of_simulated_errors():
     fitted = fit_error_model(simulate(TRUE_MODEL, episodes=12), camera_rate_hz=10.0)
     for name in ("position_m", "rotation_rad", "velocity_mps"):

@@ -52,6 +52,7 @@ def test_seeded_rollouts_are_identical_and_pickle(mode):
     assert np.array_equal(step_a, step_b)
 
 
+@pytest.mark.slow
 def test_synthetic_estimates_track_the_diver_while_following():
     infos = follow(make("synthetic"), seed=0, steps=200)
     assert len(infos) == 200, infos[-1]
@@ -64,6 +65,7 @@ def test_synthetic_estimates_track_the_diver_while_following():
     assert np.median(rte) < 0.2 and np.median(angles) < 20.0
 
 
+@pytest.mark.slow
 def test_true_3d_shape_gives_the_floor_of_the_rest_of_the_stack():
     def median_rte(perception):
         infos = follow(make(perception), seed=0, steps=150)

@@ -12,10 +12,12 @@ from diverfollow.geometry import opencv_camera_rotation
 from diverfollow.rendering import SceneRenderer, gl_backend
 
 
+@pytest.mark.gl
 def test_backend_is_chosen():
     assert gl_backend() in ("egl", "osmesa")
 
 
+@pytest.mark.gl
 def test_projection_matches_the_rendered_image():
     import mujoco
 
@@ -42,6 +44,7 @@ def test_projection_matches_the_rendered_image():
     assert np.isinf(frame.depth[0, 0])
 
 
+@pytest.mark.gl
 def test_onboard_render_is_seeded_and_shows_the_diver():
     def frame(seed):
         env = gym.make("diverfollow/Follow-v0", scenario="close", render_mode="rgb_array")
