@@ -5,7 +5,7 @@ from __future__ import annotations
 import copy
 import math
 import pickle
-import time
+import tracemalloc
 import warnings
 
 import mujoco
@@ -437,12 +437,26 @@ def test_config_and_reset_are_validated(kinematics: DiverKinematics) -> None:
         motion.reset(np.array([0.0, 0.0, -1.0]), 0.0)
 
 
-def test_step_and_kinematics_are_fast(kinematics: DiverKinematics) -> None:
-    """The env needs ≥ 5,000 steps/s; the budget is 25 µs (a loose bound here: shared CI)."""
-    motion = forced(kinematics, "swim")
-    times = []
-    for _ in range(10_000):
-        start = time.perf_counter()
+def test_a_long_swim_holds_memory_flat_and_every_pose_finite(kinematics: DiverKinematics) -> None:
+    """10,000 steps (1,000 s, every behaviour in turn) keep nothing per step and stay finite.
+
+    The speed figure lives in the bench (``env_steps_per_s``: each env step runs the
+    diver's motion), not here: a wall-clock bound in a test fails on a busy machine.
+    """
+    motion = DiverMotion(kinematics, MotionConfig(), np.random.default_rng(5))
+    kinematics.set_qpos(motion.reset(np.array([0.0, 0.0, -12.0]), 0.0))
+    for _ in range(500):  # warm-up: first-call caches and lazy buffers are not growth
         kinematics.set_qpos(motion.step(DT))
-        times.append(time.perf_counter() - start)
-    assert np.median(times) < 60e-6
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        largest = 0.0
+        for _ in range(10_000):
+            qpos = motion.step(DT)
+            kinematics.set_qpos(qpos)
+            largest = max(largest, float(np.max(np.abs(qpos))))
+        grown = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+    assert math.isfinite(largest)
+    assert grown < 64 * 1024, f"{grown} bytes kept over 10,000 steps"
