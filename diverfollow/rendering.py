@@ -17,6 +17,7 @@ naming the fix: start the workers with ``spawn`` or ``forkserver``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -144,7 +145,10 @@ class SceneRenderer:
     def render(self, data: Any, camera: str | int, with_depth: bool = True) -> Frame:
         """Render ``camera`` for the state in ``data`` (kinematics must be current)."""
         mujoco = self._mujoco
-        cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if isinstance(camera, int):
+            cam_id = camera
+        else:
+            cam_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if cam_id < 0:
             raise ValueError(f"the scene has no camera named {camera!r}")
         _check_same_process(self._pid)
@@ -184,7 +188,5 @@ class SceneRenderer:
         self._gl = None
 
     def __del__(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # interpreter shutdown may have taken the GL modules already
             self.close()
-        except Exception:
-            pass

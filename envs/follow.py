@@ -11,9 +11,6 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
 from diverfollow.config import Scenario, make_scenario, with_overrides
-from diverfollow.geometry import FloatArray, rotation_angle
-from diverfollow.skeleton import SPINE
-from diverfollow.world.world import CHASE_CAMERA, CHASE_SIZE, ONBOARD_CAMERA, World
 from diverfollow.envs.observation import (
     OBSERVATION_FIELDS,
     OBSERVATION_HIGH,
@@ -28,7 +25,10 @@ from diverfollow.envs.perception_modes import (
     make_perception,
     relative_velocity_camera,
 )
-from diverfollow.envs.reward import RewardWeights, follow_reward
+from diverfollow.envs.reward import DEFAULT_REWARD_WEIGHTS, RewardWeights, follow_reward
+from diverfollow.geometry import FloatArray, rotation_angle
+from diverfollow.skeleton import SPINE
+from diverfollow.world.world import CHASE_CAMERA, CHASE_SIZE, ONBOARD_CAMERA, World
 
 
 class Truth(NamedTuple):
@@ -65,7 +65,8 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     (streaming lifter, scale correction, torso frame, RANSAC PnP, Kalman filter) on the
     true 2D joints through a detector-noise model; ``noise`` draws the stack's errors from
     a model fitted to measured ``synthetic`` errors (:mod:`diverfollow.envs.perception_modes`).
-    The estimate is refreshed once per camera frame (``info["camera_frame"]``). Ground truth and estimation errors go to ``info`` only.
+    The estimate is refreshed once per camera frame (``info["camera_frame"]``). Ground truth
+    and estimation errors go to ``info`` only.
     An estimate with a non-finite entry (NaN or inf, from any mode) is treated as no
     estimate: ``estimate_valid`` is 0, the last finite estimate is held with its age, and
     ``info["estimate_nonfinite"]`` is set on that step; the observation is always finite.
@@ -128,7 +129,7 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
         perception: str | PerceptionMode = "oracle",
         scenario: str | Scenario = "default",
         render_mode: str | None = None,
-        reward_weights: RewardWeights = RewardWeights(),
+        reward_weights: RewardWeights = DEFAULT_REWARD_WEIGHTS,
         overrides: dict[str, Any] | None = None,
         **scenario_keys: Any,
     ) -> None:
@@ -318,7 +319,12 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
         )
 
     def _info(
-        self, estimate: DiverEstimate, truth: Truth, terms: dict[str, float], action_invalid: bool, collision: str | None
+        self,
+        estimate: DiverEstimate,
+        truth: Truth,
+        terms: dict[str, float],
+        action_invalid: bool,
+        collision: str | None,
     ) -> dict:
         return {
             "time_s": self.world.time,

@@ -27,9 +27,13 @@ class RewardWeights:
     vertical_margin_m: float = 0.5
 
 
+#: The weights and margins of the ``FollowEnv`` docstring's reward formula.
+DEFAULT_REWARD_WEIGHTS = RewardWeights()
+
+
 def follow_reward(
     range_error_m: float, bearing_error_rad: float, vertical_error_m: float, command_sq_mean: float,
-    weights: RewardWeights = RewardWeights(),
+    weights: RewardWeights = DEFAULT_REWARD_WEIGHTS,
 ) -> tuple[float, dict[str, float]]:
     """(reward, terms): the terms are signed and sum to the reward exactly."""
     terms = {

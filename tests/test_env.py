@@ -287,7 +287,8 @@ def test_a_non_finite_estimate_becomes_an_invalid_one():
         if bad:  # the last finite estimate is held, ageing from its measurement
             assert observation_field(obs, "estimate_valid")[0] == 0.0
             assert info["estimate_age_s"] == pytest.approx(0.1 * step)
-            np.testing.assert_allclose(observation_field(obs, "diver_position"), held, atol=0.05)  # the AUV drifts a little
+            # held in the camera frame, so the body-frame value moves only with the mount: not at all
+            np.testing.assert_allclose(observation_field(obs, "diver_position"), held, atol=1e-6)
             assert np.all(np.isfinite(info["estimate_position_camera"]))
 
 
@@ -298,12 +299,12 @@ def test_never_a_finite_estimate_ends_as_lost_with_finite_observations():
     env = make(perception=ScriptedEstimates([nan]), follow__lost_timeout_s=1.0)
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs) and info["estimate_nonfinite"] and not info["estimate_valid"]
-    for step in range(1, 30):
+    steps, terminated = 0, False
+    while not terminated and steps < 30:
         obs, _, terminated, _, info = env.step(np.zeros(4, dtype=np.float32))
+        steps += 1
         assert env.observation_space.contains(obs) and info["estimate_nonfinite"]
-        if terminated:
-            break
-    assert info["lost"] and step == 11  # age counted from the reset passes 1 s
+    assert info["lost"] and steps == 11  # age counted from the reset passes 1 s
 
 
 _TORCH_FREE_SCRIPT = """
@@ -318,7 +319,8 @@ for mode in ("oracle", "noise"):
     for _ in range(3):
         env.step(np.zeros(4, dtype=np.float32))
     loaded[mode] = "torch" in sys.modules
-loaded["stack"] = sorted(m for m in sys.modules if m.startswith(("diverfollow.perception.pipeline", "diverfollow.perception.lifter")))
+stack = ("diverfollow.perception.pipeline", "diverfollow.perception.lifter")
+loaded["stack"] = sorted(m for m in sys.modules if m.startswith(stack))
 gym.make("diverfollow/Follow-v0", perception="synthetic", scenario="medium")
 loaded["synthetic"] = "torch" in sys.modules
 print(json.dumps(loaded))

@@ -80,7 +80,10 @@ def test_falls_back_to_osmesa_when_egl_is_broken():
 
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     env["__EGL_VENDOR_LIBRARY_FILENAMES"] = "/nonexistent/egl_vendor.json"  # glvnd finds no EGL driver
-    code = "from diverfollow.rendering import gl_backend\ntry:\n    print(gl_backend())\nexcept Exception as e:\n    print(e)"
+    code = (
+        "from diverfollow.rendering import gl_backend\n"
+        "try:\n    print(gl_backend())\nexcept Exception as e:\n    print(e)"
+    )
     result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     if ctypes.util.find_library("OSMesa"):
         assert result.stdout.strip() == "osmesa", result.stdout + result.stderr
@@ -143,7 +146,7 @@ def test_closing_or_dropping_one_env_leaves_anothers_images_unchanged(how):
     images += [kept.render() for _ in range(2)]
     kept.close()
     # same seed, same frames: the water model (which needs the depth buffer) survives
-    for image, reference_image in zip(images, expected):
+    for image, reference_image in zip(images, expected, strict=True):
         assert np.array_equal(image, reference_image)
     assert expected[-1][0].mean() > 30.0  # the top row is lit water, not the black of a lost depth buffer
 
