@@ -108,7 +108,7 @@ class CameraIntrinsics:
         self.cy = (self.height - 1) / 2.0
 
     @classmethod
-    def from_mujoco(cls, model: object, camera: int | str, width: int, height: int) -> "CameraIntrinsics":
+    def from_mujoco(cls, model: object, camera: int | str, width: int, height: int) -> CameraIntrinsics:
         """Intrinsics of camera ``camera`` (id or name) of a compiled ``mujoco.MjModel``."""
         import mujoco
 

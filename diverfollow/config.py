@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from diverfollow.world.diver import HEIGHT_RANGE_M
 from diverfollow.world.motion import BEHAVIOURS, MEAN_BEHAVIOUR_DURATION_RANGE_S, MIN_DEPTH_SPAN_M, SPEED_RANGE_MPS

@@ -35,8 +35,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from diverfollow.io import write_json
 from diverfollow.geometry import FloatArray, mat_from_rotvec, rotvec_from_mat
+from diverfollow.io import write_json
 
 __all__ = [
     "DEFAULT_ERROR_MODEL",
@@ -146,7 +146,8 @@ class PerceptionErrorModel:
         for name, (limit, unit) in CHANNEL_LIMITS.items():
             channel = getattr(self, name)
             if not isinstance(channel, ChannelError):
-                raise ValueError(f"error model {name} must be a ChannelError, got {type(channel).__name__}")  # noqa: TRY004 (one error type for every bad field)
+                # ValueError, not TypeError: one error type for every bad field.
+                raise ValueError(f"error model {name} must be a ChannelError, got {type(channel).__name__}")
             try:
                 channel.check_magnitudes(limit, unit)
             except ValueError as exc:

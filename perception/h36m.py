@@ -58,7 +58,8 @@ def _load_npz_dict(path: str | Path, key: str) -> Mapping[str, Mapping[str, obje
     except ValueError as exc:
         raise ValueError(f"path_npz: {exc}; is it a VideoPose3D file?") from None
     if not isinstance(data, Mapping):
-        raise ValueError(f"path_npz: {key!r} in {str(path)!r} must hold a dict subject → action → data")  # noqa: TRY004 (a bad file, not a bad type)
+        # ValueError, not TypeError: a bad file, not a bad argument type.
+        raise ValueError(f"path_npz: {key!r} in {str(path)!r} must hold a dict subject → action → data")
     return data
 
 

@@ -302,7 +302,8 @@ class DiverPoseFilter:
     def __init__(self, config: FilterConfig | None = None) -> None:
         self.config = config if config is not None else FilterConfig()
         if not isinstance(self.config, FilterConfig):
-            raise ValueError(f"config must be a FilterConfig, got {type(self.config).__name__}")  # noqa: TRY004 — one error type for every bad argument
+            # ValueError, not TypeError: one error type for every bad argument.
+            raise ValueError(f"config must be a FilterConfig, got {type(self.config).__name__}")
         self._gate = self.config.gate_threshold
         self._history: _History | None = None
         self.reset()

@@ -27,6 +27,11 @@ from pathlib import Path
 from typing import NamedTuple, Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised
+from diverfollow.config import SCALE_CORRECTIONS
+from diverfollow.geometry import FloatArray
 from diverfollow.perception.kalman import (
     DiverPoseFilter,
     FilterConfig,
@@ -41,11 +46,6 @@ from diverfollow.perception.pose_solver import (
     solve_diver_pose,
 )
 from diverfollow.perception.streaming import StreamingLifter, StreamingOutput
-from numpy.typing import ArrayLike
-
-from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised
-from diverfollow.config import SCALE_CORRECTIONS
-from diverfollow.geometry import FloatArray
 from diverfollow.skeleton import LIMBS, NUM_JOINTS
 
 #: Fewer detected joints than this and the frame is treated as having no detection.

@@ -264,7 +264,7 @@ class PoseSolver:
         if not isinstance(intrinsics, CameraIntrinsics):
             # ValueError, not TypeError: every bad argument of this module raises the same type.
             message = f"intrinsics must be a CameraIntrinsics, got {type(intrinsics).__name__}"
-            raise ValueError(message)  # noqa: TRY004
+            raise ValueError(message)
         if not (
             math.isfinite(reprojection_threshold_px) and reprojection_threshold_px > 0.0
         ):

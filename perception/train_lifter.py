@@ -44,6 +44,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+from torch.utils.data import DataLoader, RandomSampler
+from tqdm import tqdm
+
+from diverfollow.camera import normalise_pixels, pixels_from_normalised
+from diverfollow.cli import option, parse_options
+from diverfollow.io import write_atomic
 from diverfollow.perception.augmentation import augment_dataset
 from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.perception.lifter import TemporalLifter, pad_edges
@@ -61,12 +67,6 @@ from diverfollow.perception.losses import bone_length_loss, lifter_loss, mpjpe
 from diverfollow.perception.motion_data import generate_diver_sequences, generate_terrestrial_sequences
 from diverfollow.perception.sequences import CameraSequence
 from diverfollow.perception.virtual_camera import VirtualCamera, make_camera_sequences
-from torch.utils.data import DataLoader, RandomSampler
-from tqdm import tqdm
-
-from diverfollow.camera import normalise_pixels, pixels_from_normalised
-from diverfollow.cli import option, parse_options
-from diverfollow.io import write_atomic
 from diverfollow.skeleton import limb_lengths
 
 __all__ = [

@@ -78,7 +78,7 @@ class VirtualCamera:
             raise ValueError(f"VirtualCamera.elevation_deg must lie in [-80, 80] degrees, got {self.elevation_deg!r}")
         if not (0.0 <= self.image_margin < 0.5):
             raise ValueError(f"VirtualCamera.image_margin must be in [0, 0.5), got {self.image_margin!r}")
-        if not (0.0 <= self.follow_time_constant_s):
+        if not (self.follow_time_constant_s >= 0.0):
             raise ValueError(
                 f"VirtualCamera.follow_time_constant_s must be >= 0 s, got {self.follow_time_constant_s!r}"
             )

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from diverfollow.config import Scenario
+from diverfollow.envs.observation import observation_field
 from diverfollow.geometry import FloatArray
 from diverfollow.world.auv import AUVParams, ThrusterAllocation
-from diverfollow.envs.observation import observation_field
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ class ScriptedFollower:
         self._quadratic_damping = np.asarray(auv_params.quadratic_damping[:3])
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario, gains: FollowGains = FollowGains()) -> "ScriptedFollower":
+    def from_scenario(cls, scenario: Scenario, gains: FollowGains = FollowGains()) -> ScriptedFollower:
         f, cam = scenario.follow, scenario.camera
         return cls(f.standoff_m, f.vertical_offset_m, f.bearing_deg, (cam.mount_x_m, 0.0, cam.mount_z_m),
                    1.0 / scenario.episode.control_hz, gains=gains)

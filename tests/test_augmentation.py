@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 import pytest
+
+from diverfollow.camera import CameraIntrinsics, project_to_pixels
 from diverfollow.perception.augmentation import (
     PAPER_DEPTH_OFFSETS_M,
     angle_augment,
@@ -21,8 +23,6 @@ from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.perception.motion_data import generate_diver_sequences
 from diverfollow.perception.sequences import CameraSequence
 from diverfollow.perception.virtual_camera import make_camera_sequences
-
-from diverfollow.camera import CameraIntrinsics, project_to_pixels
 from diverfollow.skeleton import FLIP_PERMUTATION, JOINT_INDEX
 
 K = CameraIntrinsics(640, 480, 64.0)
@@ -195,7 +195,7 @@ def test_augment_dataset_recipe(clean_views: list[CameraSequence]) -> None:
             if np.allclose(g.joints_3d[..., 2], orig.joints_3d[..., 2]):  # Δz = 0: the roll alone is exact
                 seen = np.isfinite(g.keypoints_2d)
                 np.testing.assert_allclose(g.keypoints_2d[seen], g.keypoints_2d_true[seen], atol=1e-9)
-    assert {a: len(v) for a, v in rotated_views.items()} == {a: 2 for a in {s.action for s in clean_views}}
+    assert {a: len(v) for a, v in rotated_views.items()} == dict.fromkeys({s.action for s in clean_views}, 2)
     again = augment_dataset(clean_views, np.random.default_rng(11))
     assert all(np.array_equal(a.keypoints_2d, b.keypoints_2d, equal_nan=True) for a, b in zip(out, again))
     more = augment_dataset(clean_views, np.random.default_rng(11), keep_unrotated=True, flip=True)

@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
+from diverfollow.camera import CameraIntrinsics, project_to_pixels
 from diverfollow.perception.h36m import (
     H36M_17_JOINT_NAMES,
     H36M_17_TO_16,
@@ -20,8 +22,6 @@ from diverfollow.perception.lifter_windows import LifterWindows, fill_missing_ke
 from diverfollow.perception.motion_data import generate_diver_sequences, generate_terrestrial_sequences
 from diverfollow.perception.sequences import CameraSequence, DiverSequence
 from diverfollow.perception.virtual_camera import VirtualCamera, make_camera_sequences
-
-from diverfollow.camera import CameraIntrinsics, project_to_pixels
 from diverfollow.skeleton import HEAD, HIP, JOINT_NAMES, LANKLE, limb_lengths
 
 K = CameraIntrinsics(640, 480, 64.0)

@@ -8,9 +8,10 @@ import dataclasses
 
 import numpy as np
 import pytest
-from diverfollow.perception.detector_noise import DetectorNoiseModel
 
+from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.skeleton import FLIP_PERMUTATION, HEAD, HIP
+
 
 def _still_pose(frames: int) -> np.ndarray:
     rng = np.random.default_rng(2)

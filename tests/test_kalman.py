@@ -4,14 +4,14 @@ import math
 
 import numpy as np
 import pytest
+
+from diverfollow.geometry import mat_from_euler, rot_z, rotation_angle
 from diverfollow.perception.kalman import (
     DiverPoseFilter,
     FilterConfig,
     PoseMeasurement,
     rts_smooth,
 )
-
-from diverfollow.geometry import mat_from_euler, rot_z, rotation_angle
 
 DT = 0.1
 

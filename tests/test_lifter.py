@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 import torch
+
+from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised
 from diverfollow.perception.lifter import TemporalLifter, lift_sequence, pad_edges
 from diverfollow.perception.losses import bone_length_loss, lifter_loss, mpjpe
 from diverfollow.perception.streaming import StreamingLifter
-
-from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised
 
 SMALL: dict[str, object] = {"channels": 64, "filter_widths": (3, 3, 3)}  # receptive field 27
 

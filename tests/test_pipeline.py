@@ -6,8 +6,8 @@ import pytest
 from diverfollow.config import make_scenario
 from diverfollow.geometry import rotation_angle
 from diverfollow.perception.lifter import TemporalLifter
-from diverfollow.perception.streaming import StreamingLifter, StreamingOutput
 from diverfollow.perception.pipeline import PerceptionPipeline
+from diverfollow.perception.streaming import StreamingLifter, StreamingOutput
 from diverfollow.skeleton import HIP
 from diverfollow.world.world import World
 

@@ -5,6 +5,9 @@ import math
 import cv2
 import numpy as np
 import pytest
+
+from diverfollow import geometry as G
+from diverfollow.camera import CameraIntrinsics
 from diverfollow.perception.pose_solver import (
     BEHIND_CAMERA,
     DEPTH_OUT_OF_RANGE,
@@ -19,9 +22,6 @@ from diverfollow.perception.pose_solver import (
     solve_diver_pose,
     to_body_frame,
 )
-
-from diverfollow import geometry as G
-from diverfollow.camera import CameraIntrinsics
 from diverfollow.skeleton import LIMBS, SPINE, limb_lengths
 
 CAMERA = CameraIntrinsics(640, 480, 64)

@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from diverfollow.perception import train_lifter
 from diverfollow.perception.lifter import TemporalLifter, lift_sequence
 from diverfollow.perception.lifter_weights import WeightsFileError, load_lifter, read_weights
