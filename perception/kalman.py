@@ -1,4 +1,4 @@
-"""Kalman smoothing of the diver's torso pose in the camera frame.
+"""Kalman smoothing of the diver's torso pose, in a navigation (world) frame or the camera frame.
 
 The pose solver (RANSAC PnP on the lifter's output, DESIGN §5) gives, once per camera
 frame, the rotation ``R_cam_diver`` and translation ``t_cam_diver`` (m) of the diver's
@@ -8,13 +8,18 @@ smooth estimate with velocities, covariances and a validity flag; :func:`rts_smo
 the same filter over a recorded sequence and then the Rauch–Tung–Striebel smoother
 backwards, for offline analysis.
 
+The filter runs in the frame its measurements are given in (:class:`PoseMeasurement`).
+The env and the eval give them in the world frame together with the camera's pose there
+(exact navigation), so that the diver's constant-velocity model does not see the
+vehicle's own turns; with no camera pose the frame is the camera's (a fixed camera).
+
 Model
 -----
 Position and orientation are two independent filters (the PnP errors of the two are
 weakly coupled, and keeping them apart keeps each linear or nearly so).
 
-* **Position**: filterpy ``KalmanFilter`` with state ``(p, v)`` ∈ R⁶ (camera frame,
-  m and m/s), constant velocity driven by continuous white acceleration of power
+* **Position**: filterpy ``KalmanFilter`` with state ``(p, v)`` ∈ R⁶ (the filter's
+  frame, m and m/s), constant velocity driven by continuous white acceleration of power
   spectral density ``q`` (m²/s³) per axis — the discrete ``Q`` is exactly
   ``q·[[dt³/3, dt²/2], [dt²/2, dt]]`` per axis, so it is correct for any frame interval.
 * **Orientation**: an error-state (multiplicative) Kalman filter. The nominal rotation
@@ -116,9 +121,9 @@ class FilteredPose(NamedTuple):
     Before the first measurement, the arrays are NaN and ``valid`` is False.
     """
 
-    rotation: FloatArray  #: R_cam_diver (3×3).
-    translation: FloatArray  #: diver origin in the camera frame (3,), m.
-    velocity: FloatArray  #: d/dt of ``translation`` (3,), m/s, camera frame.
+    rotation: FloatArray  #: R_frame_diver (3×3), frame = the measurements' frame.
+    translation: FloatArray  #: diver origin in the filter's frame (3,), m.
+    velocity: FloatArray  #: d/dt of ``translation`` (3,), m/s, filter's frame.
     angular_velocity: FloatArray  #: diver's angular rate (3,), rad/s, diver body frame.
     position_covariance: FloatArray  #: covariance of ``translation`` (3×3), m².
     rotation_covariance: FloatArray  #: covariance of the body-frame rotation error (3×3), rad².
@@ -132,11 +137,12 @@ class FilterConfig:
     """Noise and bookkeeping parameters of :class:`DiverPoseFilter` (see the module docstring)."""
 
     position_accel_psd: float = 0.1
-    """Power spectral density of the white relative acceleration, m²/s³ per camera axis.
+    """Power spectral density of the white relative acceleration, m²/s³ per axis of the filter's frame.
     0.1 lets the velocity wander by √(0.1·1 s) ≈ 0.32 m/s in one second: a diver's
     speed changes by a few tenths of a m/s within a kick cycle or a turn (cruise
-    0.2–0.5 m/s), and the vehicle's own turns appear as apparent acceleration in the
-    camera frame, which the filter does not compensate."""
+    0.2–0.5 m/s). Filtered in the camera frame, the vehicle's own turns also appear as
+    apparent acceleration, which the filter does not compensate; in a navigation frame
+    they do not."""
 
     angular_accel_psd: float = 0.3
     """Power spectral density of the white angular acceleration, rad²/s³ per body axis;
@@ -500,7 +506,7 @@ def rts_smooth(
 
     kf = DiverPoseFilter(config)
     kf._history = _History()
-    filtered = [kf.update(m, float(d)) for m, d in zip(measurements, dts)]
+    filtered = [kf.update(m, float(d)) for m, d in zip(measurements, dts, strict=True)]
     records = kf._history.records
 
     smoothed = list(filtered)
