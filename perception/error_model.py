@@ -103,7 +103,7 @@ class ChannelError:
                 isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values
             ):
                 raise ValueError(f"error channel {name} must be three finite numbers, got {values!r}")
-        for axis, s0, s1 in zip("xyz", self.std, self.std_slope):
+        for axis, s0, s1 in zip("xyz", self.std, self.std_slope, strict=True):
             if s0 + s1 * MIN_DEPTH_M < 0.0 and s0 + s1 * MAX_DEPTH_M < 0.0:
                 raise ValueError(
                     f"error channel spread std + std_slope·z of axis {axis} must be >= 0 somewhere in "
@@ -202,7 +202,7 @@ class PerceptionErrorModel:
         rows = []
         for name, unit in (("position_m", "m"), ("rotation_rad", "rad"), ("velocity_mps", "m/s")):
             ch = getattr(self, name)
-            for axis, b, b1, sd, s1, ar in zip("xyz", ch.bias, ch.bias_slope, ch.std, ch.std_slope, ch.ar):
+            for axis, b, b1, sd, s1, ar in zip("xyz", ch.bias, ch.bias_slope, ch.std, ch.std_slope, ch.ar, strict=True):
                 rows.append(f"| {name} | {axis} | {b:+.4f} | {b1:+.5f} | {sd:.4f} | {s1:+.5f} | {ar:.3f} | {unit} |")
         table = "\n".join(rows)
         return f"""# Perception error model — the `noise` mode's
@@ -316,8 +316,8 @@ def _fit_channel(
     correlation of the residuals divided by their spread. When the depths spread less than
     :data:`MIN_DEPTH_SPREAD_M`, both lines go through the origin (``proportional``) or are flat.
     """
-    e = np.concatenate([x[m] for x, m in zip(errors, measured)])
-    z = np.concatenate([d[m] for d, m in zip(depths, measured)])
+    e = np.concatenate([x[m] for x, m in zip(errors, measured, strict=True)])
+    z = np.concatenate([d[m] for d, m in zip(depths, measured, strict=True)])
     form = "affine" if z.std() >= MIN_DEPTH_SPREAD_M else "proportional" if proportional else "flat"
     design = _depth_design(z, form)
     bias = np.linalg.lstsq(design, e, rcond=None)[0]  # (2, 3): intercepts, slopes
@@ -327,7 +327,7 @@ def _fit_channel(
     # ρ is the lag-1 correlation of the normalised residuals over consecutive measured
     # frames, divided by their own spread there (heavy tails make that spread exceed 1).
     products, before, after = np.zeros(3), np.zeros(3), np.zeros(3)
-    for x, d, m in zip(errors, depths, measured):
+    for x, d, m in zip(errors, depths, measured, strict=True):
         rows = _depth_design(d, form)
         centred = (x - rows @ bias) / np.maximum(rows @ spread, 1e-12)
         pair = m[1:] & m[:-1]
@@ -366,7 +366,7 @@ def fit_error_model(
         "velocity_mps": [ep.est_velocity - ep.true_velocity for ep in episodes],
     }
     errors["rotation_rad"] = [
-        np.array([rotvec_from_mat(R.T @ R_hat) for R, R_hat in zip(ep.true_rotation, ep.est_rotation)]).reshape(-1, 3)
+        np.array([rotvec_from_mat(R.T @ R_hat) for R, R_hat in zip(ep.true_rotation, ep.est_rotation, strict=True)]).reshape(-1, 3)
         for ep in episodes
     ]
     hits = misses = hit_to_miss = miss_to_hit = 0
@@ -376,7 +376,7 @@ def fit_error_model(
         misses += int((~before).sum())
         hit_to_miss += int((before & ~after).sum())
         miss_to_hit += int((~before & after).sum())
-    fitted_depths = np.concatenate([z[m] for z, m in zip(depth, measured)])
+    fitted_depths = np.concatenate([z[m] for z, m in zip(depth, measured, strict=True)])
     depth_range = [round(float(fitted_depths.min()), 2), round(float(fitted_depths.max()), 2)]
     return PerceptionErrorModel(
         **{name: _fit_channel(errors[name], depth, measured, proportional) for name, proportional in CHANNELS.items()},  # type: ignore[arg-type]

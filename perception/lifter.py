@@ -225,7 +225,7 @@ class TemporalLifter(nn.Module):
         self._check_input(x, self.receptive_field, exact=False)
         h = x.reshape(x.shape[0], x.shape[1], -1).permute(0, 2, 1)
         h = self.drop(F.relu(self.expand_bn(self.expand_conv(h))))
-        for i, (k, d) in enumerate(zip(self.filter_widths[1:], self.dilations)):
+        for i, (k, d) in enumerate(zip(self.filter_widths[1:], self.dilations, strict=True)):
             pad = (k - 1) * d // 2
             # Causal: the residual keeps the last frames (start 2·pad); centre: the middle.
             start = 2 * pad if self.causal else pad

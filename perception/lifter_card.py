@@ -108,6 +108,11 @@ def model_card(
         f"{r.samples / r.train_seconds if r.train_seconds > 0 else float('nan'):.0f} |"
         for r in history
     )
+    results = "\n".join(
+        f"| {label} | {r.epoch} | {r.val.mpjpe_mm:.1f} | {r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | "
+        f"{r.val.limb_ratio:.3f} |"
+        for label, r in (("best (shipped)", best), ("final", final))
+    )
     paper_note = ""
     if opts.channels != 1024:
         paper_note = (
@@ -147,7 +152,9 @@ def model_card(
             f"the next one starts from:\n\n{listed}"
         )
     title, outputs = {
-        "videopose5ch": ("VideoPose5CH", "16 root-relative 3D joints (m,\nOpenCV camera axes) and 16 refined 2D joints"),
+        "videopose5ch": (
+            "VideoPose5CH", "16 root-relative 3D joints (m,\nOpenCV camera axes) and 16 refined 2D joints"
+        ),
         "videopose3d": ("VideoPose3D (3D-only baseline)", "16 root-relative 3D joints (m,\nOpenCV camera axes)"),
     }[opts.architecture]
     skip_note = (
@@ -156,6 +163,8 @@ def model_card(
         if opts.architecture == "videopose5ch"
         else ""
     )
+    # A backslash at the end of a template line continues it without a newline: the card keeps
+    # its own line breaks (a test reads them) while the source stays within 120 columns.
     return f"""# {title} lifter weights — `{weights_name}`
 
 Written by `python -m diverfollow.perception.train_lifter` at the end of training; do not edit by hand.
@@ -179,8 +188,7 @@ the file holds only tensors and plain values and is read with `weights_only=True
 
 | | epoch | 3D MPJPE (mm) | refined 2D (px) | detector 2D (px, input) | limb ratio (est./true) |
 | --- | --- | --- | --- | --- | --- |
-| best (shipped) | {best.epoch} | {best.val.mpjpe_mm:.1f} | {best.val.refined_2d_px:.2f} | {best.val.detector_2d_px:.2f} | {best.val.limb_ratio:.3f} |
-| final | {final.epoch} | {final.val.mpjpe_mm:.1f} | {final.val.refined_2d_px:.2f} | {final.val.detector_2d_px:.2f} | {final.val.limb_ratio:.3f} |
+{results}
 
 The shipped weights are those of the best epoch by validation MPJPE. Refined 2D is measured
 against the clean projection of the true 3D; the detector column is the raw (noisy) 2D the
@@ -191,7 +199,8 @@ far by the shortfall. {best.val.frames} validation frames.
 {stop_note}
 ### Per epoch
 
-| epoch | windows | lr | train loss | val MPJPE (mm) | val refined 2D (px) | val detector 2D (px) | val limb ratio | seconds | windows/s (training loop) |
+| epoch | windows | lr | train loss | val MPJPE (mm) | val refined 2D (px) | val detector 2D (px) | \
+val limb ratio | seconds | windows/s (training loop) |
 | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |
 {rows}
 
@@ -223,13 +232,17 @@ Seed {opts.seed}.{init_note}
 
 ## Training
 
-Adam, lr {opts.lr:g}, ×{opts.lr_decay:g} per epoch; loss {loss_text}; dropout {opts.dropout:g}; single-output strided form on
+Adam, lr {opts.lr:g}, ×{opts.lr_decay:g} per epoch; loss {loss_text}; dropout {opts.dropout:g}; \
+single-output strided form on
 {rf}-frame windows.
 
 ## Machine and speed (measured by this run)
 
 Trained on {device}, {opts.threads or torch.get_num_threads()} torch threads; {platform.system()} {platform.release()},
-Python {platform.python_version()}, torch {torch.__version__}. Wall time {wall_seconds / 60:.1f} min ({wall_seconds:.0f} s), data
-generation and validation included; the training loop took {loop_seconds:.0f} s for {loop_windows} windows: {loop_rate:.0f}
-windows/s at batch {opts.batch_size}. These figures are this run's, on this device; another machine or load gives others.
+Python {platform.python_version()}, torch {torch.__version__}. Wall time {wall_seconds / 60:.1f} min \
+({wall_seconds:.0f} s), data
+generation and validation included; the training loop took {loop_seconds:.0f} s for {loop_windows} windows: \
+{loop_rate:.0f}
+windows/s at batch {opts.batch_size}. These figures are this run's, on this device; another machine or load \
+gives others.
 """

@@ -194,10 +194,8 @@ class PerceptionPipeline:
             if truth.shape != (NUM_JOINTS, 3) or not np.all(np.isfinite(truth)):
                 raise ValueError(f"true_joints_3d must be ({NUM_JOINTS}, 3) finite joints (m), got shape {truth.shape}")
             joints_3d = truth - truth[0]
-        if self.points_2d == "refined":
-            points_px = pixels_from_normalised(lifted[:, 3:5], self.intrinsics)
-        else:
-            points_px = detected  # NaN rows (missed joints) are left out of PnP
+        # "detected": NaN rows (missed joints) are left out of PnP.
+        points_px = pixels_from_normalised(lifted[:, 3:5], self.intrinsics) if self.points_2d == "refined" else detected
         solution = solve_diver_pose(
             self.solver, joints_3d, points_px, self.limb_lengths_m, previous=self._previous,
             correct_scale=self.scale_correction == "limbs",

@@ -141,7 +141,7 @@ class StreamingLifter:
             self._expand = _RingLayer(w, b, model.filter_widths[0], 1)
             # 1×1 convs need no history: they are plain (C_out, C_in) matrices.
             self._blocks: list[tuple[_RingLayer, torch.Tensor, torch.Tensor, int]] = []
-            for i, (k, d) in enumerate(zip(model.filter_widths[1:], model.dilations)):
+            for i, (k, d) in enumerate(zip(model.filter_widths[1:], model.dilations, strict=True)):
                 conv, bn = model.conv_bn(2 * i)
                 conv_w, b_w = _fold_bn(conv.weight.detach().float().cpu(), bn)
                 conv, bn = model.conv_bn(2 * i + 1)

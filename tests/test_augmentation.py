@@ -197,7 +197,7 @@ def test_augment_dataset_recipe(clean_views: list[CameraSequence]) -> None:
                 np.testing.assert_allclose(g.keypoints_2d[seen], g.keypoints_2d_true[seen], atol=1e-9)
     assert {a: len(v) for a, v in rotated_views.items()} == dict.fromkeys({s.action for s in clean_views}, 2)
     again = augment_dataset(clean_views, np.random.default_rng(11))
-    assert all(np.array_equal(a.keypoints_2d, b.keypoints_2d, equal_nan=True) for a, b in zip(out, again))
+    assert all(np.array_equal(a.keypoints_2d, b.keypoints_2d, equal_nan=True) for a, b in zip(out, again, strict=True))
     more = augment_dataset(clean_views, np.random.default_rng(11), keep_unrotated=True, flip=True)
     assert len(more) == 2 * (len(out) + 2 * 2 * 5)
 

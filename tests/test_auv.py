@@ -144,7 +144,7 @@ def reference_velocities(
     current_world: NDArray[np.float64],
     times: NDArray[np.float64],
     hold: bool = False,
-    quat0: NDArray[np.float64] = np.array([1.0, 0.0, 0.0, 0.0]),
+    quat0: NDArray[np.float64] | tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
 ) -> NDArray[np.float64]:
     y0 = np.concatenate([np.zeros(3), quat0, np.zeros(6)])
     solution = solve_ivp(
@@ -165,7 +165,7 @@ def mujoco_velocities(
     times: NDArray[np.float64],
     timestep: float,
     params: AUVParams = OPEN_LOOP,
-    quat0: NDArray[np.float64] = np.array([1.0, 0.0, 0.0, 0.0]),
+    quat0: NDArray[np.float64] | tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
 ) -> tuple[NDArray[np.float64], float]:
     """Body velocities at ``times``, and the least headroom (N) a vertical thruster kept at any substep."""
     model, data, hydro = make_sim(timestep, params)
@@ -306,7 +306,7 @@ def test_without_the_compiled_loop_step_warns_once_and_matches_it(hold: bool, re
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the warning comes once, not at every step
         again = _run_commands(params)
-    for a, b, c in zip(compiled, fallback, again):
+    for a, b, c in zip(compiled, fallback, again, strict=True):
         assert np.all(np.isfinite(a)) and np.any(a != 0.0)
         np.testing.assert_allclose(b, a, rtol=0.0, atol=1e-12)  # the same kernels: equal in practice
         np.testing.assert_array_equal(c, b)
@@ -336,7 +336,7 @@ def test_two_simulations_of_the_same_inputs_agree_bit_for_bit() -> None:
         for command in commands:
             hydro.step(model, data, command, np.array([0.1, -0.2, 0.0]), 20)
         runs.append((data.qpos.copy(), data.qvel.copy(), hydro.last_thrusts))
-    for first, second in zip(*runs):
+    for first, second in zip(*runs, strict=True):
         np.testing.assert_array_equal(first, second)
 
 

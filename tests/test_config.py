@@ -31,7 +31,7 @@ def test_overrides_from_cli_strings_and_python_values():
     assert make_scenario("default", {"current.speed_mps": 0.5}).current.speed_mps == 0.5
 
 
-@pytest.mark.parametrize("overrides, message", [
+@pytest.mark.parametrize(("overrides", "message"), [
     ({"diver.height_m": 2.3}, r"diver.height_m must be in \[1.55, 1.95\], got 2.3"),
     ({"camera.width": 12.5}, r"camera.width must be int in \[64, 1920\], got 12.5"),
     ({"water.turbidity": "murky"}, r"water.turbidity must be float in \[0, 1\], got 'murky'"),
@@ -60,7 +60,7 @@ def test_cross_field_consistency():
         make_scenario("default", {"episode.control_hz": 7.0})
 
 
-@pytest.mark.parametrize("overrides, message", [
+@pytest.mark.parametrize(("overrides", "message"), [
     ({"diver.behaviour_duration_s": 1.5}, r"diver.behaviour_duration_s must be in \[2, 3600\], got 1.5"),
     ({"diver.depth_min_m": 10.0, "diver.depth_max_m": 11.5},
      r"diver.depth_max_m \(11.5\) must be at least 2 m deeper than diver.depth_min_m \(10\)"),

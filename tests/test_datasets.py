@@ -40,14 +40,14 @@ def land() -> list[DiverSequence]:
 # --------------------------------------------------------------------------- generation
 def test_generation_is_seeded_and_deterministic(divers: list[DiverSequence]) -> None:
     again = generate_diver_sequences(4, 50, np.random.default_rng(0))
-    assert all(np.array_equal(a.joints_world, b.joints_world) for a, b in zip(divers, again))
+    assert all(np.array_equal(a.joints_world, b.joints_world) for a, b in zip(divers, again, strict=True))
     other = generate_diver_sequences(4, 50, np.random.default_rng(1))
     assert not np.array_equal(divers[0].joints_world, other[0].joints_world)
     views = [make_camera_sequences(divers[:2], np.random.default_rng(3)) for _ in range(2)]
-    assert all(np.array_equal(a.keypoints_2d, b.keypoints_2d, equal_nan=True) for a, b in zip(*views))
+    assert all(np.array_equal(a.keypoints_2d, b.keypoints_2d, equal_nan=True) for a, b in zip(*views, strict=True))
     l1 = generate_terrestrial_sequences(3, 20, np.random.default_rng(4))
     l2 = generate_terrestrial_sequences(3, 20, np.random.default_rng(4))
-    assert all(np.array_equal(a.joints_world, b.joints_world) for a, b in zip(l1, l2))
+    assert all(np.array_equal(a.joints_world, b.joints_world) for a, b in zip(l1, l2, strict=True))
 
 
 @pytest.mark.parametrize("which", ["divers", "land"])

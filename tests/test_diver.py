@@ -273,7 +273,7 @@ def assert_smooth(qpos: np.ndarray) -> None:
     hinge_step = np.abs(np.diff(qpos[:, ROOT_NQ:], axis=0))
     assert hinge_step.max() < 0.4, f"a hinge moved {hinge_step.max():.2f} rad in {DT} s"
     assert np.linalg.norm(np.diff(qpos[:, :3], axis=0), axis=1).max() < 0.15
-    turns = [rotation_angle(quat_to_mat(a), quat_to_mat(b)) for a, b in zip(qpos[:-1, 3:7], qpos[1:, 3:7])]
+    turns = [rotation_angle(quat_to_mat(a), quat_to_mat(b)) for a, b in zip(qpos[:-1, 3:7], qpos[1:, 3:7], strict=True)]
     assert max(turns) < 0.25
 
 

@@ -94,7 +94,7 @@ def test_a_fit_at_one_depth_scales_translation_errors_with_depth():
 
 
 def test_errors_grow_with_depth_and_rotations_stay_rotations():
-    near, far = simulate(TRUE_MODEL, episodes=1, frames=3000, seed=1)[0], None
+    near = simulate(TRUE_MODEL, episodes=1, frames=3000, seed=1)[0]
     stream = TRUE_MODEL.stream(np.random.default_rng(2))
     far_errors = []
     for _ in range(3000):

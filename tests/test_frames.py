@@ -75,7 +75,7 @@ def test_camera_intrinsics_and_projection_round_trip():
     assert cam.project([[0.0, 0.0, 5.0]]).pixels[0] == pytest.approx([319.5, 239.5])
 
 
-@pytest.mark.parametrize("kwargs, message", [
+@pytest.mark.parametrize(("kwargs", "message"), [
     ({"width": 640, "height": 480, "fovy_deg": 190.0}, "camera.fovy must be in (0, 180) degrees, got 190"),
     ({"width": 0, "height": 480, "fovy_deg": 60.0}, "camera.width"),
     ({"width": 640, "height": 2.5, "fovy_deg": 60.0}, "camera.height"),
@@ -87,7 +87,7 @@ def test_camera_rejects_bad_input(kwargs, message):
 
 def _standing_skeleton() -> np.ndarray:
     J = np.zeros((16, 3))
-    names = dict(zip(JOINT_NAMES, range(16)))
+    names = dict(zip(JOINT_NAMES, range(16), strict=True))
     # a person standing, facing +x, z up, y to their left
     J[names["Hip"]] = [0, 0, 1.0]
     J[names["RHip"]] = [0, -0.1, 1.0]

@@ -130,8 +130,8 @@ def test_rts_smoothing_beats_filtering():
     f = np.array([p.translation for p in res.filtered])
     s = np.array([p.translation for p in res.smoothed])
     assert rms(s - truth_p) < 0.8 * rms(f - truth_p)
-    f_rot = np.mean([rotation_angle(a, p.rotation) for a, p in zip(truth_R, res.filtered)])
-    s_rot = np.mean([rotation_angle(a, p.rotation) for a, p in zip(truth_R, res.smoothed)])
+    f_rot = np.mean([rotation_angle(a, p.rotation) for a, p in zip(truth_R, res.filtered, strict=True)])
+    s_rot = np.mean([rotation_angle(a, p.rotation) for a, p in zip(truth_R, res.smoothed, strict=True)])
     assert s_rot < 0.8 * f_rot
     # The last frame has no future: smoothing leaves it as filtered.
     np.testing.assert_allclose(res.smoothed[-1].translation, res.filtered[-1].translation)
@@ -156,8 +156,8 @@ def test_determinism():
     b = [kf2.update(m, DT) for m in meas]
     kf1.reset()
     c = [kf1.update(m, DT) for m in meas]
-    for x, y, z in zip(a, b, c):
-        for u, w, r in zip(x, y, z):
+    for x, y, z in zip(a, b, c, strict=True):
+        for u, w, r in zip(x, y, z, strict=True):
             np.testing.assert_array_equal(u, w)
             np.testing.assert_array_equal(u, r)
 

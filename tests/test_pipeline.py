@@ -44,10 +44,11 @@ class TruthLifter:
 def test_a_perfect_lifter_gives_the_true_pose_through_scale_pnp_and_filter():
     world, frames = true_frames()
     pipeline = PerceptionPipeline(TruthLifter(frames, scale=0.8), world.intrinsics, world.diver_limb_lengths())
-    for joints, pixels, pose in frames:
+    for _joints, pixels, _pose in frames:
         step = pipeline.push(pixels, dt=0.1)
         assert step.solution is not None and step.solution.pnp.valid, step.solution.pnp.reason
         assert step.solution.scale == pytest.approx(1.25, rel=1e-6)
+    pose = frames[-1][2]  # the filter's last estimate against the last frame's true pose
     assert step.filtered.valid
     assert np.linalg.norm(step.filtered.translation - pose.translation) < 0.05
     assert np.degrees(rotation_angle(step.filtered.rotation, pose.rotation)) < 3.0

@@ -386,7 +386,7 @@ def test_bad_shapes_and_types_name_the_argument(solver):
 
 
 @pytest.mark.parametrize(
-    "kwargs, name",
+    ("kwargs", "name"),
     [
         ({"reprojection_threshold_px": 0.0}, "reprojection_threshold_px"),
         ({"min_inliers": 4}, "min_inliers"),

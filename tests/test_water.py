@@ -3,6 +3,7 @@ along the ray, turbidity and light, determinism, and clear errors for bad input.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -111,14 +112,14 @@ def test_presets_cover_the_jerlov_types_with_their_published_order() -> None:
         if name in ("7C", "9C"):
             # Jerlov's Kd: in turbid coastal water blue goes fastest and red no faster than green.
             assert blue > green >= red, name
-        assert all(0.0 < b < d for b, d in zip(optics.beta_backscatter, optics.beta_direct)), name
+        assert all(0.0 < b < d for b, d in zip(optics.beta_backscatter, optics.beta_direct, strict=True)), name
 
 
 def test_murkier_water_attenuates_more_in_every_channel() -> None:
     betas = np.array([optics.beta_direct for optics in JERLOV_WATER_TYPES.values()])  # clearest to murkiest
     assert (np.diff(betas, axis=0) > 0.0).all()
     visibility = [UnderwaterImageModel(o, SMALL_CAMERA, degradation=CLEAN).visibility_range_m() for o in JERLOV_WATER_TYPES.values()]
-    assert all(a > b for a, b in zip(visibility, visibility[1:]))
+    assert all(a > b for a, b in itertools.pairwise(visibility))
 
 
 def test_transmission_is_one_at_zero_and_falls_monotonically() -> None:

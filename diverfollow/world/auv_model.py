@@ -67,11 +67,11 @@ def auv_body_xml(params: AUVParams, camera_xml: str = "", visuals: bool = True) 
     thrusters = "".join(
         f'<geom name="auv_thruster_{i}" type="cylinder" size="{_T200_RADIUS:g} {_T200_HALF_LENGTH:g}" '
         f'pos="{_vec(p)}" zaxis="{_vec(d)}" rgba="0.12 0.12 0.14 1"/>'
-        for i, (p, d) in enumerate(zip(THRUSTER_POSITIONS_M, THRUSTER_DIRECTIONS))
+        for i, (p, d) in enumerate(zip(THRUSTER_POSITIONS_M, THRUSTER_DIRECTIONS, strict=True))
     )
     thruster_sites = "".join(
         f'<site name="thruster_{i}" pos="{_vec(p)}" zaxis="{_vec(d)}"/>'
-        for i, (p, d) in enumerate(zip(THRUSTER_POSITIONS_M, THRUSTER_DIRECTIONS))
+        for i, (p, d) in enumerate(zip(THRUSTER_POSITIONS_M, THRUSTER_DIRECTIONS, strict=True))
     )
     housing_half_length = 0.04
     if not visuals:

@@ -166,7 +166,7 @@ JERLOV_WATER_TYPES: dict[str, WaterOptics] = {
     name: WaterOptics(
         name=name,
         beta_direct=kd,
-        beta_backscatter=_rgb(k * ratio for k, ratio in zip(kd, _BACKSCATTER_TO_DIRECT)),
+        beta_backscatter=_rgb(k * ratio for k, ratio in zip(kd, _BACKSCATTER_TO_DIRECT, strict=True)),
         veiling_light=_VEILING_LIGHT[name],
     )
     for name, kd in _JERLOV_KD_R600_G525_B475.items()
@@ -236,7 +236,7 @@ def turbid_optics(optics: WaterOptics, turbidity: float) -> WaterOptics:
         name=f"{optics.name}, turbidity {t:g}",
         beta_direct=_rgb(gain * b for b in optics.beta_direct),
         beta_backscatter=_rgb(gain * b for b in optics.beta_backscatter),
-        veiling_light=_rgb((1.0 - mix) * v + mix * s for v, s in zip(optics.veiling_light, _SILT_VEILING_LIGHT)),
+        veiling_light=_rgb((1.0 - mix) * v + mix * s for v, s in zip(optics.veiling_light, _SILT_VEILING_LIGHT, strict=True)),
     )
 
 
