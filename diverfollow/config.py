@@ -32,8 +32,11 @@ SUIT_COLOURS: dict[str, tuple[float, float, float, float]] = {
 }
 
 
-def _field(default: Any, doc: str, bounds: tuple[float, float] | None = None, choices: Sequence[Any] | None = None) -> Any:
-    return field(default=default, metadata={"doc": doc, "bounds": bounds, "choices": tuple(choices) if choices else None})
+def _field(
+    default: Any, doc: str, bounds: tuple[float, float] | None = None, choices: Sequence[Any] | None = None
+) -> Any:
+    metadata = {"doc": doc, "bounds": bounds, "choices": tuple(choices) if choices else None}
+    return field(default=default, metadata=metadata)
 
 
 @dataclass(frozen=True)
@@ -41,7 +44,9 @@ class DiverConfig:
     height_m: float = _field(1.75, "body height of the diver (m)", HEIGHT_RANGE_M)
     height_variation: float = _field(0.03, "relative std of each body proportion between divers", (0.0, 0.08))
     speed_mps: float = _field(0.35, "cruise speed of the diver (m/s)", SPEED_RANGE_MPS)
-    behaviours: tuple[str, ...] = _field(BEHAVIOUR_NAMES, "behaviours the motion library draws from", choices=BEHAVIOUR_NAMES)
+    behaviours: tuple[str, ...] = _field(
+        BEHAVIOUR_NAMES, "behaviours the motion library draws from", choices=BEHAVIOUR_NAMES
+    )
     behaviour_duration_s: float = _field(
         8.0, "mean duration of one behaviour (s)", MEAN_BEHAVIOUR_DURATION_RANGE_S
     )
@@ -84,7 +89,9 @@ class CurrentConfig:
 @dataclass(frozen=True)
 class FollowConfig:
     standoff_m: float = _field(4.0, "range to keep from the diver (m)", (1.0, 15.0))
-    bearing_deg: float = _field(180.0, "where to sit around the diver: 180 behind, 90 on its left (deg)", (-180.0, 180.0))
+    bearing_deg: float = _field(
+        180.0, "where to sit around the diver: 180 behind, 90 on its left (deg)", (-180.0, 180.0)
+    )
     vertical_offset_m: float = _field(0.0, "height to keep above the diver (m)", (-5.0, 5.0))
     lost_timeout_s: float = _field(5.0, "time without a valid estimate before the episode ends (s)", (0.5, 120.0))
     start_jitter_m: float = _field(0.3, "random error of the AUV's start position (m)", (0.0, 3.0))

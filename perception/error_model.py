@@ -205,14 +205,17 @@ class PerceptionErrorModel:
             for axis, b, b1, sd, s1, ar in zip("xyz", ch.bias, ch.bias_slope, ch.std, ch.std_slope, ch.ar, strict=True):
                 rows.append(f"| {name} | {axis} | {b:+.4f} | {b1:+.5f} | {sd:.4f} | {s1:+.5f} | {ar:.3f} | {unit} |")
         table = "\n".join(rows)
+        # A backslash at the end of a template line continues it without a newline.
         return f"""# Perception error model — the `noise` mode's
 
 Written by `python -m diverfollow.eval --fit-error-model` with the fitted JSON beside it; do not edit by hand.
 Format `{ERROR_MODEL_FORMAT}`; the model is described in `diverfollow.perception.error_model`.
 
 Fitted to the `synthetic` perception stack with lifter weights `{src.get("lifter_weights", "?")}` on scenarios
-{", ".join(src.get("scenarios", []))}, {src.get("episodes_per_scenario", "?")} episodes each from seed {src.get("seed", "?")}:
-{src.get("measured_frames", "?")} camera frames with a fresh estimate out of {src.get("frames", "?")} with the diver in view.
+{", ".join(src.get("scenarios", []))}, {src.get("episodes_per_scenario", "?")} episodes each from seed \
+{src.get("seed", "?")}:
+{src.get("measured_frames", "?")} camera frames with a fresh estimate out of {src.get("frames", "?")} with the \
+diver in view.
 
 ```
 {src.get("command", "?")}
@@ -280,7 +283,9 @@ class ErrorModelStream:
         depth = max(float(position[2]), MIN_DEPTH_M)
         std = np.maximum(self._std + self._std_slope * depth, 0.0)
         error = self._bias + self._bias_slope * depth + std * self._eta
-        return NoisyPose(position + error[0], rotation @ mat_from_rotvec(error[1]), velocity + error[2], not self._missing)
+        return NoisyPose(
+            position + error[0], rotation @ mat_from_rotvec(error[1]), velocity + error[2], not self._missing
+        )
 
 
 class EpisodeErrors(NamedTuple):
@@ -354,7 +359,8 @@ def fit_error_model(
     for i, ep in enumerate(episodes):
         n = len(ep.measured)
         shapes = (ep.true_position.shape, ep.est_position.shape, ep.true_velocity.shape, ep.est_velocity.shape)
-        if any(s != (n, 3) for s in shapes) or ep.true_rotation.shape != (n, 3, 3) or ep.est_rotation.shape != (n, 3, 3):
+        rotation_shapes = (ep.true_rotation.shape, ep.est_rotation.shape)
+        if any(s != (n, 3) for s in shapes) or any(s != (n, 3, 3) for s in rotation_shapes):
             raise ValueError(f"episode {i}: every array must have {n} rows ((N, 3) or (N, 3, 3))")
     measured = [np.asarray(ep.measured, dtype=bool) for ep in episodes]
     total = int(sum(m.sum() for m in measured))
@@ -366,7 +372,9 @@ def fit_error_model(
         "velocity_mps": [ep.est_velocity - ep.true_velocity for ep in episodes],
     }
     errors["rotation_rad"] = [
-        np.array([rotvec_from_mat(R.T @ R_hat) for R, R_hat in zip(ep.true_rotation, ep.est_rotation, strict=True)]).reshape(-1, 3)
+        np.array(
+            [rotvec_from_mat(R.T @ R_hat) for R, R_hat in zip(ep.true_rotation, ep.est_rotation, strict=True)]
+        ).reshape(-1, 3)
         for ep in episodes
     ]
     hits = misses = hit_to_miss = miss_to_hit = 0

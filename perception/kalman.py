@@ -197,7 +197,8 @@ class FilterConfig:
         c = tuple(self.translation_noise_per_m)
         if len(c) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in c):
             raise ValueError(
-                f"FilterConfig.translation_noise_per_m must be three finite numbers ≥ 0 (x, y, z), got {self.translation_noise_per_m!r}"
+                "FilterConfig.translation_noise_per_m must be three finite numbers ≥ 0 (x, y, z), "
+                f"got {self.translation_noise_per_m!r}"
             )
         r = self.reacquire_after_rejections
         if isinstance(r, bool) or not isinstance(r, int) or r < 1:
@@ -388,13 +389,17 @@ class DiverPoseFilter:
     # -- internals -------------------------------------------------------------------
 
     def _translation_noise(self, position: FloatArray, m: PoseMeasurement) -> FloatArray:
-        """Measurement covariance of a diver at ``position`` (filter frame), camera-axis noise rotated into the frame."""
+        """Measurement covariance of a diver at ``position`` (filter frame).
+
+        The noise is set along the camera's axes and rotated into the filter frame.
+        """
         if m.camera_rotation is None or m.camera_position is None:
             depth_m = float(position[2])
         else:
             depth_m = float(m.camera_rotation[:, 2] @ (position - m.camera_position))
         depth = max(depth_m, self.config.min_depth_m)
-        sigma = np.maximum(self.config.translation_noise_floor_m, np.asarray(self.config.translation_noise_per_m) * depth)
+        per_m = np.asarray(self.config.translation_noise_per_m)
+        sigma = np.maximum(self.config.translation_noise_floor_m, per_m * depth)
         if m.camera_rotation is None:
             return np.diag(sigma**2)
         return (m.camera_rotation * sigma**2) @ m.camera_rotation.T
@@ -416,7 +421,9 @@ class DiverPoseFilter:
     def _predict(self, dt: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         cfg = self.config
         F_pos = _cv_transition(dt)
-        Q_pos = Q_continuous_white_noise(2, dt=dt, spectral_density=cfg.position_accel_psd, block_size=3, order_by_dim=False)
+        Q_pos = Q_continuous_white_noise(
+            2, dt=dt, spectral_density=cfg.position_accel_psd, block_size=3, order_by_dim=False
+        )
         self._position.predict(F=F_pos, Q=Q_pos)
 
         # Error-state transition: δθ' = Exp(ω dt)ᵀ δθ + dt·δω (right Jacobian of Exp taken as I,
@@ -425,7 +432,9 @@ class DiverPoseFilter:
         omega = self._orientation.x[3:, 0]
         F_rot = _cv_transition(dt)
         F_rot[0:3, 0:3] = mat_from_rotvec(omega * dt).T
-        Q_rot = Q_continuous_white_noise(2, dt=dt, spectral_density=cfg.angular_accel_psd, block_size=3, order_by_dim=False)
+        Q_rot = Q_continuous_white_noise(
+            2, dt=dt, spectral_density=cfg.angular_accel_psd, block_size=3, order_by_dim=False
+        )
         self._orientation.predict(F=F_rot, Q=Q_rot)
         self._fold_rotation_error()
         return F_pos, Q_pos, F_rot, Q_rot
@@ -454,7 +463,9 @@ class DiverPoseFilter:
     def _pose(self, accepted: bool) -> FilteredPose:
         if not self._initialised:
             nan3, nan33 = np.full(3, np.nan), np.full((3, 3), np.nan)
-            return FilteredPose(nan33, nan3, nan3.copy(), nan3.copy(), nan33.copy(), nan33.copy(), False, math.inf, False)
+            return FilteredPose(
+                nan33, nan3, nan3.copy(), nan3.copy(), nan33.copy(), nan33.copy(), False, math.inf, False
+            )
         x = self._position.x[:, 0]
         return FilteredPose(
             rotation=self._R_nominal.copy(),

@@ -177,7 +177,8 @@ class TemporalLifter(nn.Module):
             )
         if exact and x.shape[1] != min_frames:
             raise ValueError(
-                f"forward_strided takes windows of exactly receptive_field = {min_frames} frames, got T = {x.shape[1]}; "
+                f"forward_strided takes windows of exactly receptive_field = {min_frames} frames, "
+                f"got T = {x.shape[1]}; "
                 "use forward() for longer sequences"
             )
         if x.shape[1] < min_frames:

@@ -29,7 +29,8 @@ def mpjpe(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """
     if predicted.shape != target.shape or predicted.shape[-1] != 3:
         raise ValueError(
-            f"mpjpe takes two (..., J, 3) tensors of equal shape, got {tuple(predicted.shape)} and {tuple(target.shape)}"
+            "mpjpe takes two (..., J, 3) tensors of equal shape, "
+            f"got {tuple(predicted.shape)} and {tuple(target.shape)}"
         )
     return torch.linalg.vector_norm(predicted - target, dim=-1).mean()
 

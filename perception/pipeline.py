@@ -233,7 +233,9 @@ class PerceptionPipeline:
             return None
         points = np.asarray(keypoints_px, dtype=np.float64)
         if points.shape != (NUM_JOINTS, 2):
-            raise ValueError(f"keypoints_px must have shape ({NUM_JOINTS}, 2) pixels (NaN: not found), got {points.shape}")
+            raise ValueError(
+                f"keypoints_px must have shape ({NUM_JOINTS}, 2) pixels (NaN: not found), got {points.shape}"
+            )
         if int(np.count_nonzero(np.all(np.isfinite(points), axis=1))) < MIN_DETECTED_JOINTS:
             return None
         return points

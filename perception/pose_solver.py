@@ -492,7 +492,8 @@ class PoseSolver:
             return _invalid(f"{OPENCV_FAILURE}: non-finite pose")
         if n_inliers < self.min_inliers:
             return _invalid(
-                f"{TOO_FEW_INLIERS}: {n_inliers} inliers within {self.reprojection_threshold_px:g} px, need {self.min_inliers}",
+                f"{TOO_FEW_INLIERS}: {n_inliers} inliers within {self.reprojection_threshold_px:g} px, "
+                f"need {self.min_inliers}",
                 inliers,
             )
         depth_joints = (xyz[usable] @ R.T + t)[:, 2]

@@ -134,7 +134,9 @@ class TrainLifterOptions:
 
     def __post_init__(self) -> None:
         _ = self.widths  # raises on a bad --filter-widths
-        positive_ints = ("channels", "epochs", "batch_size", "train_sequences", "frames", "val_sequences", "frame_stride")
+        positive_ints = (
+            "channels", "epochs", "batch_size", "train_sequences", "frames", "val_sequences", "frame_stride"
+        )
         for name in positive_ints:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):

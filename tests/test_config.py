@@ -25,7 +25,8 @@ def test_range_presets_sit_in_the_paper_bands(band):
 
 
 def test_overrides_from_cli_strings_and_python_values():
-    s = make_scenario("medium", parse_set_args(["diver.height_m=1.8", "camera.width=320", "diver.behaviours=swim,turn"]))
+    overrides = parse_set_args(["diver.height_m=1.8", "camera.width=320", "diver.behaviours=swim,turn"])
+    s = make_scenario("medium", overrides)
     assert s.diver.height_m == 1.8 and s.camera.width == 320 and s.diver.behaviours == ("swim", "turn")
     assert s.follow.standoff_m == make_scenario("medium").follow.standoff_m
     assert make_scenario("default", {"current.speed_mps": 0.5}).current.speed_mps == 0.5

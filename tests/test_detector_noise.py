@@ -54,7 +54,8 @@ def test_noise_stream_has_the_statistics_of_the_batch_form() -> None:
     error = (online - clean)[keep]
     finite = np.isfinite(error).all(axis=(1, 2))
     np.testing.assert_allclose(np.nanstd(error, axis=0), np.stack([sigma, sigma], -1), rtol=0.12)
-    lag1 = np.nanmean([np.corrcoef(error[1:, j, a][finite[1:] & finite[:-1]], error[:-1, j, a][finite[1:] & finite[:-1]])[0, 1]
+    pair = finite[1:] & finite[:-1]  # both frames of a lag-1 pair finite
+    lag1 = np.nanmean([np.corrcoef(error[1:, j, a][pair], error[:-1, j, a][pair])[0, 1]
                        for j in range(16) for a in range(2)])  # fmt: skip
     assert lag1 == pytest.approx(0.7, abs=0.05)
     stream.reset()

@@ -102,7 +102,9 @@ def test_errors_grow_with_depth_and_rotations_stay_rotations():
         far_errors.append(d.position[2] - 10.0)
         assert np.allclose(d.rotation @ d.rotation.T, np.eye(3), atol=1e-9)
     near_stream = TRUE_MODEL.stream(np.random.default_rng(3))
-    near_errors = [near_stream(np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3)).position[2] - 2.0 for _ in range(3000)]
+    near_errors = [
+        near_stream(np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3)).position[2] - 2.0 for _ in range(3000)
+    ]
     _, far_std = channel_at(TRUE_MODEL.position_m, 10.0)
     _, near_std = channel_at(TRUE_MODEL.position_m, 2.0)
     assert np.std(far_errors) == pytest.approx(far_std[2], rel=0.2)
@@ -154,12 +156,20 @@ def with_channel(model, name, **fields):
     ("name", "fields", "message"),
     [
         # The slope that once passed validation and made the env return NaN.
-        ("position_m", {"bias_slope": (0.0, 0.0, 1e308)}, r"position_m: .*bias \+ bias_slope·z of axis z must stay within ±30 m"),
+        (
+            "position_m",
+            {"bias_slope": (0.0, 0.0, 1e308)},
+            r"position_m: .*bias \+ bias_slope·z of axis z must stay within ±30 m",
+        ),
         ("position_m", {"std_slope": (2.0, 0.0, 0.0)}, r"position_m: .*std \+ std_slope·z of axis x .*reaching 60 m\)"),
         ("position_m", {"bias": (0.0, -31.0, 0.0)}, r"axis y must stay within ±30 m.*got bias -31\.0"),
         ("rotation_rad", {"std": (0.1, 3.5, 0.1)}, r"rotation_rad: .*within ±3\.14159 rad"),
         ("rotation_rad", {"bias_slope": (0.0, 0.0, 0.2)}, r"rotation_rad: .*bias_slope 0\.2 rad/m"),
-        ("velocity_mps", {"std": (0.0, 0.0, 1.0), "std_slope": (0.0, 0.0, -0.5)}, r"velocity_mps: .*within ±10 m/s.*reaching 14 m/s"),
+        (
+            "velocity_mps",
+            {"std": (0.0, 0.0, 1.0), "std_slope": (0.0, 0.0, -0.5)},
+            r"velocity_mps: .*within ±10 m/s.*reaching 14 m/s",
+        ),
         ("velocity_mps", {"ar": (0.5, -1.0, 0.5)}, r"ar must be in \(-1, 1\)"),
         ("position_m", {"ar": (0.5, 0.5, 1.0)}, r"ar must be in \(-1, 1\)"),
         ("rotation_rad", {"bias": (0.0, float("nan"), 0.0)}, r"bias must be three finite numbers"),

@@ -118,7 +118,8 @@ def test_a_crafted_pickle_is_refused_and_runs_nothing(tmp_path, capsys):
         load_lifter(crafted)
     assert not marker.exists()
     # Through the command: one line naming the file, no traceback, no advice to disable the check.
-    assert train_lifter.main([*TINY, "--epochs", "1", "--init-weights", str(crafted), "--out", str(tmp_path / "o")]) == 2
+    argv = [*TINY, "--epochs", "1", "--init-weights", str(crafted), "--out", str(tmp_path / "o")]
+    assert train_lifter.main(argv) == 2
     err = capsys.readouterr().err
     assert not marker.exists() and not (tmp_path / "o").exists()
     assert err.count("\n") == 1 and err.startswith("train_lifter: error: lifter weights") and str(crafted) in err

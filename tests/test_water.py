@@ -93,7 +93,9 @@ def test_no_geometry_shows_pure_veiling_light(light_level: float) -> None:
 
 
 def test_all_water_empty_frame_works_with_every_degradation() -> None:
-    degradation = ImageDegradation(noise_std=0.02, blur_sigma_px=1.0, marine_snow_density=2.0, vignetting=0.5, jpeg_quality=90)
+    degradation = ImageDegradation(
+        noise_std=0.02, blur_sigma_px=1.0, marine_snow_density=2.0, vignetting=0.5, jpeg_quality=90
+    )
     model = UnderwaterImageModel(JERLOV_WATER_TYPES["5C"], SMALL_CAMERA, degradation=degradation)
     rgb, depth_z = flat_frame(SMALL_CAMERA, (0, 0, 0), math.inf)
 
@@ -118,7 +120,10 @@ def test_presets_cover_the_jerlov_types_with_their_published_order() -> None:
 def test_murkier_water_attenuates_more_in_every_channel() -> None:
     betas = np.array([optics.beta_direct for optics in JERLOV_WATER_TYPES.values()])  # clearest to murkiest
     assert (np.diff(betas, axis=0) > 0.0).all()
-    visibility = [UnderwaterImageModel(o, SMALL_CAMERA, degradation=CLEAN).visibility_range_m() for o in JERLOV_WATER_TYPES.values()]
+    visibility = [
+        UnderwaterImageModel(o, SMALL_CAMERA, degradation=CLEAN).visibility_range_m()
+        for o in JERLOV_WATER_TYPES.values()
+    ]
     assert all(a > b for a, b in itertools.pairwise(visibility))
 
 
@@ -155,7 +160,8 @@ def test_corner_pixel_is_attenuated_along_its_longer_ray() -> None:
 
     corner = math.hypot(math.hypot(CAMERA.cx / CAMERA.fx, CAMERA.cy / CAMERA.fy), 1.0)
     np.testing.assert_allclose(out[0, 0], formation(optics, colour, z * corner), atol=1.5)
-    np.testing.assert_allclose(out[240, 320], formation(optics, colour, z * ray_length_per_z(CAMERA)[240, 320]), atol=1.5)
+    centre_range = z * ray_length_per_z(CAMERA)[240, 320]
+    np.testing.assert_allclose(out[240, 320], formation(optics, colour, centre_range), atol=1.5)
     assert out[0, 0, 0] < out[240, 320, 0] - 10.0  # a real difference, not rounding
 
 
@@ -176,7 +182,9 @@ def test_turbidity_increases_attenuation() -> None:
 def test_low_light_darkens_the_image_in_proportion() -> None:
     rgb, depth_z = flat_frame(CAMERA, (180, 160, 140), 2.5)
     depth_z[:100] = math.inf
-    bright = UnderwaterImageModel(JERLOV_WATER_TYPES["II"], CAMERA, degradation=CLEAN).apply(rgb, depth_z, np.random.default_rng(0))
+    bright = UnderwaterImageModel(JERLOV_WATER_TYPES["II"], CAMERA, degradation=CLEAN).apply(
+        rgb, depth_z, np.random.default_rng(0)
+    )
     dim = UnderwaterImageModel(JERLOV_WATER_TYPES["II"], CAMERA, light_level=0.25, degradation=CLEAN).apply(
         rgb, depth_z, np.random.default_rng(0)
     )
@@ -223,12 +231,15 @@ def test_marine_snow_adds_bright_specks_in_front_of_the_scene_only() -> None:
     assert 100 < brighter.sum() < 0.05 * brighter.size
 
     wall_z = np.full_like(depth_z, 0.1)  # a surface 10 cm from the lens hides every particle
-    np.testing.assert_array_equal(snowy.apply(rgb, wall_z, np.random.default_rng(0)), clean.apply(rgb, wall_z, np.random.default_rng(0)))
+    np.testing.assert_array_equal(
+        snowy.apply(rgb, wall_z, np.random.default_rng(0)), clean.apply(rgb, wall_z, np.random.default_rng(0))
+    )
 
 
 def test_vignetting_follows_the_cos4_law() -> None:
     strength = 0.5
-    model = UnderwaterImageModel(JERLOV_WATER_TYPES["I"], CAMERA, degradation=ImageDegradation(noise_std=0.0, vignetting=strength))
+    degradation = ImageDegradation(noise_std=0.0, vignetting=strength)
+    model = UnderwaterImageModel(JERLOV_WATER_TYPES["I"], CAMERA, degradation=degradation)
     rgb, depth_z = flat_frame(CAMERA, (200, 200, 200), 0.0)
     out = model.apply(rgb, depth_z, np.random.default_rng(0)).astype(float)
     expected_gain = 1.0 - strength * (1.0 - ray_length_per_z(CAMERA) ** -4)
@@ -239,14 +250,16 @@ def test_jpeg_round_trip_keeps_the_image_close() -> None:
     v, u = np.mgrid[0:120, 0:160]
     rgb = np.dstack([u * 255 // 159, v * 255 // 119, 255 - u * 255 // 159]).astype(np.uint8)  # smooth gradients
     depth_z = np.zeros((120, 160), np.float32)
-    model = UnderwaterImageModel(JERLOV_WATER_TYPES["I"], SMALL_CAMERA, degradation=ImageDegradation(noise_std=0.0, jpeg_quality=95))
+    degradation = ImageDegradation(noise_std=0.0, jpeg_quality=95)
+    model = UnderwaterImageModel(JERLOV_WATER_TYPES["I"], SMALL_CAMERA, degradation=degradation)
     out = model.apply(rgb, depth_z, np.random.default_rng(0))
     assert out.shape == rgb.shape
     assert 0 < np.abs(out.astype(int) - rgb).mean() < 2.0
 
 
 def test_output_is_a_new_array_and_inputs_are_untouched() -> None:
-    model = UnderwaterImageModel(JERLOV_WATER_TYPES["IB"], SMALL_CAMERA, degradation=ImageDegradation(marine_snow_density=1.0))
+    degradation = ImageDegradation(marine_snow_density=1.0)
+    model = UnderwaterImageModel(JERLOV_WATER_TYPES["IB"], SMALL_CAMERA, degradation=degradation)
     rgb, depth_z = flat_frame(SMALL_CAMERA, (90, 100, 110), 3.0)
     rgb_before, depth_before = rgb.copy(), depth_z.copy()
     first = model.apply(rgb, depth_z, np.random.default_rng(0))
@@ -308,7 +321,8 @@ def test_bad_water_optics_and_unknown_types_are_refused() -> None:
         WaterOptics("odd", (0.1, 0.1, 0.1), (0.1, 0.1, 0.1), (0.1, 0.1, 1.5))
     with pytest.raises(ValueError, match=r"water\.beta_backscatter must be an \(R, G, B\) triple"):
         WaterOptics("odd", (0.1, 0.1, 0.1), (0.1, 0.1), (0.1, 0.1, 0.1))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match=r"water\.jerlov_type must be one of I, IA, IB, II, III, 1C, 3C, 5C, 7C, 9C, got 'IV'"):
+    expected = r"water\.jerlov_type must be one of I, IA, IB, II, III, 1C, 3C, 5C, 7C, 9C, got 'IV'"
+    with pytest.raises(ValueError, match=expected):
         jerlov_water_type("IV")
     assert jerlov_water_type("5C") is JERLOV_WATER_TYPES["5C"]
 

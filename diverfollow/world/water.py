@@ -155,9 +155,13 @@ class WaterOptics:
     def __post_init__(self) -> None:
         if not (isinstance(self.name, str) and self.name):
             raise ValueError(f"water.optics.name must be a non-empty string, got {self.name!r}")
-        object.__setattr__(self, "beta_direct", _check_rgb("water.beta_direct", self.beta_direct, 0.0, 50.0, low_open=True))
         object.__setattr__(
-            self, "beta_backscatter", _check_rgb("water.beta_backscatter", self.beta_backscatter, 0.0, 50.0, low_open=True)
+            self, "beta_direct", _check_rgb("water.beta_direct", self.beta_direct, 0.0, 50.0, low_open=True)
+        )
+        object.__setattr__(
+            self,
+            "beta_backscatter",
+            _check_rgb("water.beta_backscatter", self.beta_backscatter, 0.0, 50.0, low_open=True),
         )
         object.__setattr__(self, "veiling_light", _check_rgb("water.veiling_light", self.veiling_light, 0.0, 1.0))
 
@@ -236,7 +240,9 @@ def turbid_optics(optics: WaterOptics, turbidity: float) -> WaterOptics:
         name=f"{optics.name}, turbidity {t:g}",
         beta_direct=_rgb(gain * b for b in optics.beta_direct),
         beta_backscatter=_rgb(gain * b for b in optics.beta_backscatter),
-        veiling_light=_rgb((1.0 - mix) * v + mix * s for v, s in zip(optics.veiling_light, _SILT_VEILING_LIGHT, strict=True)),
+        veiling_light=_rgb(
+            (1.0 - mix) * v + mix * s for v, s in zip(optics.veiling_light, _SILT_VEILING_LIGHT, strict=True)
+        ),
     )
 
 
@@ -386,7 +392,9 @@ class UnderwaterImageModel:
         eps = _check_number("contrast_threshold", contrast_threshold, 0.0, 1.0, low_open=True)
         return math.log(1.0 / eps) / min(self._effective.beta_backscatter)
 
-    def apply(self, rgb: NDArray[np.uint8], depth_z: NDArray[np.floating], rng: np.random.Generator) -> NDArray[np.uint8]:
+    def apply(
+        self, rgb: NDArray[np.uint8], depth_z: NDArray[np.floating], rng: np.random.Generator
+    ) -> NDArray[np.uint8]:
         """Underwater image of a clear-water frame.
 
         Args:
@@ -430,7 +438,9 @@ class UnderwaterImageModel:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         if not isinstance(rgb, np.ndarray) or not isinstance(depth_z, np.ndarray):
-            raise ValueError(f"rgb and depth_z must be numpy arrays, got {type(rgb).__name__} and {type(depth_z).__name__}")
+            raise ValueError(
+                f"rgb and depth_z must be numpy arrays, got {type(rgb).__name__} and {type(depth_z).__name__}"
+            )
         if rgb.shape != self._frame_shape or depth_z.shape != self._frame_shape[:2]:
             raise ValueError(
                 f"rgb must have shape {self._frame_shape} and depth_z {self._frame_shape[:2]} to match the camera "
@@ -442,7 +452,9 @@ class UnderwaterImageModel:
             raise ValueError(f"depth_z must be a float array of metres, got {depth_z.dtype}")
         return np.ascontiguousarray(rgb), np.ascontiguousarray(depth_z, dtype=np.float32)
 
-    def _add_marine_snow(self, image: NDArray[np.uint8], range_index: NDArray[np.float32], rng: np.random.Generator) -> None:
+    def _add_marine_snow(
+        self, image: NDArray[np.uint8], range_index: NDArray[np.float32], rng: np.random.Generator
+    ) -> None:
         """Draw marine snow into ``image`` in place: particles in front of the scene only."""
         height, width, _ = image.shape
         count = int(rng.poisson(self._degradation.marine_snow_density * height * width / 1000.0))
@@ -499,7 +511,8 @@ class UnderwaterImageModel:
     @staticmethod
     def _jpeg_round_trip(image: NDArray[np.uint8], quality: int) -> NDArray[np.uint8]:
         """``image`` compressed to JPEG at ``quality`` and decoded again (RGB in, RGB out)."""
-        ok, encoded = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+        ok, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
         if not ok:
             raise RuntimeError("OpenCV failed to encode the frame as JPEG")
         return cv2.cvtColor(cv2.imdecode(encoded, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
