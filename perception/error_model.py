@@ -341,8 +341,8 @@ def _fit_channel(
         before += (centred[:-1][pair] ** 2).sum(axis=0)
     ar = np.clip(products / np.maximum(np.sqrt(before * after), 1e-12), 0.0, 0.999)
     return ChannelError(
-        tuple(bias[0].tolist()), tuple(spread[0].tolist()), tuple(ar.tolist()),  # type: ignore[arg-type]
-        bias_slope=tuple(bias[1].tolist()), std_slope=tuple(spread[1].tolist()),  # type: ignore[arg-type]
+        tuple(bias[0].tolist()), tuple(spread[0].tolist()), tuple(ar.tolist()),
+        bias_slope=tuple(bias[1].tolist()), std_slope=tuple(spread[1].tolist()),
     )  # fmt: skip
 
 
@@ -387,7 +387,7 @@ def fit_error_model(
     fitted_depths = np.concatenate([z[m] for z, m in zip(depth, measured, strict=True)])
     depth_range = [round(float(fitted_depths.min()), 2), round(float(fitted_depths.max()), 2)]
     return PerceptionErrorModel(
-        **{name: _fit_channel(errors[name], depth, measured, proportional) for name, proportional in CHANNELS.items()},  # type: ignore[arg-type]
+        **{name: _fit_channel(errors[name], depth, measured, proportional) for name, proportional in CHANNELS.items()},
         miss_after_hit=hit_to_miss / max(hits, 1),
         hit_after_miss=miss_to_hit / misses if misses else 1.0,
         camera_rate_hz=float(camera_rate_hz),

@@ -428,7 +428,8 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
                 f"refined 2D {val.refined_2d_px:.2f} px (detector {val.detector_2d_px:.2f} px), "
                 f"limb ratio {val.limb_ratio:.3f}, {record.seconds:.0f} s"
             )
-        summary = {
+        # The file's "training" record: this epoch's figures in checkpoints, the run's in the final file.
+        summary: dict[str, Any] = {
             "epoch": epoch, "val_mpjpe_mm": val.mpjpe_mm, "val_refined_2d_px": val.refined_2d_px,
             "val_limb_ratio": val.limb_ratio,
         }  # fmt: skip

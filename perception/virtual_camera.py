@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.signal import lfilter  # type: ignore[import-untyped]
+from scipy.signal import lfilter
 
 from diverfollow.camera import CameraIntrinsics, normalise_pixels, project_to_pixels
 from diverfollow.geometry import FloatArray, rot_z

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import cast
 
 import cv2
 import numpy as np
@@ -407,7 +408,9 @@ class UnderwaterImageModel:
             A new (H, W, 3) uint8 RGB image.
         """
         rgb, depth_z = self._checked_frame(rgb, depth_z, rng)
-        index = cv2.multiply(depth_z, self._index_per_z, dst=self._range_index)
+        # OpenCV's stubs type every result as MatLike; the dtypes here are those of the inputs
+        # (float32 range index, uint8 image), which the casts state.
+        index = cast(NDArray[np.float32], cv2.multiply(depth_z, self._index_per_z, dst=self._range_index))
         cv2.patchNaNs(index, self._no_geometry_index)
         if index.min() < 0.0:
             raise ValueError("depth_z must be >= 0 metres (inf or NaN where no geometry), got negative values")
@@ -415,14 +418,14 @@ class UnderwaterImageModel:
         remap_args = (index, self._lut_row, cv2.INTER_NEAREST)
         cv2.remap(self._direct_lut, *remap_args, dst=self._direct, borderMode=cv2.BORDER_REPLICATE)
         cv2.remap(self._backscatter_lut, *remap_args, dst=self._backscatter, borderMode=cv2.BORDER_REPLICATE)
-        image = cv2.multiply(rgb, self._direct, scale=1.0 / 255.0)
+        image = cast(NDArray[np.uint8], cv2.multiply(rgb, self._direct, scale=1.0 / 255.0))
         cv2.add(image, self._backscatter, dst=image)
 
         degradation = self._degradation
         if degradation.marine_snow_density > 0.0:
             self._add_marine_snow(image, index, rng)
         if degradation.blur_sigma_px > 0.0:
-            image = cv2.GaussianBlur(image, (0, 0), degradation.blur_sigma_px)
+            image = cast(NDArray[np.uint8], cv2.GaussianBlur(image, (0, 0), degradation.blur_sigma_px))
         if self._vignette is not None:
             cv2.multiply(image, self._vignette, dst=image, scale=1.0 / 255.0)
         if self._noise_up is not None and self._noise_down is not None:
@@ -515,7 +518,10 @@ class UnderwaterImageModel:
         ok, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
         if not ok:
             raise RuntimeError("OpenCV failed to encode the frame as JPEG")
-        return cv2.cvtColor(cv2.imdecode(encoded, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        decoded = cv2.imdecode(encoded, cv2.IMREAD_COLOR)
+        if decoded is None:
+            raise RuntimeError("OpenCV failed to decode the frame it had just encoded as JPEG")
+        return cast(NDArray[np.uint8], cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB))
 
     def __repr__(self) -> str:
         return (
