@@ -1,5 +1,6 @@
 """The synthetic and noise perception modes in the Follow env."""
 
+import itertools
 import pickle
 import warnings
 
@@ -70,7 +71,9 @@ def test_true_3d_shape_gives_the_floor_of_the_rest_of_the_stack():
     def median_rte(perception):
         infos = follow(make(perception), seed=0, steps=150)
         fresh = [i for i in infos[50:] if i["estimate_valid"]]
-        return np.median([i["estimate_position_error_m"] / np.linalg.norm(i["true_diver_position_camera"]) for i in fresh])
+        return np.median(
+            [i["estimate_position_error_m"] / np.linalg.norm(i["true_diver_position_camera"]) for i in fresh]
+        )
 
     # Same detector noise (same seed), true 3D joints instead of the lifter's: the pose solver
     # then has the exact shape, so only pixel noise, PnP and the filter remain (~2 % at medium).
@@ -118,7 +121,7 @@ def test_noise_errors_follow_the_fitted_model():
     # AR innovations e_t − ρ·e_(t−1) are many independent draws of spread σ(z)·√(1 − ρ²).
     ch = model.position_m
     rho = ch.ar[2]
-    rows = [(a, b) for a, b in zip(infos[:-1], infos[1:]) if a["estimate_valid"] and b["estimate_valid"]]
+    rows = [(a, b) for a, b in itertools.pairwise(infos) if a["estimate_valid"] and b["estimate_valid"]]
     assert len(rows) > 200
     z = np.array([b["true_diver_position_camera"][2] for _, b in rows])
     e0, e1 = (np.array([r[k]["estimate_position_camera"][2] - r[k]["true_diver_position_camera"][2] for r in rows])
