@@ -50,6 +50,7 @@ __all__ = [
     "OUTPUT_LAYOUT",
     "WEIGHTS_FORMAT",
     "WeightsFileError",
+    "check_state_dict",
     "load_lifter",
     "model_config",
     "read_weights",
@@ -78,20 +79,26 @@ TORCH_LOAD_ERRORS = (
 )  # fmt: skip
 
 
-class WeightsFileError(ValueError):
-    """A lifter weights file that cannot be used.
+#: What writes a lifter weights file (the remedy a read error names).
+TRAIN_COMMAND = "python -m diverfollow.perception.train_lifter"
 
-    ``str(error)`` is one line: ``lifter weights '<path>': <what is wrong>``.
+
+class WeightsFileError(ValueError):
+    """A weights file that cannot be used (the lifter's here; the detector's shares it).
+
+    ``str(error)`` is one line: ``<kind> '<path>': <what is wrong>``.
 
     Attributes:
         path: the file.
         problem: what is wrong with it (and, where there is one, what to do).
+        kind: what the file was meant to be ("lifter weights", "detector weights").
     """
 
-    def __init__(self, path: str | Path, problem: str) -> None:
+    def __init__(self, path: str | Path, problem: str, kind: str = "lifter weights") -> None:
         self.path = Path(path)
         self.problem = problem
-        super().__init__(f"lifter weights {str(path)!r}: {problem}")
+        self.kind = kind
+        super().__init__(f"{kind} {str(path)!r}: {problem}")
 
 
 # --------------------------------------------------------------------------- writing
@@ -153,7 +160,7 @@ def save_weights(path: str | Path, payload: dict[str, Any]) -> None:
 
 
 # --------------------------------------------------------------------------- reading
-def _unpickling_problem(exc: BaseException) -> str:
+def _unpickling_problem(exc: BaseException, kind: str = "lifter weights", remedy: str = TRAIN_COMMAND) -> str:
     """What a refused or failed ``torch.load`` means, in one line, without torch's advice.
 
     torch's message for a refused object suggests re-running with ``weights_only=False``,
@@ -164,20 +171,32 @@ def _unpickling_problem(exc: BaseException) -> str:
     if refused:
         return (
             f"refused: it holds a pickled Python object ({refused.group(1)}), not only tensors and plain values; "
-            "a weights file is data and is never loaded as code (use a file written by "
-            "python -m diverfollow.perception.train_lifter)"
+            f"a weights file is data and is never loaded as code (use a file written by {remedy})"
         )
     if isinstance(exc, pickle.UnpicklingError) or "weights_only" in text.lower():
-        return "refused: its pickle is not plain tensors and values (corrupt, or not a lifter weights file)"
+        return f"refused: its pickle is not plain tensors and values (corrupt, or not a {kind} file)"
     first = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
     return f"corrupt torch archive ({type(exc).__name__}: {first[:160]})"
 
 
-def read_weights(path: str | Path) -> dict[str, Any]:
+def read_weights(
+    path: str | Path,
+    expected_format: str = WEIGHTS_FORMAT,
+    required_fields: tuple[str, ...] = REQUIRED_FIELDS,
+    kind: str = "lifter weights",
+    remedy: str = TRAIN_COMMAND,
+) -> dict[str, Any]:
     """Read a weights file safely (tensors and plain values only) and check its format and fields.
+
+    The one reader of every weights file in the package: the defaults are the lifter's, and
+    :mod:`~diverfollow.perception.detector_weights` passes the detector's.
 
     Args:
         path: the ``.pt`` file.
+        expected_format: the ``format`` entry the file must have.
+        required_fields: entries it must have.
+        kind: what the file is, for the error messages.
+        remedy: the command that writes such a file, for the error messages.
 
     Returns:
         The file's contents (module docstring), tensors on the CPU.
@@ -189,31 +208,31 @@ def read_weights(path: str | Path) -> dict[str, Any]:
     """
     path = Path(path)
     if not path.exists():
-        raise WeightsFileError(path, "no such file")
+        raise WeightsFileError(path, "no such file", kind)
     if not path.is_file():
-        raise WeightsFileError(path, "not a file")
+        raise WeightsFileError(path, "not a file", kind)
     size = path.stat().st_size
     if size == 0:
-        raise WeightsFileError(path, "empty file (0 bytes); re-run python -m diverfollow.perception.train_lifter "
-                                     "or restore the file")  # fmt: skip
+        raise WeightsFileError(path, f"empty file (0 bytes); re-run {remedy} or restore the file", kind)
     # torch.save writes a zip archive whose directory is at its end: a truncated copy loses it.
     if not zipfile.is_zipfile(path):
         raise WeightsFileError(
             path, f"not a readable torch file: not a torch.save archive ({size} bytes: truncated, or another kind "
-            "of file); re-run python -m diverfollow.perception.train_lifter or restore the file",
+            f"of file); re-run {remedy} or restore the file", kind,
         )  # fmt: skip
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch's pickle-protocol notes say nothing about this file's use
             payload = torch.load(path, map_location="cpu", weights_only=True)
     except TORCH_LOAD_ERRORS as exc:
-        raise WeightsFileError(path, f"not a readable torch file: {_unpickling_problem(exc)}") from None
-    if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
+        problem = _unpickling_problem(exc, kind, remedy)
+        raise WeightsFileError(path, f"not a readable torch file: {problem}", kind) from None
+    if not isinstance(payload, dict) or payload.get("format") != expected_format:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise WeightsFileError(path, f"expected format {WEIGHTS_FORMAT!r}, found {found!r}")
-    for key in REQUIRED_FIELDS:
+        raise WeightsFileError(path, f"expected format {expected_format!r}, found {found!r}", kind)
+    for key in required_fields:
         if key not in payload:
-            raise WeightsFileError(path, f"missing field {key!r}")
+            raise WeightsFileError(path, f"missing field {key!r}", kind)
     return payload
 
 
@@ -237,6 +256,39 @@ def training_lineage(path: str | Path) -> list[dict[str, Any]]:
     if "device" in training:
         own["device"] = training["device"]
     return [*training.get("lineage", []), own]
+
+
+def check_state_dict(
+    path: str | Path, model: torch.nn.Module, state: object, kind: str = "lifter weights"
+) -> dict[str, torch.Tensor]:
+    """Check that ``state`` (a file's ``state_dict``) fits ``model`` exactly: names, shapes, finite values.
+
+    Returns:
+        ``state``, now known to be a dict of tensors that ``model.load_state_dict`` takes.
+
+    Raises:
+        WeightsFileError: not a dict, missing or unexpected tensors, a wrong shape, or
+            non-finite values (the message says which, in ``kind``'s terms).
+    """
+    if not isinstance(state, dict):
+        raise WeightsFileError(path, f"state_dict is a {type(state).__name__}, not a dict", kind)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    if missing or unexpected:
+        raise WeightsFileError(
+            path, f"state_dict does not match model_config: missing {missing[:5]}{'…' if len(missing) > 5 else ''}, "
+            f"unexpected {unexpected[:5]}{'…' if len(unexpected) > 5 else ''}", kind,
+        )  # fmt: skip
+    for key, tensor in expected.items():
+        value = state[key]
+        if not isinstance(value, torch.Tensor) or value.shape != tensor.shape:
+            shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+            problem = f"tensor {key!r} has shape {shape}, model_config needs {tuple(tensor.shape)}"
+            raise WeightsFileError(path, problem, kind)
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise WeightsFileError(path, f"tensor {key!r} holds non-finite values", kind)
+    return state
 
 
 def load_lifter(path: str | Path, camera_rate_hz: float | None = None) -> TemporalLifter:
@@ -273,23 +325,5 @@ def load_lifter(path: str | Path, camera_rate_hz: float | None = None) -> Tempor
         model = TemporalLifter(**{k: config[k] for k in MODEL_CONFIG_KEYS})
     except (TypeError, ValueError) as exc:
         raise WeightsFileError(path, f"bad model_config ({exc})") from None
-    state = payload["state_dict"]
-    if not isinstance(state, dict):
-        raise WeightsFileError(path, f"state_dict is a {type(state).__name__}, not a dict")
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    if missing or unexpected:
-        raise WeightsFileError(
-            path, f"state_dict does not match model_config: missing {missing[:5]}{'…' if len(missing) > 5 else ''}, "
-            f"unexpected {unexpected[:5]}{'…' if len(unexpected) > 5 else ''}",
-        )  # fmt: skip
-    for key, tensor in expected.items():
-        value = state[key]
-        if not isinstance(value, torch.Tensor) or value.shape != tensor.shape:
-            shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
-            raise WeightsFileError(path, f"tensor {key!r} has shape {shape}, model_config needs {tuple(tensor.shape)}")
-        if value.is_floating_point() and not torch.isfinite(value).all():
-            raise WeightsFileError(path, f"tensor {key!r} holds non-finite values")
-    model.load_state_dict(state)
+    model.load_state_dict(check_state_dict(path, model, payload["state_dict"]))
     return model.eval()
