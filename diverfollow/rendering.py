@@ -142,8 +142,8 @@ class SceneRenderer:
         self._near = float(model.vis.map.znear * extent)
         self._far = float(model.vis.map.zfar * extent)
 
-    def render(self, data: Any, camera: str | int, with_depth: bool = True) -> Frame:
-        """Render ``camera`` for the state in ``data`` (kinematics must be current)."""
+    def _update_scene(self, data: Any, camera: str | int) -> None:
+        """Check that this renderer can draw, then build the scene of ``camera`` for the state in ``data``."""
         mujoco = self._mujoco
         if isinstance(camera, int):
             cam_id = camera
@@ -158,6 +158,39 @@ class SceneRenderer:
         mujoco.mjv_updateScene(
             self.model, data, self._option, self._perturb, self._camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene
         )
+
+    def render_geom_ids(self, data: Any, camera: str | int) -> NDArray[np.int32]:
+        """Which geom each pixel of ``camera`` shows: (H, W) int32 geom ids of the model, −1 for none.
+
+        MuJoCo's segmentation pass (each scene object drawn in a flat colour that encodes it,
+        no lighting, fog or blending), read back and decoded as ``mujoco.Renderer`` does; the
+        same rasterisation as :meth:`render`, so the ids line up with its pixels. Rows top
+        to bottom, as :meth:`render`.
+        """
+        mujoco = self._mujoco
+        self._update_scene(data, camera)
+        flags = self._scene.flags
+        saved = (flags[mujoco.mjtRndFlag.mjRND_SEGMENT], flags[mujoco.mjtRndFlag.mjRND_IDCOLOR])
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+        try:
+            with self._gl.as_current():
+                mujoco.mjr_render(self._viewport, self._scene, self._context)
+                mujoco.mjr_readPixels(self._rgb, None, self._viewport, self._context)
+        finally:
+            flags[mujoco.mjtRndFlag.mjRND_SEGMENT], flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = saved
+        colour = np.flipud(self._rgb).astype(np.int32)
+        segment = colour[:, :, 0] + (colour[:, :, 1] << 8) + (colour[:, :, 2] << 16)  # 0: background
+        geoms = self._scene.geoms[: self._scene.ngeom]
+        table = np.full(self._scene.ngeom + 2, -1, dtype=np.int32)  # the last entry: any undecodable colour
+        for geom in geoms:
+            if geom.segid >= 0 and geom.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+                table[geom.segid + 1] = geom.objid
+        return table[np.minimum(segment, self._scene.ngeom + 1)]
+
+    def render(self, data: Any, camera: str | int, with_depth: bool = True) -> Frame:
+        """Render ``camera`` for the state in ``data`` (kinematics must be current)."""
+        mujoco = self._mujoco
+        self._update_scene(data, camera)
         with self._gl.as_current():
             mujoco.mjr_render(self._viewport, self._scene, self._context)
             mujoco.mjr_readPixels(self._rgb, self._depth_buffer if with_depth else None, self._viewport, self._context)

@@ -24,7 +24,7 @@ from numba import njit
 
 from diverfollow.camera import CameraIntrinsics, Projection, _project
 from diverfollow.config import SUIT_COLOURS, Scenario
-from diverfollow.geometry import FloatArray, cross3, opencv_camera_rotation, quat_to_mat, rot_z
+from diverfollow.geometry import FloatArray, cross3, mat_to_quat, opencv_camera_rotation, quat_to_mat, rot_z
 from diverfollow.skeleton import NUM_JOINTS, SPINE, BodyFrame, _body_axes, body_frame
 from diverfollow.world.auv import AUVParams, Hydrodynamics, auv_body_xml, auv_default_classes_xml
 from diverfollow.world.diver import DiverAppearance, DiverBody, DiverKinematics
@@ -250,6 +250,40 @@ class World:
         self._write_mocap()
         mujoco.mj_forward(self.model, self.data)
         self._refresh_truth()
+
+    def show_still(self, diver: DiverKinematics, camera: Pose) -> None:
+        """Show ``diver`` in the pose it holds and put the onboard camera at ``camera``, at rest.
+
+        For labelled stills, such as the detector's training frames: no physics, no motion
+        step, no current. ``diver`` is any diver model (its body sizes and suit colour
+        replace this world's; its qpos, already set, is its pose in the world frame);
+        ``camera`` is R_world_cam (OpenCV axes) and the optical centre (m, world): the AUV
+        is placed so that its camera mount lands there. The ground-truth accessors and a
+        render then show this state; :meth:`step` needs a :meth:`reset` first.
+        """
+        if diver.model.ngeom != len(self._mirror_geoms):
+            raise ValueError(f"diver must have the world's {len(self._mirror_geoms)} geoms, got {diver.model.ngeom}")
+        self._truth = None
+        self.motion = None
+        self._diver = diver
+        self._copy_mirror_geometry()
+        self.model.geom_rgba[self._mirror_geoms] = diver.model.geom_rgba
+        self._drift[:] = 0.0
+        self.time = 0.0
+        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_resetData(self.physics_model, self.physics_data)
+        R_world_body = camera.rotation @ self._camera_mount.rotation.T
+        self.physics_data.qpos[0:3] = camera.translation - R_world_body @ self._camera_mount.translation
+        self.physics_data.qpos[3:7] = mat_to_quat(R_world_body)
+        self._copy_vehicle_state()
+        self._write_mocap()
+        mujoco.mj_forward(self.model, self.data)
+        self._refresh_truth()
+
+    @property
+    def diver_geom_ids(self) -> np.ndarray:
+        """Ids, in :attr:`model`, of the geoms that draw the diver (e.g. to mask it in a segmentation render)."""
+        return self._mirror_geoms.copy()
 
     def follow_goal_world(self) -> FloatArray:
         """Where the onboard camera should be (world frame, m), as the env's range is measured.
