@@ -1,0 +1,188 @@
+"""Randomised scenes for the 2D detector's training frames: what is drawn, and from which ranges.
+
+One :class:`SceneDraw` fixes everything one frame shows: the diver's behaviour and how long
+its motion ran, its body size and suit, its attitude beyond the motion library's, where its
+Spine joint lies in the image and how far, the AUV's attitude, and the water. Every value
+comes from the scenario configuration's own bounds (``diverfollow.config``: the same
+ranges ``--set`` accepts), except the few geometric ranges named below, which the scenario
+does not have because the env flies the AUV instead of placing it.
+
+Distributions (all from one ``numpy.random.Generator``):
+
+- behaviour: uniform over :data:`~diverfollow.world.motion.BEHAVIOURS` (the motion then
+  runs that behaviour alone, for a uniform time in [0, :data:`MAX_MOTION_S`]), so that
+  rare behaviours are as frequent as swimming; cruise speed uniform in ``diver.speed_mps``'s bounds;
+- body height uniform in ``diver.height_m``'s bounds, proportion variation uniform in
+  ``diver.height_variation``'s; suit colour and Jerlov water type uniform over their choices;
+- range: log-uniform in [range_min_m, range_max_m], so that each octave of apparent size
+  is as frequent as the next;
+- Spine pixel: uniform over the image grown by :data:`OUTSIDE_MARGIN` of its size on every
+  side, so the diver is often cut by an edge;
+- extra diver attitude: yaw uniform in [−180°, 180°), pitch and roll uniform in
+  ±:data:`EXTRA_TILT_DEG`, applied about the Spine joint in the world frame on top of the
+  motion library's attitude (prone, upright, head-down, rolling, banking);
+- AUV attitude: yaw uniform in [−180°, 180°), pitch uniform in ``camera.mount_pitch_deg``'s
+  bounds (the camera looking up or down at the diver), roll uniform in ±:data:`AUV_ROLL_DEG`;
+- water: turbidity, sensor noise, blur and marine snow as lo + (hi − lo)·u² (u uniform in
+  [0, 1]: the full allowed range, half the frames in its mildest quarter); light level
+  hi − (hi − lo)·u² (dim light is the severe end); vignetting uniform;
+- diver depth uniform in [diver.depth_min_m, diver.depth_max_m] of the default scenario,
+  moved as needed to keep the camera between 1 m below the surface and 1 m above the seafloor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from diverfollow.camera import CameraIntrinsics, normalise_pixels
+from diverfollow.config import JERLOV_TYPE_NAMES, SUIT_COLOURS, CameraConfig, DiverConfig, Scenario, WaterConfig
+from diverfollow.world.motion import BEHAVIOURS, SPEED_RANGE_MPS
+
+#: The longest time (s) the motion library runs before a frame is taken.
+MAX_MOTION_S = 20.0
+#: Share of the image width and height by which the Spine pixel may lie outside each edge.
+OUTSIDE_MARGIN = 0.15
+#: Largest extra pitch and roll (deg) of the diver about its Spine joint.
+EXTRA_TILT_DEG = 45.0
+#: Largest roll (deg) of the AUV (a vehicle trimmed level, disturbed by waves and turns).
+AUV_ROLL_DEG = 10.0
+#: Camera depth limits (m) below the surface and above the seafloor.
+CAMERA_CLEARANCE_M = 1.0
+
+#: Names of the categorical fields, in the order their integer codes index.
+CATEGORIES: dict[str, tuple[str, ...]] = {
+    "behaviour": BEHAVIOURS,
+    "suit_colour": tuple(SUIT_COLOURS),
+    "jerlov_type": JERLOV_TYPE_NAMES,
+}
+
+
+def config_bounds(section: type, name: str) -> tuple[float, float]:
+    """The (low, high) bounds that ``diverfollow.config`` allows for the field ``name`` of ``section``."""
+    for f in dataclasses.fields(section):
+        if f.name == name and f.metadata.get("bounds") is not None:
+            low, high = f.metadata["bounds"]
+            return float(low), float(high)
+    raise KeyError(f"{section.__name__} has no bounded field {name!r}")
+
+
+@dataclass(frozen=True)
+class SceneDraw:
+    """Everything one training frame shows (SI units; angles in degrees, as drawn).
+
+    Attributes:
+        behaviour: the motion library's behaviour the diver runs (one of ``BEHAVIOURS``).
+        motion_time_s: how long the motion ran from its start before the frame (s).
+        speed_mps: the motion's cruise speed (m/s).
+        height_m: the diver's nominal body height (m); its proportions then vary by
+            ``height_variation`` (relative std) as in the env.
+        height_variation: relative std of each body proportion.
+        suit_colour: wetsuit colour (a key of ``SUIT_COLOURS``).
+        range_m: camera-to-Spine distance ‖t‖ (m), camera frame.
+        spine_u_px, spine_v_px: where the Spine joint projects (px, OpenCV convention; may
+            lie outside the image).
+        extra_yaw_deg, extra_pitch_deg, extra_roll_deg: the diver's rotation about its Spine
+            joint, R = Rz(yaw)·Ry(pitch)·Rx(roll) in the world frame, after the motion.
+        auv_yaw_deg, auv_pitch_deg, auv_roll_deg: the AUV's attitude, R_world_body =
+            Rz(yaw)·Ry(pitch)·Rx(roll) (body x forward, y left, z up; pitch > 0 nose down).
+        diver_depth_m: depth of the Spine joint below the surface (m).
+        jerlov_type, turbidity, light_level, noise_std, blur_sigma_px, marine_snow, vignetting:
+            the water and camera effects, as the scenario keys ``water.*`` of the same names.
+    """
+
+    behaviour: str
+    motion_time_s: float
+    speed_mps: float
+    height_m: float
+    height_variation: float
+    suit_colour: str
+    range_m: float
+    spine_u_px: float
+    spine_v_px: float
+    extra_yaw_deg: float
+    extra_pitch_deg: float
+    extra_roll_deg: float
+    auv_yaw_deg: float
+    auv_pitch_deg: float
+    auv_roll_deg: float
+    diver_depth_m: float
+    jerlov_type: str
+    turbidity: float
+    light_level: float
+    noise_std: float
+    blur_sigma_px: float
+    marine_snow: float
+    vignetting: float
+
+    def water(self, base: WaterConfig) -> WaterConfig:
+        """``base`` with this draw's water keys (validated by the scenario config)."""
+        return dataclasses.replace(
+            base, jerlov_type=self.jerlov_type, turbidity=self.turbidity, light_level=self.light_level,
+            noise_std=self.noise_std, blur_sigma_px=self.blur_sigma_px, marine_snow=self.marine_snow,
+            vignetting=self.vignetting,
+        )  # fmt: skip
+
+    def codes(self) -> dict[str, float | int]:
+        """Every field as a number: categorical fields as their index in :data:`CATEGORIES`."""
+        values: dict[str, float | int] = {}
+        for f in dataclasses.fields(self):
+            value: Any = getattr(self, f.name)
+            values[f.name] = CATEGORIES[f.name].index(value) if f.name in CATEGORIES else float(value)
+        return values
+
+
+def _mild_to_severe(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
+    low, high = bounds
+    return low + (high - low) * float(rng.random()) ** 2
+
+
+def draw_scene(
+    rng: np.random.Generator, intrinsics: CameraIntrinsics, range_m: tuple[float, float], scenario: Scenario
+) -> SceneDraw:
+    """Draw one frame's scene (see the module docstring for every distribution).
+
+    ``range_m`` is the (min, max) camera-to-Spine range (m); ``scenario`` gives the diver's
+    depth range and the seafloor (the other ranges are the config's bounds, not its values).
+    """
+    near, far = range_m
+    width, height = intrinsics.width, intrinsics.height
+    u = rng.uniform(-OUTSIDE_MARGIN * width - 0.5, (1.0 + OUTSIDE_MARGIN) * width - 0.5)
+    v = rng.uniform(-OUTSIDE_MARGIN * height - 0.5, (1.0 + OUTSIDE_MARGIN) * height - 0.5)
+    pitch_low, pitch_high = config_bounds(CameraConfig, "mount_pitch_deg")
+    return SceneDraw(
+        behaviour=BEHAVIOURS[int(rng.integers(len(BEHAVIOURS)))],
+        motion_time_s=float(rng.uniform(0.0, MAX_MOTION_S)),
+        speed_mps=float(rng.uniform(*SPEED_RANGE_MPS)),
+        height_m=float(rng.uniform(*config_bounds(DiverConfig, "height_m"))),
+        height_variation=float(rng.uniform(*config_bounds(DiverConfig, "height_variation"))),
+        suit_colour=CATEGORIES["suit_colour"][int(rng.integers(len(SUIT_COLOURS)))],
+        range_m=float(math.exp(rng.uniform(math.log(near), math.log(far)))),
+        spine_u_px=float(u),
+        spine_v_px=float(v),
+        extra_yaw_deg=float(rng.uniform(-180.0, 180.0)),
+        extra_pitch_deg=float(rng.uniform(-EXTRA_TILT_DEG, EXTRA_TILT_DEG)),
+        extra_roll_deg=float(rng.uniform(-EXTRA_TILT_DEG, EXTRA_TILT_DEG)),
+        auv_yaw_deg=float(rng.uniform(-180.0, 180.0)),
+        auv_pitch_deg=float(rng.uniform(pitch_low, pitch_high)),
+        auv_roll_deg=float(rng.uniform(-AUV_ROLL_DEG, AUV_ROLL_DEG)),
+        diver_depth_m=float(rng.uniform(scenario.diver.depth_min_m, scenario.diver.depth_max_m)),
+        jerlov_type=JERLOV_TYPE_NAMES[int(rng.integers(len(JERLOV_TYPE_NAMES)))],
+        turbidity=_mild_to_severe(rng, config_bounds(WaterConfig, "turbidity")),
+        light_level=float(sum(config_bounds(WaterConfig, "light_level")))
+        - _mild_to_severe(rng, config_bounds(WaterConfig, "light_level")),
+        noise_std=_mild_to_severe(rng, config_bounds(WaterConfig, "noise_std")),
+        blur_sigma_px=_mild_to_severe(rng, config_bounds(WaterConfig, "blur_sigma_px")),
+        marine_snow=_mild_to_severe(rng, config_bounds(WaterConfig, "marine_snow")),
+        vignetting=float(rng.uniform(*config_bounds(WaterConfig, "vignetting"))),
+    )
+
+
+def spine_in_camera(draw: SceneDraw, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """The Spine joint's position (3,) in the camera frame (m, OpenCV axes) that ``draw`` asks for."""
+    ray = np.append(normalise_pixels([draw.spine_u_px, draw.spine_v_px], intrinsics), 1.0)
+    return draw.range_m * ray / np.linalg.norm(ray)
