@@ -21,10 +21,15 @@ Decoding (:func:`decode_heatmaps`) is DARK (§3.2 of the same paper): the heatma
 smoothed with the Gaussian of the training targets (modulation, so that a network's
 multi-peaked output is Gaussian-like again), rescaled to its original maximum, its log
 taken, and the location refined from the integer maximum m by one Newton step of the
-second-order Taylor expansion of the log-heatmap there, μ = m − H⁻¹ ∇ (finite differences).
-The log of a Gaussian is an exact quadratic, so a target decodes back to its centre to
-within the sampling error of the smoothing (< 0.01 px), where the argmax errs by up to
-0.5 px, i.e. up to 2 crop px at stride 4.
+second-order Taylor expansion of the log-heatmap there, μ = m − H⁻¹ ∇ (three-point central
+differences, exact for a quadratic, so they reach one pixel past the maximum where DARK's
+code reaches two). The log of a Gaussian is an exact quadratic, so a target decodes back
+to its centre to within the sampling error of the smoothing: measured on targets with
+σ = 1.5 at random sub-pixel places in a 32-px heatmap, at most 1e-5 px at 5 px or more from
+the edge, 0.004 px at 3 px, 0.05 px at 2 px, 0.3 px at 1 px (the smoothing's zero padding
+pulls peaks at the edge inwards), where the argmax errs by up to 0.5 px everywhere, i.e.
+up to 2 crop px at stride 4. The crop's margin (:data:`DEFAULT_MARGIN`) keeps a boxed
+diver's joints 3 heatmap px or more from the edge.
 
 The confidence of a joint is the maximum of its raw heatmap (1 at a target's peak); below
 :data:`DEFAULT_MIN_CONFIDENCE` a joint is *missing* — reported as NaN downstream, which the
@@ -253,9 +258,9 @@ def decode_heatmaps(
     peak = smooth.max(axis=axes, keepdims=True)
     smooth = smooth * (np.maximum(raw.max(axis=axes, keepdims=True), 0.0) / np.where(peak > 0, peak, 1.0))
     log_hm = np.log(np.maximum(smooth, _LOG_FLOOR))
-    pad = [(0, 0)] * (raw.ndim - 2) + [(2, 2), (2, 2)]
+    pad = [(0, 0)] * (raw.ndim - 2) + [(1, 1), (1, 1)]
     padded = np.pad(log_hm, pad, mode="edge")
-    r, c = row + 2, col + 2
+    r, c = row + 1, col + 1
 
     def at(dr: int, dc: int) -> FloatArray:
         flat = padded.reshape(*padded.shape[:-2], -1)
@@ -265,8 +270,8 @@ def decode_heatmaps(
     centre = at(0, 0)
     dx = 0.5 * (at(0, 1) - at(0, -1))
     dy = 0.5 * (at(1, 0) - at(-1, 0))
-    dxx = 0.25 * (at(0, 2) - 2 * centre + at(0, -2))
-    dyy = 0.25 * (at(2, 0) - 2 * centre + at(-2, 0))
+    dxx = at(0, 1) - 2 * centre + at(0, -1)
+    dyy = at(1, 0) - 2 * centre + at(-1, 0)
     dxy = 0.25 * (at(1, 1) - at(1, -1) - at(-1, 1) + at(-1, -1))
     det = dxx * dyy - dxy**2
     concave = (dxx < 0) & (det > 1e-12)
