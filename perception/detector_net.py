@@ -28,9 +28,11 @@ so the peak value of a joint's heatmap is its confidence. Heatmap pixel k covers
 [4k, 4k + 4): its centre is crop pixel 4k + 1.5 (``heatmap_decoding.heatmap_to_crop``).
 
 The default (widths 32, 64; one stem block; three modules of one block per branch: three
-fusions) has 387,504 parameters (``HeatmapNet().num_parameters``; measured figures for inference and
-training speed on this machine are in ``perception/weights/README.md`` once trained, and in
-the commit that added this file).
+fusions) has 387,504 parameters (``HeatmapNet().num_parameters``). Measured on the 2-core
+development machine (torch 2.13 CPU, 2 threads, 128×128): 4.6 ms per crop at batch 1 in
+PyTorch, 1.3 ms in onnxruntime 1.31 (:func:`~diverfollow.perception.keypoint_detector.export_onnx`);
+a training step (Adam, MSE) at batch 32 runs ~140 crops/s. Three branches (32, 64, 128)
+cost 2.0 M parameters, 8 ms and ~90 crops/s.
 """
 
 from __future__ import annotations
