@@ -2,7 +2,8 @@
 
 Like the lifter's (:mod:`~diverfollow.perception.lifter_weights`, whose reader, writer and
 checks this module calls), a detector weights file is **data, never code**: a ``torch.save``
-archive of plain values and tensors, read only with ``torch.load(..., weights_only=True)``.
+archive of plain values and tensors, read only through
+:func:`~diverfollow.perception.lifter_weights.read_weights` (torch's loader with ``weights_only=True``).
 
 Layout (``format`` = :data:`DETECTOR_WEIGHTS_FORMAT`)::
 
