@@ -351,22 +351,12 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     def _get_renderer(self) -> dict[str, Any]:
         if self._renderer is None:
             from diverfollow.rendering import SceneRenderer
-            from diverfollow.world.water import JERLOV_WATER_TYPES, ImageDegradation, UnderwaterImageModel
+            from diverfollow.world.water import image_model_for
 
             cam = self.scenario.camera
-            water = self.scenario.water
             self._renderer = {
                 ONBOARD_CAMERA: SceneRenderer(self.world.model, cam.width, cam.height),
                 CHASE_CAMERA: SceneRenderer(self.world.model, *CHASE_SIZE, fog=True, skybox=True),
             }
-            self._image_model = UnderwaterImageModel(
-                JERLOV_WATER_TYPES[water.jerlov_type],
-                self.world.intrinsics,
-                turbidity=water.turbidity,
-                light_level=water.light_level,
-                degradation=ImageDegradation(
-                    noise_std=water.noise_std, blur_sigma_px=water.blur_sigma_px,
-                    marine_snow_density=water.marine_snow, vignetting=water.vignetting,
-                ),
-            )
+            self._image_model = image_model_for(self.scenario.water, self.world.intrinsics)
         return self._renderer

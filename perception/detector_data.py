@@ -44,8 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diverfollow import __version__
-from diverfollow.camera import CameraIntrinsics
-from diverfollow.config import SUIT_COLOURS, CameraConfig, Scenario, WaterConfig, make_scenario
+from diverfollow.config import SUIT_COLOURS, CameraConfig, Scenario, make_scenario
 from diverfollow.geometry import mat_from_euler, mat_to_quat, quat_to_mat
 from diverfollow.io import write_atomic, write_json
 from diverfollow.perception.detector_scenes import (
@@ -59,6 +58,7 @@ from diverfollow.perception.detector_scenes import (
 from diverfollow.skeleton import JOINT_NAMES, SPINE
 from diverfollow.world.diver import DiverAppearance, DiverBody, DiverKinematics
 from diverfollow.world.motion import DiverMotion, MotionConfig
+from diverfollow.world.water import image_model_for
 from diverfollow.world.world import ONBOARD_CAMERA, Pose, World
 
 MANIFEST = "manifest.json"
@@ -158,19 +158,6 @@ def frame_generator(seed: int, index: int) -> tuple[np.random.Generator, np.rand
     """The three independent streams of frame ``index`` of dataset ``seed``: scene, body and motion, image."""
     scene, body, image = np.random.SeedSequence([seed, index]).spawn(3)
     return np.random.default_rng(scene), np.random.default_rng(body), np.random.default_rng(image)
-
-
-def image_model_for(water: WaterConfig, intrinsics: CameraIntrinsics) -> Any:
-    """The underwater image model of the scenario keys ``water.*`` (as the env builds it)."""
-    from diverfollow.world.water import JERLOV_WATER_TYPES, ImageDegradation, UnderwaterImageModel
-
-    return UnderwaterImageModel(
-        JERLOV_WATER_TYPES[water.jerlov_type], intrinsics, turbidity=water.turbidity, light_level=water.light_level,
-        degradation=ImageDegradation(
-            noise_std=water.noise_std, blur_sigma_px=water.blur_sigma_px, marine_snow_density=water.marine_snow,
-            vignetting=water.vignetting,
-        ),
-    )  # fmt: skip
 
 
 def tight_box(mask: NDArray[np.bool_]) -> NDArray[np.float64]:

@@ -346,3 +346,56 @@ def test_bad_frames_are_refused_with_what_was_expected() -> None:
         model.apply(rgb, negative, rng)
     with pytest.raises(TypeError, match="rng must be a numpy.random.Generator"):
         model.apply(rgb, depth_z, 0)  # type: ignore[arg-type]
+
+
+# SHA-256 of two images per model, saved from the image model as it was before its camera
+# tables and noise texture were cached (commit 7c852e1): building a model from the caches must
+# give the same bytes. Inputs: a random 96×72 frame with sky rows and NaN depth, see below.
+GOLDEN_IMAGES = {
+    ("II", 0): "66588338f668eeefd0dc432df2a692c85e67a611342fe92c8f33ee7671ab652c",
+    ("II", 1): "8d5014da62f626e988a91172d1425abdc4411810c7debcc959f810b2d898b3ee",
+    ("II", 2): "8930413cae700eb710c1e558dee30eb845956de913944bc10a0fef9c8c2d9767",
+    ("9C", 2): "1a6f380ecba52db1bf92e429b7b0df03e4cf8bf324009f0666cd4c74df245754",
+}
+
+
+def test_models_built_from_the_cached_tables_give_the_saved_images() -> None:
+    import hashlib
+
+    camera = CameraIntrinsics(96, 72, 64.0)
+    g = np.random.default_rng(1)
+    rgb = g.integers(0, 256, (72, 96, 3), dtype=np.uint8)
+    depth_z = g.uniform(0.2, 40.0, (72, 96)).astype(np.float32)
+    depth_z[:5] = np.inf
+    depth_z[-3:, :7] = np.nan
+    names = list(JERLOV_WATER_TYPES)
+    # Twice over, so that the second pass reads tables the first one cached (noise levels differ).
+    for (name, k), expected in [*GOLDEN_IMAGES.items(), *GOLDEN_IMAGES.items()]:
+        degradation = ImageDegradation(
+            noise_std=[0.0, 0.01, 0.13][k], blur_sigma_px=[0.0, 1.3, 0.0][k],
+            marine_snow_density=[0.0, 2.0, 0.5][k], vignetting=[0.3, 0.0, 1.0][k],
+        )  # fmt: skip
+        model = UnderwaterImageModel(
+            JERLOV_WATER_TYPES[name], camera, turbidity=[0.0, 0.37, 1.0][k], light_level=[1.0, 0.4, 0.07][k],
+            degradation=degradation,
+        )  # fmt: skip
+        seed = names.index(name) * 10 + k
+        images = [model.apply(rgb, depth_z, np.random.default_rng(s)) for s in (seed, 99)]
+        assert hashlib.sha256(b"".join(i.tobytes() for i in images)).hexdigest() == expected, (name, k)
+
+
+def test_image_model_for_builds_the_scenario_water() -> None:
+    from diverfollow.config import make_scenario
+    from diverfollow.world.water import image_model_for
+
+    overrides = {
+        "water.jerlov_type": "5C", "water.turbidity": 0.4, "water.light_level": 0.3, "water.noise_std": 0.02,
+        "water.blur_sigma_px": 1.5, "water.marine_snow": 1.0, "water.vignetting": 0.6,
+    }  # fmt: skip
+    water = make_scenario("default", overrides).water
+    model = image_model_for(water, SMALL_CAMERA)
+    assert model.optics == JERLOV_WATER_TYPES["5C"] and model.intrinsics is SMALL_CAMERA
+    assert (model.turbidity, model.light_level) == (0.4, 0.3)
+    assert model.degradation == ImageDegradation(
+        noise_std=0.02, blur_sigma_px=1.5, marine_snow_density=1.0, vignetting=0.6
+    )

@@ -19,16 +19,20 @@ vignetting, sensor noise, JPEG).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from diverfollow.camera import CameraIntrinsics, normalise_pixels
+
+if TYPE_CHECKING:
+    from diverfollow.config import WaterConfig
 
 RGB = tuple[float, float, float]
 
@@ -247,6 +251,54 @@ def turbid_optics(optics: WaterOptics, turbidity: float) -> WaterOptics:
     )
 
 
+@functools.lru_cache(maxsize=4)
+def _ray_tables(width: int, height: int, fovy_deg: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-pixel tables of a camera, shape (H, W) each, read-only and cached per image size and field of view.
+
+    The first is the range per metre of z-depth, sqrt(1 + x_n² + y_n²), with (x_n, y_n) the
+    normalised image coordinates of the pixel; the second its power −4, the natural cos⁴
+    fall-off of a lens.
+    """
+    intrinsics = CameraIntrinsics(width, height, fovy_deg)
+    columns, rows = np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)
+    u, v = np.meshgrid(columns, rows)
+    normalised = normalise_pixels(np.stack([u, v], axis=-1), intrinsics)
+    ray_length_per_z = np.sqrt(1.0 + normalised[..., 0] ** 2 + normalised[..., 1] ** 2)
+    cos4 = ray_length_per_z**-4.0
+    ray_length_per_z.flags.writeable = False
+    cos4.flags.writeable = False
+    return ray_length_per_z, cos4
+
+
+@functools.lru_cache(maxsize=2)
+def _unit_noise_texture(size: int) -> NDArray[np.float64]:
+    """``size`` standard normal draws from the fixed texture seed, read-only, cached per size.
+
+    The draws do not depend on the noise level, so models of any ``noise_std`` share them
+    (1.8 million draws, 15 MB, for a 640×480 camera).
+    """
+    texture = np.random.default_rng(_NOISE_TEXTURE_SEED).standard_normal(size)
+    texture.flags.writeable = False
+    return texture
+
+
+def _noise_textures(size: int, noise_std: float) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    """The sensor-noise texture at ``noise_std`` (fraction of full scale) split by sign, in grey levels.
+
+    Grey levels rint(255 · noise_std · z) of the cached unit texture z; the first array holds
+    the positive levels (0 elsewhere), the second the magnitudes of the negative ones, each
+    clipped to 255, so ``image + up − down`` with saturation adds the noise.
+    """
+    levels = np.multiply(_unit_noise_texture(size), 255.0 * noise_std)
+    np.rint(levels, out=levels)
+    np.clip(levels, -255.0, 255.0, out=levels)
+    signed = levels.astype(np.int16)
+    up = np.maximum(signed, 0).astype(np.uint8)
+    np.negative(signed, out=signed)
+    down = np.maximum(signed, 0).astype(np.uint8)
+    return up, down
+
+
 class UnderwaterImageModel:
     """Turns a clear-water render and its z-depth buffer into an underwater camera image.
 
@@ -306,7 +358,7 @@ class UnderwaterImageModel:
         slowest = min(beta_direct.min(), beta_backscatter.min())
         self._bin_m = _SATURATED_OPTICAL_DEPTH / slowest / (_RANGE_LUT_SIZE - 2)
         self._no_geometry_index = float(_RANGE_LUT_SIZE - 1)
-        ray_length_per_z = self._ray_length_per_z(intrinsics)
+        ray_length_per_z, cos4 = _ray_tables(intrinsics.width, intrinsics.height, intrinsics.fovy_deg)
         self._index_per_z = (ray_length_per_z / self._bin_m).astype(np.float32)
 
         ranges = np.arange(_RANGE_LUT_SIZE - 1)[:, None] * self._bin_m
@@ -324,26 +376,15 @@ class UnderwaterImageModel:
 
         self._vignette: NDArray[np.uint8] | None = None
         if degradation.vignetting > 0.0:
-            cos4 = ray_length_per_z**-4.0
             gain = 1.0 - degradation.vignetting * (1.0 - cos4)
             self._vignette = np.repeat(np.rint(255.0 * gain).astype(np.uint8)[:, :, None], 3, axis=2)
 
         self._noise_up: NDArray[np.uint8] | None = None
         self._noise_down: NDArray[np.uint8] | None = None
         if degradation.noise_std > 0.0:
-            texture_rng = np.random.default_rng(_NOISE_TEXTURE_SEED)
-            size = _NOISE_TEXTURE_FRAMES * height * width * 3
-            levels = np.rint(255.0 * degradation.noise_std * texture_rng.standard_normal(size))
-            self._noise_up = np.clip(levels, 0, 255).astype(np.uint8)
-            self._noise_down = np.clip(-levels, 0, 255).astype(np.uint8)
-
-    @staticmethod
-    def _ray_length_per_z(intrinsics: CameraIntrinsics) -> NDArray[np.float64]:
-        """Range per metre of z-depth of every pixel, sqrt(1 + x_n² + y_n²), shape (H, W)."""
-        columns, rows = np.arange(intrinsics.width, dtype=np.float64), np.arange(intrinsics.height, dtype=np.float64)
-        u, v = np.meshgrid(columns, rows)
-        normalised = normalise_pixels(np.stack([u, v], axis=-1), intrinsics)
-        return np.sqrt(1.0 + normalised[..., 0] ** 2 + normalised[..., 1] ** 2)
+            self._noise_up, self._noise_down = _noise_textures(
+                _NOISE_TEXTURE_FRAMES * height * width * 3, degradation.noise_std
+            )
 
     @property
     def optics(self) -> WaterOptics:
@@ -528,3 +569,25 @@ class UnderwaterImageModel:
             f"UnderwaterImageModel(optics={self._optics.name!r}, turbidity={self._turbidity:g}, "
             f"light_level={self._light_level:g}, {self._intrinsics!r}, {self._degradation!r})"
         )
+
+
+def image_model_for(water: WaterConfig, intrinsics: CameraIntrinsics) -> UnderwaterImageModel:
+    """The underwater image model of the scenario keys ``water.*`` for camera ``intrinsics``.
+
+    The one construction of the env's onboard images and the detector dataset's. Cheap to
+    call per frame: the tables that depend on the camera only (ray lengths, the unit
+    noise texture) are cached, so a new set of water parameters costs only the range
+    lookup tables and the noise texture's scaling (a few milliseconds at 640×480).
+    """
+    return UnderwaterImageModel(
+        jerlov_water_type(water.jerlov_type),
+        intrinsics,
+        turbidity=water.turbidity,
+        light_level=water.light_level,
+        degradation=ImageDegradation(
+            noise_std=water.noise_std,
+            blur_sigma_px=water.blur_sigma_px,
+            marine_snow_density=water.marine_snow,
+            vignetting=water.vignetting,
+        ),
+    )
