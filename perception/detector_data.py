@@ -34,8 +34,14 @@ import dataclasses
 import io
 import json
 import math
+import multiprocessing
+import queue
+import signal
 import sys
 import zipfile
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -328,15 +334,131 @@ def check_resumable(out: Path, spec: DatasetSpec) -> None:
         )
 
 
-def generate(spec: DatasetSpec, out: Path | str, *, command: str = "", progress: bool = True) -> list[int]:
+class GenerationError(RuntimeError):
+    """A worker process failed to render or write a shard (its message says which and why)."""
+
+
+class _Stopped(Exception):
+    """Raised in a worker that was told to stop between two frames."""
+
+
+def _render_shard(
+    renderer: DetectorFrameRenderer, out: Path, shard: int, *, on_frame: Callable[[], None],
+    should_stop: Callable[[], bool] = lambda: False,
+) -> None:  # fmt: skip
+    """Render shard ``shard`` of ``renderer.spec`` and write it atomically into ``out``.
+
+    ``on_frame`` is called after each frame; ``should_stop`` is asked before each, and a true
+    answer raises ``_Stopped`` before anything is written.
+    """
+    indices = renderer.spec.shard_frames(shard)
+    frames = []
+    for index in indices:
+        if should_stop():
+            raise _Stopped
+        frames.append(renderer.render(index))
+        on_frame()
+    write_atomic(shard_path(out, shard), npz_bytes(_shard_arrays(frames, indices)))
+
+
+class _ShardWorker:
+    """The state of one worker process: its renderer (made on the first shard), progress queue and stop flag."""
+
+    def __init__(self, spec: DatasetSpec, progress: Any, stop: Any) -> None:
+        self.spec = spec
+        self.progress = progress
+        self.stop = stop
+        self.renderer: DetectorFrameRenderer | None = None
+
+    def render_shard(self, out: Path, shard: int) -> int:
+        if self.renderer is None:
+            self.renderer = DetectorFrameRenderer(self.spec)
+        _render_shard(self.renderer, out, shard, on_frame=lambda: self.progress.put(1), should_stop=self.stop.is_set)
+        return shard
+
+
+#: The worker of this process, when it is one of ``generate``'s worker processes.
+_worker: _ShardWorker | None = None
+
+
+def _start_worker(spec: DatasetSpec, progress: Any, stop: Any) -> None:
+    """Initialiser of a worker process. Ctrl-C is the parent's to handle: it sets ``stop``."""
+    global _worker
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _worker = _ShardWorker(spec, progress, stop)
+
+
+def _worker_render_shard(out: Path, shard: int) -> int:
+    if _worker is None:
+        raise RuntimeError("_worker_render_shard runs in a worker process started by generate() only")
+    return _worker.render_shard(out, shard)
+
+
+def _drain(progress: Any, bar: Any) -> None:
+    """Move every frame count waiting in the ``progress`` queue onto the tqdm ``bar``."""
+    while True:
+        try:
+            bar.update(progress.get_nowait())
+        except queue.Empty:
+            return
+
+
+def _generate_in_workers(spec: DatasetSpec, out: Path, todo: list[int], workers: int, bar: Any) -> list[int]:
+    """Render shards ``todo`` in ``workers`` spawned processes, each writing whole shards; returns those written.
+
+    A failing shard stops the others between two frames (so nothing is half-written: a shard
+    is written atomically once its frames are all rendered) and raises ``GenerationError``;
+    so does Ctrl-C in the parent, which re-raises ``KeyboardInterrupt`` once the workers stopped.
+    """
+    context = multiprocessing.get_context("spawn")  # forked GL contexts hang: see RenderingUnavailable
+    progress, stop = context.Queue(), context.Event()
+    written: list[int] = []
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(todo)), mp_context=context, initializer=_start_worker,
+        initargs=(spec, progress, stop),
+    ) as pool:  # fmt: skip
+        futures = {pool.submit(_worker_render_shard, out, shard): shard for shard in todo}
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                _drain(progress, bar)
+                for future in sorted(done, key=futures.__getitem__):
+                    shard = futures[future]
+                    error = future.exception()
+                    if error is not None:
+                        frames = spec.shard_frames(shard)
+                        where = f"shard {shard} (frames {frames.start}-{frames.stop - 1})"
+                        if isinstance(error, BrokenProcessPool):
+                            raise GenerationError(f"a worker process died while rendering {where}: {error}") from error
+                        raise GenerationError(f"{where} failed: {type(error).__name__}: {error}") from error
+                    written.append(shard)
+        except BaseException:
+            stop.set()
+            for future in pending:
+                future.cancel()
+            raise
+        finally:
+            _drain(progress, bar)
+    return sorted(written)
+
+
+def generate(
+    spec: DatasetSpec, out: Path | str, *, command: str = "", progress: bool = True, workers: int = 1
+) -> list[int]:
     """Render the dataset ``spec`` into ``out``, skipping complete shards; returns the shards it wrote.
 
-    ``out`` gets ``manifest.json`` first, then ``shard_00000.npz``… one by one, each written
+    ``out`` gets ``manifest.json`` first, then ``shard_00000.npz``…, each written
     atomically: an interrupted run leaves complete shards only, and a rerun with the same
     spec continues. A folder made with another spec is refused (``ValueError``).
+    ``workers`` > 1 renders whole shards in that many spawned processes (one GL context
+    each); the shards are byte-identical whatever the number. A worker's failure raises
+    ``GenerationError`` naming the shard.
     """
     from tqdm import tqdm
 
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"--workers must be an integer >= 1, got {workers!r}")
     out = Path(out)
     check_resumable(out, spec)
     command = command or " ".join(sys.argv)
@@ -344,20 +466,17 @@ def generate(spec: DatasetSpec, out: Path | str, *, command: str = "", progress:
         write_json(out / MANIFEST, manifest_for(spec, command))
     todo = [s for s in range(spec.shards) if not shard_is_complete(shard_path(out, s), spec.shard_frames(s))]
     done_frames = spec.frames - sum(len(spec.shard_frames(s)) for s in todo)
-    written: list[int] = []
     if not todo:
-        return written
-    renderer = DetectorFrameRenderer(spec)
-    try:
-        with tqdm(total=spec.frames, initial=done_frames, unit="frame", disable=not progress) as bar:
+        return []
+    with tqdm(total=spec.frames, initial=done_frames, unit="frame", disable=not progress) as bar:
+        if workers > 1:
+            return _generate_in_workers(spec, out, todo, workers, bar)
+        written: list[int] = []
+        renderer = DetectorFrameRenderer(spec)
+        try:
             for shard in todo:
-                indices = spec.shard_frames(shard)
-                frames = []
-                for index in indices:
-                    frames.append(renderer.render(index))
-                    bar.update(1)
-                write_atomic(shard_path(out, shard), npz_bytes(_shard_arrays(frames, indices)))
+                _render_shard(renderer, out, shard, on_frame=lambda: bar.update(1))
                 written.append(shard)
-    finally:
-        renderer.close()
-    return written
+        finally:
+            renderer.close()
+        return written

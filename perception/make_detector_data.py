@@ -4,7 +4,8 @@
 
 Writes ``OUT/manifest.json`` and ``OUT/shard_00000.npz``…; a rerun with the same options
 skips the complete shards, so an interrupted run continues where it stopped. Frame i
-depends on (seed, i) alone: held-out sets are other seeds.
+depends on (seed, i) alone: held-out sets are other seeds. ``--workers N`` renders whole
+shards in N spawned processes, one OpenGL context each.
 """
 
 from __future__ import annotations
@@ -28,13 +29,14 @@ class MakeDetectorDataOptions:
     height: int = option(480, "image height (px)")
     range_min_m: float = option(1.5, "nearest camera-to-diver range (m)")
     range_max_m: float = option(14.0, "farthest camera-to-diver range (m)")
+    workers: int = option(1, "worker processes, each rendering whole shards (the shards do not depend on it)")
     progress: bool = option(True, "show a progress bar")
 
 
 def main(argv: list[str] | None = None) -> list[int]:
     """Run the command; returns the shards written (one ``error: ...`` line and exit status 1 on bad options)."""
     options = parse_options(MakeDetectorDataOptions, argv, __doc__ or "")
-    from diverfollow.perception.detector_data import DatasetSpec, generate
+    from diverfollow.perception.detector_data import DatasetSpec, GenerationError, generate
     from diverfollow.rendering import RenderingUnavailable
 
     try:
@@ -47,9 +49,11 @@ def main(argv: list[str] | None = None) -> list[int]:
         )  # fmt: skip
         arguments = sys.argv[1:] if argv is None else argv
         command = " ".join([command_name(MakeDetectorDataOptions), *arguments])
-        return generate(spec, out, command=command, progress=options.progress)
-    except (ValueError, OutputPathError, OSError, RenderingUnavailable) as error:
+        return generate(spec, out, command=command, progress=options.progress, workers=options.workers)
+    except (ValueError, OutputPathError, OSError, RenderingUnavailable, GenerationError) as error:
         raise error_exit(error) from None
+    except KeyboardInterrupt:
+        raise SystemExit("error: interrupted: the complete shards are kept, rerun the same command to resume") from None
 
 
 if __name__ == "__main__":

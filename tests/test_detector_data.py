@@ -175,3 +175,24 @@ def test_cli_tiny_run_and_one_line_errors(tmp_path: Path, capsys: pytest.Capture
     with pytest.raises(SystemExit, match=r"^error: --out must be a folder"):
         main(["--out", str(tmp_path / "file")])
     assert not (tmp_path / "x").exists()  # refused before anything is written
+
+
+@pytest.mark.gl
+@pytest.mark.slow
+def test_worker_processes_write_the_same_shards_and_name_a_failing_one(tmp_path: Path):
+    from diverfollow.perception.detector_data import GenerationError
+
+    spec = DatasetSpec(seed=3, frames=4, shard_size=1, **TINY)
+    assert generate(spec, tmp_path / "one", progress=False) == [0, 1, 2, 3]
+    assert generate(spec, tmp_path / "two", progress=False, workers=2) == [0, 1, 2, 3]
+    for shard in range(4):
+        assert shard_path(tmp_path / "one", shard).read_bytes() == shard_path(tmp_path / "two", shard).read_bytes()
+
+    # A folder where shard 2 should go: its worker cannot write it.
+    shard_path(tmp_path / "two", 2).unlink()
+    shard_path(tmp_path / "two", 2).mkdir()
+    with pytest.raises(GenerationError, match=r"^shard 2 \(frames 2-2\) failed: IsADirectoryError: "):
+        generate(spec, tmp_path / "two", progress=False, workers=2)
+    assert not list((tmp_path / "two").glob(".shard_*"))  # no temporary file left behind
+    with pytest.raises(ValueError, match=r"^--workers must be an integer >= 1, got 0$"):
+        generate(spec, tmp_path / "two", progress=False, workers=0)
