@@ -24,7 +24,8 @@ import numpy as np
 from diverfollow.config import Scenario
 from diverfollow.envs.observation import observation_field
 from diverfollow.geometry import FloatArray
-from diverfollow.world.auv import AUVParams, ThrusterAllocation
+from diverfollow.world.auv_params import AUVParams
+from diverfollow.world.thrusters import ThrusterAllocation
 
 
 @dataclass(frozen=True)

@@ -26,13 +26,10 @@ from diverfollow.geometry import (
     quat_to_mat,
 )
 from diverfollow.world import auv
-from diverfollow.world.auv import (
-    AUVParams,
-    Hydrodynamics,
-    ThrusterAllocation,
-    auv_body_xml,
-    auv_default_classes_xml,
-)
+from diverfollow.world.auv import Hydrodynamics
+from diverfollow.world.auv_model import auv_body_xml, auv_default_classes_xml
+from diverfollow.world.auv_params import AUVParams
+from diverfollow.world.thrusters import ThrusterAllocation
 
 TIMESTEP = 0.005
 # As the README asks of the world: Euler, MuJoCo's gravity and no fluid model of its own,

@@ -4,9 +4,8 @@ The vehicle is built from one module per job: :mod:`~diverfollow.world.auv_param
 cited parameters), :mod:`~diverfollow.world.auv_model` (the MJCF body),
 :mod:`~diverfollow.world.thrusters` (geometry, allocation, saturation) and
 :mod:`~diverfollow.world.hydrodynamics` (Fossen's equations and how they enter MuJoCo).
-This module holds the roll/pitch autopilot and the physics loop that runs them together,
-and re-exports the public names of the others, so ``from diverfollow.world.auv import
-AUVParams, Hydrodynamics`` keeps working.
+This module holds the roll/pitch autopilot and the physics loop that runs them together
+(:class:`Hydrodynamics`); import each name from its own module.
 
 Frames: world z up (MuJoCo's); body frame at the centre of gravity, x forward, y left,
 z up. SI units throughout.
@@ -53,23 +52,9 @@ from numba import njit
 from numba.core.errors import NumbaError
 
 from diverfollow.geometry import FloatArray
-from diverfollow.world.auv_model import (
-    CAMERA_MOUNT_FRONT_X,
-    auv_body_xml,
-    auv_default_classes_xml,
-)
 from diverfollow.world.auv_params import AUVParams
 from diverfollow.world.hydrodynamics import fossen_coefficients, fossen_xfrc
 from diverfollow.world.thrusters import ThrusterAllocation, allocate_into, wrench_into
-
-__all__ = [
-    "CAMERA_MOUNT_FRONT_X",
-    "AUVParams",
-    "Hydrodynamics",
-    "ThrusterAllocation",
-    "auv_body_xml",
-    "auv_default_classes_xml",
-]
 
 
 @njit(cache=True)
@@ -205,7 +190,7 @@ class Hydrodynamics:
     """Thrusters, the roll/pitch autopilot, Fossen hydrodynamics and buoyancy on the MuJoCo AUV body.
 
     The body must carry only the rigid-body mass and inertia of ``params`` at its origin
-    (as :func:`auv_body_xml` builds it); added mass, damping, Coriolis terms of the
+    (as :func:`~diverfollow.world.auv_model.auv_body_xml` builds it); added mass, damping, Coriolis terms of the
     added mass, the current and buoyancy are applied here, weight by MuJoCo, all through
     the AUV's row of ``data.xfrc_applied``. See the module docstring for the derivation.
 

@@ -26,7 +26,9 @@ from diverfollow.camera import CameraIntrinsics, Projection, _project
 from diverfollow.config import SUIT_COLOURS, Scenario
 from diverfollow.geometry import FloatArray, cross3, mat_to_quat, opencv_camera_rotation, quat_to_mat, rot_z
 from diverfollow.skeleton import NUM_JOINTS, SPINE, BodyFrame, _body_axes, body_frame
-from diverfollow.world.auv import AUVParams, Hydrodynamics, auv_body_xml, auv_default_classes_xml
+from diverfollow.world.auv import Hydrodynamics
+from diverfollow.world.auv_model import auv_body_xml, auv_default_classes_xml
+from diverfollow.world.auv_params import AUVParams
 from diverfollow.world.diver import DiverAppearance, DiverBody, DiverKinematics
 from diverfollow.world.motion import DiverMotion, MotionConfig
 
