@@ -23,6 +23,7 @@ frame of ``intrinsics``; the torso pose is R_cam_diver with its origin at the Sp
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import NamedTuple, Protocol
 
@@ -75,11 +76,15 @@ class PipelineStep(NamedTuple):
     ``filtered`` is the smoother's output (check ``filtered.valid``); ``solution`` is this
     frame's pose-solver result, None when the frame had no detection; ``lifted`` is the
     lifter's (16, 5) output (root-relative 3D in m, refined 2D normalised), None likewise.
+    ``stage_ms`` is this frame's wall time per stage (ms): ``lifter`` (normalising, filling
+    and the streaming lifter), ``pnp`` (scale correction, torso frame and RANSAC PnP; 0
+    without a detection) and ``kalman`` (the smoother's update), for benchmarks.
     """
 
     filtered: FilteredPose
     solution: DiverPoseSolution | None
     lifted: np.ndarray | None
+    stage_ms: dict[str, float]
 
 
 class PerceptionPipeline:
@@ -175,12 +180,15 @@ class PerceptionPipeline:
                 instead of the lifter's 3D (``shape_3d="true"`` of the caller); the lifter
                 still runs (its state, its refined 2D).
         """
+        started = time.perf_counter()
         detected = self._detected(keypoints_px)
         if detected is None:
             self.lifter.push(None)
+            lifted_at = time.perf_counter()
             filtered = self.filter.update(None, dt)
             self._track_previous(None, False)
-            return PipelineStep(filtered, None, None)
+            stage_ms = _stage_ms(started, lifted_at, lifted_at, time.perf_counter())
+            return PipelineStep(filtered, None, None, stage_ms)
         found = np.all(np.isfinite(detected), axis=1)
         self._last_seen[found] = detected[found]
         filled = np.where(found[:, None], detected, self._last_seen)
@@ -188,6 +196,7 @@ class PerceptionPipeline:
         unseen = ~np.all(np.isfinite(filled), axis=1)
         filled[unseen] = filled[~unseen].mean(axis=0)
         lifted = self.lifter.push(normalise_pixels(filled, self.intrinsics)).pose
+        lifted_at = time.perf_counter()
         joints_3d = lifted[:, 0:3]
         if true_joints_3d is not None:
             truth = np.asarray(true_joints_3d, dtype=np.float64)
@@ -200,6 +209,7 @@ class PerceptionPipeline:
             self.solver, joints_3d, points_px, self.limb_lengths_m, previous=self._previous,
             correct_scale=self.scale_correction == "limbs",
         )  # fmt: skip
+        solved_at = time.perf_counter()
         measurement = None
         if solution.pnp.valid:
             measurement = PoseMeasurement(solution.pnp.rotation, solution.pnp.translation)
@@ -211,7 +221,7 @@ class PerceptionPipeline:
                 )  # fmt: skip
         filtered = self.filter.update(measurement, dt)
         self._track_previous(solution.pnp, filtered.accepted)
-        return PipelineStep(filtered, solution, lifted)
+        return PipelineStep(filtered, solution, lifted, _stage_ms(started, lifted_at, solved_at, time.perf_counter()))
 
     def _track_previous(self, pnp: PnPResult | None, accepted: bool) -> None:
         """Keep the last solution the filter accepted as PnP's seed and jump reference.
@@ -239,3 +249,8 @@ class PerceptionPipeline:
         if int(np.count_nonzero(np.all(np.isfinite(points), axis=1))) < MIN_DETECTED_JOINTS:
             return None
         return points
+
+
+def _stage_ms(started: float, lifted: float, solved: float, filtered: float) -> dict[str, float]:
+    """:attr:`PipelineStep.stage_ms` from the ``time.perf_counter`` marks of one frame (s)."""
+    return {"lifter": 1e3 * (lifted - started), "pnp": 1e3 * (solved - lifted), "kalman": 1e3 * (filtered - solved)}
