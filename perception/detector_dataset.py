@@ -31,21 +31,35 @@ sub-pixel heatmap location for every joint inside the crop; per joint a weight o
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from diverfollow.geometry import FloatArray
 from diverfollow.perception.detector_data import FORMAT_VERSION, MANIFEST, shard_path
-from diverfollow.skeleton import JOINT_NAMES
+from diverfollow.perception.detector_net import HEATMAP_STRIDE
+from diverfollow.perception.heatmap_decoding import (
+    DEFAULT_MARGIN,
+    DEFAULT_SIGMA,
+    CropTransform,
+    crop_to_heatmap,
+    gaussian_heatmaps,
+)
+from diverfollow.skeleton import FLIP_PERMUTATION, JOINT_NAMES, NUM_JOINTS
 
 __all__ = [
     "MIN_VISIBLE_JOINTS",
+    "Augmentation",
     "DatasetError",
+    "KeypointBatch",
+    "KeypointCrops",
     "ShardFrame",
     "ShardReader",
     "usable_for_keypoints",
@@ -204,3 +218,192 @@ class ShardReader:
 
     def __len__(self) -> int:
         return self.frames_total
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """Random changes drawn per training sample (all uniform; zero turns one off).
+
+    Attributes:
+        scale: relative change of the crop side, U(1 − scale, 1 + scale) (0.25: ±25 %).
+        rotation_deg: rotation of the crop about the box centre, U(−r, r) degrees.
+        translation: shift of the crop centre on each axis, U(−t, t) × the box's longer side.
+        flip_probability: chance of a left-right mirror (joints swapped by ``FLIP_PERMUTATION``).
+        brightness: added intensity, U(−b, b) × 255.
+        contrast: intensity scaled about the crop's mean by U(1 − c, 1 + c).
+        colour: each channel scaled by U(1 − k, 1 + k) (a water colour cast).
+    """
+
+    scale: float = 0.25
+    rotation_deg: float = 30.0
+    translation: float = 0.1
+    flip_probability: float = 0.5
+    brightness: float = 0.15
+    contrast: float = 0.25
+    colour: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("scale", "translation", "brightness", "contrast", "colour"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value < 1.0):
+                raise ValueError(f"augmentation {name} must be in [0, 1), got {value!r}")
+        if not (math.isfinite(self.rotation_deg) and 0.0 <= self.rotation_deg <= 180.0):
+            raise ValueError(f"augmentation rotation_deg must be in [0, 180] degrees, got {self.rotation_deg!r}")
+        if not (0.0 <= self.flip_probability <= 1.0):
+            raise ValueError(f"augmentation flip_probability must be in [0, 1], got {self.flip_probability!r}")
+
+    @classmethod
+    def none(cls) -> Augmentation:
+        """No change: the crop the detector cuts at run time from the true box."""
+        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+class KeypointBatch(NamedTuple):
+    """A training batch.
+
+    Attributes:
+        crops: (B, S, S, 3) uint8 RGB network crops (``normalise_crops`` makes the input).
+        heatmaps: (B, 16, S/4, S/4) float32 Gaussian targets.
+        weights: (B, 16) float32 per-joint loss weights (module docstring).
+        keypoints_crop: (B, 16, 2) the joints in crop pixels (NaN behind the camera).
+        indices: (B,) the samples' indices in the :class:`KeypointCrops`.
+    """
+
+    crops: NDArray[np.uint8]
+    heatmaps: NDArray[np.float32]
+    weights: NDArray[np.float32]
+    keypoints_crop: FloatArray
+    indices: NDArray[np.intp]
+
+
+def _homogeneous(matrix: FloatArray) -> FloatArray:
+    return np.vstack([matrix, [0.0, 0.0, 1.0]])
+
+
+class KeypointCrops:
+    """The keypoint-training frames of a dataset, held in memory as stored regions (module docstring).
+
+    Args:
+        reader: the dataset.
+        input_size: side of the network crop (px).
+        margin: the network crop's side over the box's longer side (the detector's, at run time).
+        store_size: side of each stored region (px).
+        store_margin: the stored region's side over the box's longer side; larger than
+            ``margin`` so that zooming out, turning and shifting stay inside it.
+        sigma: the targets' Gaussian standard deviation (heatmap px).
+        occluded_weight: loss weight of an occluded joint inside the image.
+        min_visible: fewest visible joints for a frame to be kept.
+
+    Attributes:
+        skipped: frames left out, by reason ("no diver box", "too few visible joints",
+            "beyond the visibility range"); a frame counts under its first reason.
+        frame_index, range_m: (N,) of the kept frames.
+    """
+
+    def __init__(
+        self,
+        reader: ShardReader,
+        *,
+        input_size: int = 128,
+        margin: float = DEFAULT_MARGIN,
+        store_size: int = 160,
+        store_margin: float = 1.5,
+        sigma: float = DEFAULT_SIGMA,
+        occluded_weight: float = 0.5,
+        min_visible: int = MIN_VISIBLE_JOINTS,
+    ) -> None:
+        if not (0.0 <= occluded_weight <= 1.0):
+            raise ValueError(f"occluded_weight must be in [0, 1], got {occluded_weight!r}")
+        if not (store_margin >= margin >= 1.0):
+            raise ValueError(f"store_margin ({store_margin!r}) must be >= margin ({margin!r}) >= 1")
+        if input_size % HEATMAP_STRIDE:
+            raise ValueError(f"input_size must be a multiple of {HEATMAP_STRIDE} px, got {input_size!r}")
+        self.input_size, self.margin, self.sigma = int(input_size), float(margin), float(sigma)
+        self.store_size, self.store_margin = int(store_size), float(store_margin)
+        self.occluded_weight = float(occluded_weight)
+        self.heatmap_size = self.input_size // HEATMAP_STRIDE
+        self.skipped = {"no diver box": 0, "too few visible joints": 0, "beyond the visibility range": 0}
+        regions, matrices, joints, in_image, occluded, boxes, index, ranges = [], [], [], [], [], [], [], []
+        for frame in reader.frames():
+            box = frame.box_px
+            if not (np.all(np.isfinite(box)) and box[2] > box[0] and box[3] > box[1]):
+                self.skipped["no diver box"] += 1
+            elif int(visible_joints(frame.in_image, frame.occluded).sum()) < min_visible:
+                self.skipped["too few visible joints"] += 1
+            elif frame.range_m > frame.visibility_range_m:
+                self.skipped["beyond the visibility range"] += 1
+            else:
+                store = CropTransform.from_box(box, self.store_size, margin=self.store_margin)
+                regions.append(store.crop(frame.image))
+                matrices.append(store.matrix)
+                joints.append(frame.joints_px)
+                in_image.append(frame.in_image)
+                occluded.append(frame.occluded)
+                boxes.append(box)
+                index.append(frame.frame_index)
+                ranges.append(frame.range_m)
+        if not regions:
+            raise DatasetError(f"dataset {str(reader.folder)!r}: no frame is usable for keypoint training "
+                               f"(of {len(reader)}: {self.skipped})")  # fmt: skip
+        self.regions = np.stack(regions)
+        self.region_matrices = np.stack(matrices)
+        self.joints_px = np.stack(joints)
+        self.in_image = np.stack(in_image)
+        self.occluded = np.stack(occluded)
+        self.boxes_px = np.stack(boxes)
+        self.frame_index = np.asarray(index, dtype=np.int64)
+        self.range_m = np.asarray(ranges, dtype=np.float64)
+        self.frames_read = len(reader)
+
+    def __len__(self) -> int:
+        return len(self.regions)
+
+    def batch(self, indices: NDArray[np.intp], rng: np.random.Generator, augmentation: Augmentation) -> KeypointBatch:
+        """Crops and targets of samples ``indices``, augmented with draws from ``rng`` (same draws, same batch)."""
+        indices = np.asarray(indices, dtype=np.intp)
+        size, n = self.input_size, len(indices)
+        crops = np.empty((n, size, size, 3), dtype=np.uint8)
+        points = np.empty((n, NUM_JOINTS, 2))
+        weights = np.empty((n, NUM_JOINTS), dtype=np.float32)
+        flip = np.array([[-1.0, 0.0, size - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # mirror about the crop centre
+        permutation = np.asarray(FLIP_PERMUTATION)
+        a = augmentation
+        for row, i in enumerate(indices):
+            draw = rng.uniform(-1.0, 1.0, size=8)
+            box = self.boxes_px[i]
+            shift = draw[2:4] * a.translation * float(max(box[2] - box[0], box[3] - box[1]))
+            to_crop = CropTransform.from_box(
+                box + np.tile(shift, 2), size, margin=self.margin, rotation_rad=math.radians(draw[1] * a.rotation_deg),
+                scale=1.0 + draw[0] * a.scale,
+            ).matrix  # fmt: skip
+            image_to_crop = _homogeneous(to_crop)
+            mirrored = rng.uniform() < a.flip_probability
+            if mirrored:
+                image_to_crop = flip @ image_to_crop
+            region_to_crop = image_to_crop @ np.linalg.inv(_homogeneous(self.region_matrices[i]))
+            crop = cv2.warpAffine(
+                self.regions[i], region_to_crop[:2], (size, size), flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+            ).astype(np.float32)  # fmt: skip
+            mean = crop.mean()
+            contrasted = (crop - mean) * (1.0 + draw[7] * a.contrast) + mean
+            offset = rng.uniform(-1.0, 1.0) * a.brightness * 255.0
+            crops[row] = np.clip(contrasted * (1.0 + draw[4:7] * a.colour) + offset, 0, 255).round()
+            joints = self.joints_px[i] @ image_to_crop[:2, :2].T + image_to_crop[:2, 2]
+            weight = np.where(
+                visible_joints(self.in_image[i], self.occluded[i]), 1.0,
+                np.where(self.in_image[i], self.occluded_weight, 0.0),
+            )  # fmt: skip
+            if mirrored:
+                joints, weight = joints[permutation], weight[permutation]
+            points[row], weights[row] = joints, weight
+        hm = crop_to_heatmap(points, HEATMAP_STRIDE)
+        inside = np.all(np.isfinite(hm) & (hm >= -0.5) & (hm <= self.heatmap_size - 0.5), axis=-1)
+        weights *= inside
+        heatmaps = gaussian_heatmaps(hm, self.heatmap_size, self.sigma, visible=weights > 0)
+        return KeypointBatch(crops, heatmaps, weights, points, indices)
+
+    def epoch_order(self, rng: np.random.Generator, samples: int = 0) -> NDArray[np.intp]:
+        """The sample order of one epoch: a permutation of every sample, or the first ``samples`` of one."""
+        order = rng.permutation(len(self))
+        return order[:samples] if samples else order
