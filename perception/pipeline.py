@@ -30,7 +30,7 @@ from typing import NamedTuple, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
-from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised
+from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised, project_to_pixels
 from diverfollow.config import SCALE_CORRECTIONS
 from diverfollow.geometry import FloatArray
 from diverfollow.perception.kalman import (
@@ -99,7 +99,16 @@ class PerceptionPipeline:
         filter_config: FilterConfig | None = None,
         points_2d: str = "refined",
         scale_correction: str = "limbs",
+        max_detection_residual: float | None = None,
+        scale_range: tuple[float, float] | None = None,
     ) -> None:
+        if scale_range is not None and not (0.0 < scale_range[0] <= 1.0 <= scale_range[1]):
+            raise ValueError(f"scale_range must be (low, high) with 0 < low <= 1 <= high, or None, got {scale_range!r}")
+        self.scale_range = scale_range
+        if max_detection_residual is not None and not (0.0 < max_detection_residual < 1.0):
+            raise ValueError(f"max_detection_residual must be in (0, 1) (a share of the detected joints' box "
+                             f"diagonal) or None, got {max_detection_residual!r}")  # fmt: skip
+        self.max_detection_residual = max_detection_residual
         if scale_correction not in SCALE_CORRECTIONS:
             raise ValueError(f"scale_correction must be one of {SCALE_CORRECTIONS}, got {scale_correction!r}")
         self.scale_correction = scale_correction
@@ -128,6 +137,8 @@ class PerceptionPipeline:
         filter_config: FilterConfig | None = None,
         points_2d: str = "refined",
         scale_correction: str = "limbs",
+        max_detection_residual: float | None = None,
+        scale_range: tuple[float, float] | None = None,
     ) -> PerceptionPipeline:
         """A pipeline around the streaming form of a trained lifter weights file.
 
@@ -138,7 +149,7 @@ class PerceptionPipeline:
         lifter = StreamingLifter(load_lifter(weights, camera_rate_hz=camera_rate_hz))
         return cls(
             lifter, intrinsics, limb_lengths_m, filter_config=filter_config, points_2d=points_2d,
-            scale_correction=scale_correction,
+            scale_correction=scale_correction, max_detection_residual=max_detection_residual, scale_range=scale_range,
         )  # fmt: skip
 
     @staticmethod
@@ -219,9 +230,40 @@ class PerceptionPipeline:
                     R_nav_cam @ solution.pnp.rotation, R_nav_cam @ solution.pnp.translation + p_nav_cam,
                     R_nav_cam, p_nav_cam,
                 )  # fmt: skip
+        if measurement is not None and not self._explains_detection(solution, detected):
+            measurement = None
         filtered = self.filter.update(measurement, dt)
         self._track_previous(solution.pnp, filtered.accepted)
         return PipelineStep(filtered, solution, lifted, _stage_ms(started, lifted_at, solved_at, time.perf_counter()))
+
+    def _explains_detection(self, solution: DiverPoseSolution, detected: FloatArray) -> bool:
+        """Whether a valid PnP pose is plausible for the detection (always, without the two checks' settings).
+
+        ``scale_range``: the scale correction s (eqs 4–5) must lie in it. The lifter learnt
+        metric divers, so s far from 1 means its 3D is not to be trusted (a temporal window
+        that mixes the pose before a gap with the one after it shrinks the skeleton, and
+        the pose then lands metres too far along the ray, where the reprojection check
+        below cannot see it).
+
+        ``max_detection_residual``: PnP fits the lifter's 3D to its own refined 2D, so a lifter misled by a
+        partial view or stale filled-in joints can give a self-consistent pose far from the
+        image. The check: the median distance (px) between the pose's reprojected body
+        joints and the joints the detector found is at most ``max_detection_residual`` ×
+        the diagonal of the found joints' box, or the solver's inlier threshold if larger.
+        """
+        if self.scale_range is not None and not (self.scale_range[0] <= solution.scale <= self.scale_range[1]):
+            return False
+        if self.max_detection_residual is None:
+            return True
+        found = np.all(np.isfinite(detected), axis=1)
+        pnp = solution.pnp
+        reprojected = project_to_pixels(solution.joints_body @ pnp.rotation.T + pnp.translation, self.intrinsics)
+        residual = np.linalg.norm(reprojected[found] - detected[found], axis=1)
+        if not np.all(np.isfinite(residual)):
+            return False
+        extent = float(np.linalg.norm(detected[found].max(axis=0) - detected[found].min(axis=0)))
+        limit = max(self.max_detection_residual * extent, self.solver.reprojection_threshold_px)
+        return bool(np.median(residual) <= limit)
 
     def _track_previous(self, pnp: PnPResult | None, accepted: bool) -> None:
         """Keep the last solution the filter accepted as PnP's seed and jump reference.
