@@ -34,9 +34,11 @@ run calibrates the threshold on held-out frames and stores it in the weights fil
 Boxes are (x0, y0, x1, y1) in the dataset's pixel-edge coordinates (``box_px``: a pixel
 (c, r) covers [c − ½, c + ½] × [r − ½, r + ½]), the tight box of the diver's visible pixels.
 
-Speed, measured on the 2-core development machine (torch CPU, batch 1, 160×120, 2 threads,
-default widths (24, 48), 2 modules: 108,787 parameters): about 3 ms per frame including
-letterboxing and decoding; 1 thread: about 4 ms.
+Speed, measured on the 2-core development machine while other jobs shared it (torch CPU, 1
+thread, batch 1, 640×480 frame, default widths (24, 48) and 2 modules: 157,763 parameters):
+5.6–5.9 ms per ``locate`` call, letterboxing and decoding included; widths (16, 32): 4.1 ms.
+Training runs at ~60–95 frames/s at batch 32 on one thread. Two threads were no faster
+there (the other core was busy); measure again on an idle machine.
 
 The weights file (:func:`save_localiser_weights`, :func:`load_localiser`) is data, read only
 through the project's safe reader (:func:`~diverfollow.perception.lifter_weights.read_weights`),
