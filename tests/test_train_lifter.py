@@ -229,7 +229,7 @@ def test_shipped_weights_load_stream_and_have_their_card():
     from pathlib import Path
 
     import numpy as np
-    weights = sorted((Path(__file__).parents[1] / "perception" / "weights").glob("*.pt"))
+    weights = sorted((Path(__file__).parents[1] / "perception" / "weights").glob("videopose5ch_*.pt"))
     assert weights, "the lifter's weights ship in perception/weights/"
     for path in weights:
         card = path.with_name("README.md").read_text()
