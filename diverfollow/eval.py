@@ -37,6 +37,7 @@ from diverfollow.config import (
 )
 from diverfollow.envs.perception_modes import (
     PERCEPTION_MODES,
+    FullPerception,
     NoisePerception,
     PerceptionMode,
     SyntheticPerception,
@@ -70,7 +71,10 @@ class EvalOptions:
     set: list[str] = option(None, "scenario override key=value (repeatable)", repeat=True)
     video: str = option("", "write the first episode's onboard view to this MP4 path")
     plots: bool = option(False, "write PNG figures of the first episode beside the report")
-    lifter_weights: str = option("", "synthetic: lifter weights file (default: the shipped one)")
+    lifter_weights: str = option("", "synthetic, full: lifter weights file (default: the shipped one)")
+    detector_weights: str = option("", "full: keypoint detector weights file (default: the shipped one)")
+    localiser_weights: str = option("", "full: person localiser weights file (default: the shipped one)")
+    detector_onnx: str = option("", "full: run this ONNX heatmap model (onnxruntime) as the keypoint detector")
     pnp_2d: str = option(
         "refined", "synthetic: the 2D joints PnP takes (the lifter's refined ones or the detector's)", choices=POINTS_2D
     )
@@ -105,6 +109,12 @@ def make_perception_mode(options: EvalOptions) -> PerceptionMode:
         )
     if options.perception == "noise":
         return NoisePerception(options.error_model or None)
+    if options.perception == "full":
+        return FullPerception(
+            detector_weights=options.detector_weights or None, localiser_weights=options.localiser_weights or None,
+            detector_backend="onnx" if options.detector_onnx else "torch", detector_onnx=options.detector_onnx or None,
+            lifter_weights=options.lifter_weights or None,
+        )  # fmt: skip
     return make_perception(options.perception)
 
 
@@ -146,9 +156,14 @@ def _check_options(options: EvalOptions) -> tuple[list[str], dict[str, Any]]:
         raise SystemExit(f"error: --fit-error-model needs --perception synthetic, got {options.perception!r}")
     if options.fit_error_model and not options.fit_error_model.endswith(".json"):
         raise SystemExit(f"error: --fit-error-model must name a .json file, got {options.fit_error_model!r}")
-    for name, mode in (("lifter_weights", "synthetic"), ("error_model", "noise")):
-        if getattr(options, name) and options.perception != mode:
-            raise SystemExit(f"error: --{name.replace('_', '-')} applies to --perception {mode} only")
+    for name, modes in (("lifter_weights", ("synthetic", "full")), ("error_model", ("noise",)),
+                        ("detector_weights", ("full",)), ("localiser_weights", ("full",)),
+                        ("detector_onnx", ("full",))):  # fmt: skip
+        if getattr(options, name) and options.perception not in modes:
+            raise SystemExit(f"error: --{name.replace('_', '-')} applies to --perception {' or '.join(modes)} only")
+    if options.detector_weights and options.detector_onnx:
+        raise SystemExit("error: --detector-weights and --detector-onnx exclude each other (the ONNX model is the "
+                         "detector)")  # fmt: skip
     for name, default in (("pnp_2d", "refined"), ("shape_3d", "lifter")):
         if getattr(options, name) != default and options.perception != "synthetic":
             raise SystemExit(f"error: --{name.replace('_', '-')} applies to --perception synthetic only")
@@ -190,7 +205,7 @@ def evaluate(options: EvalOptions, command: str) -> dict[str, Any]:
     try:
         scenarios = {name: make_scenario(name, overrides) for name in names}
         perception = make_perception_mode(options)
-    except (KeyError, ValueError, OSError, NotImplementedError) as error:
+    except (KeyError, ValueError, OSError, ImportError) as error:
         raise error_exit(error) from None
     out = Path(options.out)
     video = None

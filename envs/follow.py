@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, NamedTuple
 
 import gymnasium as gym
@@ -164,6 +165,8 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
         self._last_finite_time = 0.0
         self._steps = 0
         self._image_rng = np.random.default_rng(0)
+        self._perceived_frame: np.ndarray | None = None
+        self._render_ms = 0.0
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
@@ -180,11 +183,13 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
         self.perception.reset(self.world, np.random.default_rng(perception_seed))
         self._steps = 0
         self._last_finite, self._last_finite_time = None, self.world.time
+        self._perceived_frame = None
         estimate, nonfinite = self._perceive()
         truth = self._truth()
         info = self._info(estimate, truth, {}, False, None)
         info["camera_frame"] = True
         info["estimate_nonfinite"] = nonfinite
+        self._add_perception_info(info)
         return self._get_obs(estimate), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -210,11 +215,21 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
         info["lost"] = lost
         info["camera_frame"] = camera_frame
         info["estimate_nonfinite"] = nonfinite
+        self._add_perception_info(info)
         return observation, reward, terminated, truncated, info
 
     def render(self) -> np.ndarray | None:
+        """The onboard view; for a mode that sees frames (``full``), the last camera frame it was given.
+
+        The perception's frame is rendered once per camera frame and reused here, so that
+        rendering for display neither costs a second render nor draws from the image
+        noise stream the perception's frames come from (same seed, same frames, whether
+        or not the env is rendered).
+        """
         if self.render_mode is None:
             return None
+        if self.perception.needs_frame and self._perceived_frame is not None:
+            return self._perceived_frame.copy()
         return self.render_camera(ONBOARD_CAMERA)
 
     def render_camera(self, camera: str = ONBOARD_CAMERA) -> np.ndarray:
@@ -249,7 +264,27 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
         return np.minimum(np.maximum(a, -1.0), 1.0), not finite
 
     def _frame_for_perception(self) -> np.ndarray | None:
-        return self.render_camera(ONBOARD_CAMERA) if self.perception.needs_frame else None
+        if not self.perception.needs_frame:
+            return None
+        started = time.perf_counter()
+        self._perceived_frame = self.render_camera(ONBOARD_CAMERA)
+        self._render_ms = 1e3 * (time.perf_counter() - started)
+        return self._perceived_frame
+
+    def _add_perception_info(self, info: dict[str, Any]) -> None:
+        """``info["perception"]``: the mode's report of its latest camera frame, if it keeps one.
+
+        A mode with a ``frame_info`` dict (``full``: tracker state, box, joints found,
+        ``stage_ms``) has it copied here, with the onboard render's time as
+        ``stage_ms["render"]`` (ms). ``info["camera_frame"]`` says whether it is this step's.
+        """
+        frame_info = getattr(self.perception, "frame_info", None)
+        if not isinstance(frame_info, dict):
+            return
+        report = dict(frame_info)
+        if "stage_ms" in report:
+            report["stage_ms"] = {"render": self._render_ms, **report["stage_ms"]}
+        info["perception"] = report
 
     def _perceive(self) -> tuple[DiverEstimate, bool]:
         """This camera frame's estimate, and whether the mode's answer was non-finite.

@@ -8,7 +8,9 @@ Modes (DESIGN.md, "The observation an agent sees"):
 * ``noise`` — the true pose corrupted by an error model fitted to measured ``synthetic``
   errors (:mod:`diverfollow.perception.error_model`): the stack's statistics at the cost
   of the oracle;
-* ``full`` — rendered frames through the 2D detector; it arrives with the detector.
+* ``full`` — the rendered onboard frame through the crop tracker / person localiser and
+  the learned 2D keypoint detector, then the same stack
+  (:mod:`diverfollow.perception.full_pipeline`).
 
 Every mode returns the same :class:`DiverEstimate`, so one policy runs in all of them.
 Each mode imports the perception code it runs when it is built, so that the oracle and
@@ -18,7 +20,7 @@ noise modes never load torch or the lifter (``import diverfollow.envs.follow`` s
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -26,13 +28,15 @@ from diverfollow.geometry import FloatArray, world_to_frame
 from diverfollow.world.world import World
 
 if TYPE_CHECKING:  # the learned stack (torch) loads only when a mode that needs it is built
+    from diverfollow.perception.crop_tracker import FrameLocaliser
     from diverfollow.perception.detector_noise import DetectorNoiseModel, DetectorNoiseStream
     from diverfollow.perception.error_model import PerceptionErrorModel
-    from diverfollow.perception.kalman import FilterConfig
+    from diverfollow.perception.full_pipeline import FullPipeline, FullStep
+    from diverfollow.perception.kalman import FilterConfig, FilteredPose
+    from diverfollow.perception.keypoint_detector import KeypointDetector
     from diverfollow.perception.pipeline import PerceptionPipeline, PipelineStep
 
 PERCEPTION_MODES: tuple[str, ...] = ("oracle", "noise", "synthetic", "full")
-AVAILABLE_MODES: tuple[str, ...] = ("oracle", "noise", "synthetic")
 #: The oracle sees the diver when at least this many joints project inside the image.
 MIN_VISIBLE_JOINTS = 8
 
@@ -96,6 +100,27 @@ class _HeldEstimate:
         if self.last is None:
             return DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, age)
         return self.last._replace(valid=False, age_s=age)
+
+
+def _world_filter_estimate(world: World, f: FilteredPose, hold: _HeldEstimate) -> DiverEstimate:
+    """The estimate in the current camera frame of a Kalman output in the world frame.
+
+    ``valid`` when this frame's measurement was accepted; the filter's prediction otherwise
+    (``age_s`` since its last measurement), and ``hold``'s last estimate once the filter has
+    given up. ``velocity`` is relative to the camera (its own velocity from navigation).
+    """
+    if not f.valid:
+        return hold.held(world.time)
+    camera = world.camera_pose_world()
+    R_world_cam = camera.rotation
+    estimate = DiverEstimate(
+        world_to_frame(f.translation, R_world_cam, camera.translation),
+        R_world_cam.T @ f.rotation,
+        R_world_cam.T @ (f.velocity - world.camera_velocity_world()),
+        f.accepted,
+        f.age_s,
+    )
+    return hold.keep(estimate, world.time - f.age_s)
 
 
 class OraclePerception:
@@ -216,18 +241,7 @@ class SyntheticPerception:
             detected, self._period, camera_pose=(camera.rotation, camera.translation), true_joints_3d=truth_3d
         )
         self.last_step = step
-        f = step.filtered
-        if not f.valid:
-            return self._hold.held(world.time)
-        R_world_cam = camera.rotation
-        estimate = DiverEstimate(
-            world_to_frame(f.translation, R_world_cam, camera.translation),
-            R_world_cam.T @ f.rotation,
-            R_world_cam.T @ (f.velocity - world.camera_velocity_world()),
-            f.accepted,
-            f.age_s,
-        )
-        return self._hold.keep(estimate, world.time - f.age_s)
+        return _world_filter_estimate(world, step.filtered, self._hold)
 
 
 class NoisePerception:
@@ -275,8 +289,147 @@ class NoisePerception:
         return self._hold.held(world.time)
 
 
+class FullPerception:
+    """The whole pixel path: the rendered onboard frame → box → learned 2D joints → the VideoPose5CH stack.
+
+    Per camera frame the env renders the onboard view (MuJoCo + the water model) once and
+    passes it here; :class:`~diverfollow.perception.full_pipeline.FullPipeline` runs the
+    crop tracker (the whole-frame localiser when it has no track), the keypoint detector
+    on the box (joints below its confidence threshold are missing), then lifter → scale →
+    torso frame → RANSAC PnP → Kalman, the filter in the world frame as in
+    :class:`SyntheticPerception` (whose estimate conversion this shares). No box, too few
+    joints, a PnP solution that fails its checks or a measurement the filter gates out give
+    an invalid estimate (the filter's prediction, or the held one), never a fresh wrong one.
+    Deterministic: the same frames give the same estimates (the frames' noise comes from
+    the env's seeded image stream).
+
+    After each :meth:`update`, :attr:`frame_info` holds what the env reports in
+    ``info["perception"]``: ``tracker`` (tracking / acquiring / lost), ``box_source``
+    (track / localiser / none), ``box_px`` (the cropped box, frame px, or None),
+    ``joints_found``, and with ``stage_timings`` ``stage_ms`` (ms per stage of
+    :data:`~diverfollow.perception.full_pipeline.STAGES`; the env adds ``render``).
+    Timings are off by default because they differ from run to run, and ``info`` is
+    deterministic per seed like everything else (gymnasium's ``check_env`` checks it);
+    :attr:`last_step` always has them.
+
+    The networks load when the mode is built (torch, and onnxruntime for the ONNX backend,
+    are imported then, never by the other modes).
+
+    Args:
+        detector_weights: our keypoint detector's weights (default: the shipped ``detector_*.pt``).
+        detector: a ready :class:`~diverfollow.perception.keypoint_detector.KeypointDetector`
+            (a user's own) instead of a weights file; excludes the other detector arguments.
+        localiser: a ready localiser (``locate(frame) -> LocatedDiver | None``) instead of ``localiser_weights``.
+        localiser_weights: the localiser's weights (default: the shipped ``localiser_*.pt``).
+        detector_backend: "torch" (our weights) or "onnx" (a user's own ONNX heatmap model,
+            the contract of :mod:`~diverfollow.perception.keypoint_detector`).
+        detector_onnx: the ``.onnx`` file, with ``detector_backend="onnx"``.
+        lifter_weights: lifter weights (default: the shipped one); trained at the camera rate.
+        filter_config: Kalman parameters (default: the scenario's ``perception.filter_*`` keys).
+        num_threads: CPU threads for the networks (None: the libraries' settings).
+        stage_timings: report each frame's ``stage_ms`` in ``info["perception"]`` (benchmarks).
+
+    Raises:
+        FileNotFoundError: a default weights file is not shipped (one line: what to pass).
+        ValueError: an unusable weights or ONNX file, or a bad backend choice (one line).
+        ImportError: the ONNX backend without onnxruntime (says how to install it).
+    """
+
+    name = "full"
+    needs_frame = True
+
+    def __init__(
+        self,
+        detector_weights: str | Path | None = None,
+        localiser_weights: str | Path | None = None,
+        detector_backend: str = "torch",
+        detector_onnx: str | Path | None = None,
+        lifter_weights: str | Path | None = None,
+        filter_config: FilterConfig | None = None,
+        num_threads: int | None = None,
+        detector: KeypointDetector | None = None,
+        localiser: FrameLocaliser | None = None,
+        stage_timings: bool = False,
+    ) -> None:
+        from diverfollow.perception.full_pipeline import make_detector, make_localiser
+        from diverfollow.perception.pipeline import DEFAULT_LIFTER_WEIGHTS
+
+        if detector is not None:
+            if detector_weights is not None or detector_onnx is not None or detector_backend != "torch":
+                raise ValueError("detector (a ready KeypointDetector) excludes detector_weights, detector_backend "
+                                 "and detector_onnx")  # fmt: skip
+            self.detector: KeypointDetector = detector
+        else:
+            self.detector = make_detector(detector_weights, detector_backend, detector_onnx, num_threads)
+        if localiser is not None:
+            if localiser_weights is not None:
+                raise ValueError("localiser (a ready localiser) excludes localiser_weights")
+            self.localiser: FrameLocaliser = localiser
+        else:
+            self.localiser = make_localiser(localiser_weights, num_threads)
+        self.detector_backend = detector_backend
+        self.lifter_weights = Path(lifter_weights) if lifter_weights is not None else DEFAULT_LIFTER_WEIGHTS
+        self.filter_config = filter_config
+        self.stage_timings = stage_timings
+        self.full: FullPipeline | None = None
+        self.last_step: FullStep | None = None
+        self.frame_info: dict[str, Any] = {}
+        self._hold = _HeldEstimate()
+        self._period = 0.0
+
+    def reset(self, world: World, rng: np.random.Generator) -> None:
+        from diverfollow.perception.full_pipeline import DETECTION_RESIDUAL, SCALE_RANGE, FullPipeline
+        from diverfollow.perception.kalman import FilterConfig
+        from diverfollow.perception.pipeline import PerceptionPipeline
+
+        camera, keys = world.scenario.camera, world.scenario.perception
+        self._period = 1.0 / camera.rate_hz
+        filter_config = self.filter_config or FilterConfig(
+            position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s
+        )
+        full = self.full
+        if (
+            full is None
+            or full.pipeline.intrinsics != world.intrinsics
+            or full.pipeline.scale_correction != keys.scale_correction
+        ):
+            pipeline = PerceptionPipeline.from_weights(
+                world.intrinsics, world.diver_limb_lengths(), camera.rate_hz, self.lifter_weights,
+                filter_config=filter_config, scale_correction=keys.scale_correction,
+                max_detection_residual=DETECTION_RESIDUAL, scale_range=SCALE_RANGE,
+            )  # fmt: skip
+            full = self.full = FullPipeline(self.detector, self.localiser, pipeline)
+        full.reset(world.diver_limb_lengths(), filter_config)
+        self._hold.reset(world.time)
+        self.last_step = None
+        self.frame_info = {}
+
+    def update(self, world: World, frame: np.ndarray | None) -> DiverEstimate:
+        if self.full is None:
+            raise RuntimeError("FullPerception.update() before reset(): call reset(world, rng) first")
+        if frame is None:
+            raise ValueError("perception 'full' needs the rendered onboard frame (needs_frame is True), got None")
+        camera = world.camera_pose_world()
+        step = self.full.push(frame, self._period, camera_pose=(camera.rotation, camera.translation))
+        self.last_step = step
+        self.frame_info = {
+            "tracker": step.tracker_state,
+            "box_source": step.box_source,
+            "box_px": None if step.box_px is None else step.box_px.copy(),
+            "joints_found": step.joints_found,
+        }
+        if self.stage_timings:
+            self.frame_info["stage_ms"] = dict(step.stage_ms)
+        return _world_filter_estimate(world, step.pipeline.filtered, self._hold)
+
+
 def make_perception(mode: str) -> PerceptionMode:
-    """The perception module for ``mode``; a clear error for modes not built yet."""
+    """The perception module for ``mode`` with its default (shipped) weights.
+
+    Raises:
+        ValueError: an unknown mode.
+        FileNotFoundError: ``full`` without shipped detector or localiser weights (one line).
+    """
     if mode not in PERCEPTION_MODES:
         raise ValueError(f"perception must be one of {{{', '.join(PERCEPTION_MODES)}}}, got {mode!r}")
     if mode == "oracle":
@@ -285,7 +438,4 @@ def make_perception(mode: str) -> PerceptionMode:
         return SyntheticPerception()
     if mode == "noise":
         return NoisePerception()
-    raise NotImplementedError(
-        f"perception mode {mode!r} is not available yet: it needs the learned 2D detector, which has not "
-        f"landed (the rest of the VideoPose5CH stack runs in 'synthetic'); available now: {', '.join(AVAILABLE_MODES)}"
-    )
+    return FullPerception()

@@ -82,7 +82,8 @@ def test_bench_prints_and_writes_figures(tmp_path, capsys):
     argv = ["--steps", "50", "--render-steps", "3", "--repeats", "1", "--cores", "0", "--lifter-frames", "3"]
     assert bench.main([*argv, "--out", str(out)]) == 0
     figures = json.loads(out.read_text())
-    assert set(figures["env_steps_per_s"]) == {"oracle", "oracle_render", "synthetic", "noise"}
+    full = set() if "full_unavailable" in figures else {"full"}  # the full mode needs shipped detector weights
+    assert set(figures["env_steps_per_s"]) == {"oracle", "oracle_render", "synthetic", "noise"} | full
     assert figures["render_fps"] > 0
     assert figures["env_steps_per_s"]["oracle"] > 0
     assert set(figures["lifter_ms_per_frame"]) == {"stream", "window"}
@@ -144,11 +145,12 @@ def test_eval_scores_synthetic_perception_per_band_and_fits_the_noise_model(tmp_
     [
         (["--fit-error-model", "m.json"], "--fit-error-model needs --perception synthetic"),
         (["--perception", "synthetic", "--fit-error-model", "m.txt"], "must name a .json file"),
-        (["--lifter-weights", "w.pt"], "--lifter-weights applies to --perception synthetic only"),
+        (["--lifter-weights", "w.pt"], "--lifter-weights applies to --perception synthetic or full only"),
         (["--shape-3d", "true"], "--shape-3d applies to --perception synthetic only"),
         (["--perception", "noise", "--pnp-2d", "detector"], "--pnp-2d applies to --perception synthetic only"),
         (["--scenario", "close,atlantis"], "--scenario must be presets from"),
-        (["--perception", "full"], "not available yet"),
+        (["--perception", "full", "--detector-weights", "missing.pt"], "missing.pt"),
+        (["--detector-onnx", "d.onnx"], "--detector-onnx applies to --perception full only"),
         (["--perception", "synthetic", "--lifter-weights", "missing.pt"], "missing.pt"),
     ],
 )

@@ -160,8 +160,6 @@ def test_nan_action_is_flagged_not_fatal_and_bad_shape_is_an_error():
 
 
 def test_bad_arguments_give_clear_errors():
-    with pytest.raises(NotImplementedError, match="not available yet"):
-        gym.make("diverfollow/Follow-v0", perception="full")
     with pytest.raises(ValueError, match="perception must be a mode name or a PerceptionMode"):
         gym.make("diverfollow/Follow-v0", perception=3)
     with pytest.raises(ValueError, match="perception must be one of"):

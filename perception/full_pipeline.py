@@ -1,0 +1,318 @@
+"""The pixel path: one RGB camera frame → diver box → 16 2D joints → the VideoPose5CH pipeline.
+
+Per camera frame (the ``full`` perception mode, DESIGN "The observation an agent sees"):
+
+1. the :class:`~diverfollow.perception.crop_tracker.CropTracker` gives the box to crop —
+   from the previous frame's confident joints while it tracks, otherwise from the
+   whole-frame :class:`~diverfollow.perception.localiser.Localiser` (acquisition and
+   re-acquisition); no box means no diver in this frame;
+2. a :class:`~diverfollow.perception.keypoint_detector.KeypointDetector` (ours in PyTorch,
+   or any ONNX heatmap model) finds the 16 joints in that box with a confidence each;
+   joints below its threshold, and joints placed outside the image (a detector cannot
+   have seen them), are *missing* (NaN rows);
+3. :class:`~diverfollow.perception.pipeline.PerceptionPipeline` lifts, scales, builds the
+   torso frame, solves RANSAC PnP and filters (in a navigation frame when given the
+   camera's pose there).
+
+What keeps a wrong estimate out: no box (empty frame, murky water, diver out of view) →
+the detector is not run and the filter coasts; fewer than
+:data:`~diverfollow.perception.pipeline.MIN_DETECTED_JOINTS` confident joints → no
+detection; PnP's inlier, RMS, depth and jump checks → no measurement; the Kalman gate →
+no update. In each case the frame's estimate is flagged invalid, and the tracker goes back
+to the localiser. After :data:`RESTART_AFTER_FRAMES` frames without a detection the next one
+starts a new track, so that the lifter does not mix the diver before and after the gap.
+
+Everything here is deterministic: the networks run in eval mode, and the same frames give
+the same estimates. ``stage_ms`` times each stage of the frame (ms) for reports and
+:mod:`diverfollow.bench`.
+
+Weights: the shipped detector and localiser are the single ``detector_*.pt`` and
+``localiser_*.pt`` in ``perception/weights/`` (:func:`shipped_weights`); a path overrides
+either, and ``detector_backend="onnx"`` with ``detector_onnx`` runs a user's own ONNX model.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from diverfollow.camera import CameraIntrinsics
+from diverfollow.geometry import FloatArray
+from diverfollow.perception.crop_tracker import CropTracker, CropTrackerConfig, FrameLocaliser
+from diverfollow.perception.kalman import FilterConfig
+from diverfollow.perception.keypoint_detector import (
+    KeypointDetection,
+    KeypointDetector,
+    OnnxKeypointDetector,
+    TorchKeypointDetector,
+)
+from diverfollow.perception.localiser import Localiser, LocatedDiver
+from diverfollow.perception.pipeline import (
+    DEFAULT_LIFTER_WEIGHTS,
+    MIN_DETECTED_JOINTS,
+    PerceptionPipeline,
+    PipelineStep,
+)
+
+__all__ = [
+    "DETECTION_RESIDUAL",
+    "DETECTOR_BACKENDS",
+    "RESTART_AFTER_FRAMES",
+    "SCALE_RANGE",
+    "STAGES",
+    "WEIGHTS_DIR",
+    "FullPipeline",
+    "FullStep",
+    "make_detector",
+    "make_localiser",
+    "shipped_weights",
+]
+
+#: Where the shipped weights live (their cards beside them).
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+#: What runs the keypoint network: our weights file in PyTorch, or an ONNX model in onnxruntime.
+DETECTOR_BACKENDS: tuple[str, ...] = ("torch", "onnx")
+#: A fresh pose must reproject onto the detected joints within this share of their box's
+#: diagonal (median over joints; PerceptionPipeline's ``max_detection_residual``): a
+#: lifter misled by a partial view or stale joints gives no measurement, not a wrong one.
+DETECTION_RESIDUAL = 0.1
+#: The scale correction s a fresh pose may need (PerceptionPipeline's ``scale_range``): the
+#: lifter learnt metric divers, so a skeleton it made 25 % too small or large is not trusted.
+SCALE_RANGE = (0.8, 1.25)
+#: Frames in a row without a usable detection after which the next one starts a new track
+#: (the lifter's window and the filter restart): the lifter's 243-frame window would
+#: otherwise mix the held pose from before the gap with the diver after it for seconds.
+RESTART_AFTER_FRAMES = 3
+#: The stages :attr:`FullStep.stage_ms` times, in the order they run (``render`` is the env's).
+STAGES: tuple[str, ...] = ("tracker", "localiser", "detector", "lifter", "pnp", "kalman")
+_TRAIN_COMMANDS = {
+    "detector": "python -m diverfollow.perception.train_detector",
+    "localiser": "python -m diverfollow.perception.train_localiser",
+}
+
+
+def shipped_weights(kind: str) -> Path:
+    """The shipped weights file of ``kind`` ("detector" or "localiser"): the one ``<kind>_*.pt`` in :data:`WEIGHTS_DIR`.
+
+    Raises:
+        FileNotFoundError: none is shipped, or several are (one line: what to pass instead).
+    """
+    if kind not in _TRAIN_COMMANDS:
+        raise ValueError(f"kind must be one of {tuple(_TRAIN_COMMANDS)}, got {kind!r}")
+    found = sorted(WEIGHTS_DIR.glob(f"{kind}_*.pt"))
+    if len(found) != 1:
+        what = "no" if not found else f"{len(found)} ({', '.join(p.name for p in found)})"
+        raise FileNotFoundError(
+            f"perception 'full' needs {kind} weights, and {what} {kind}_*.pt files are shipped in {WEIGHTS_DIR}; "
+            f"train them with {_TRAIN_COMMANDS[kind]} or pass the {kind} weights path"
+        )
+    return found[0]
+
+
+class FullStep(NamedTuple):
+    """One camera frame through the pixel path.
+
+    Attributes:
+        pipeline: the lifter-to-filter step (``pipeline.filtered`` is the estimate).
+        box_px: (x0, y0, x1, y1) the box the detector cropped (frame px), None when no diver was seen.
+        box_source: where the box came from: "track", "localiser" or "none".
+        detection: the detector's answer on that box, None when it did not run.
+        joints_found: joints passed to the pipeline (confident and inside the image).
+        tracker_state: the crop tracker's state after this frame ("tracking", "acquiring", "lost").
+        stage_ms: this frame's wall time per stage of :data:`STAGES` (ms; 0 for a stage that did not run).
+    """
+
+    pipeline: PipelineStep
+    box_px: FloatArray | None
+    box_source: str
+    detection: KeypointDetection | None
+    joints_found: int
+    tracker_state: str
+    stage_ms: dict[str, float]
+
+
+class _TimedLocaliser:
+    """The localiser with the time of its calls kept: the tracker decides when to call it."""
+
+    def __init__(self, localiser: FrameLocaliser) -> None:
+        self.localiser = localiser
+        self.elapsed_ms = 0.0
+
+    def locate(self, frame_rgb: NDArray[np.uint8]) -> LocatedDiver | None:
+        started = time.perf_counter()
+        try:
+            return self.localiser.locate(frame_rgb)
+        finally:
+            self.elapsed_ms += 1e3 * (time.perf_counter() - started)
+
+
+def _inside_image(points_px: FloatArray, width: int, height: int) -> NDArray[np.bool_]:
+    """(16,) whether each joint lies inside a ``width × height`` image (pixel edges [−½, W − ½] × [−½, H − ½])."""
+    u, v = points_px[:, 0], points_px[:, 1]
+    return (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
+
+
+class FullPipeline:
+    """RGB camera frames in, the diver's filtered torso pose out (module docstring).
+
+    Args:
+        detector: the keypoint detector (:class:`~diverfollow.perception.keypoint_detector.KeypointDetector`).
+        localiser: the whole-frame person localiser (:class:`~diverfollow.perception.localiser.Localiser`,
+            or any object with ``locate(frame) -> LocatedDiver | None``).
+        pipeline: the lifter → PnP → Kalman pipeline of the camera the frames come from.
+        tracker_config: the crop tracker's settings (default: its own).
+    """
+
+    def __init__(
+        self,
+        detector: KeypointDetector,
+        localiser: FrameLocaliser,
+        pipeline: PerceptionPipeline,
+        tracker_config: CropTrackerConfig | None = None,
+    ) -> None:
+        if not isinstance(detector, KeypointDetector):
+            raise ValueError(f"detector must be a KeypointDetector (name, min_confidence, detect), "
+                             f"got {type(detector).__name__}")  # fmt: skip
+        self.detector = detector
+        self.pipeline = pipeline
+        self._localiser = _TimedLocaliser(localiser)
+        self.tracker = CropTracker(self._localiser, tracker_config)
+        self._frames_without_detection = 0
+
+    @property
+    def localiser(self) -> FrameLocaliser:
+        return self._localiser.localiser
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self.pipeline.intrinsics
+
+    @classmethod
+    def from_weights(
+        cls,
+        intrinsics: CameraIntrinsics,
+        limb_lengths_m: ArrayLike,
+        camera_rate_hz: float,
+        detector_weights: str | Path | None = None,
+        localiser_weights: str | Path | None = None,
+        detector_backend: str = "torch",
+        detector_onnx: str | Path | None = None,
+        lifter_weights: str | Path = DEFAULT_LIFTER_WEIGHTS,
+        filter_config: FilterConfig | None = None,
+        scale_correction: str = "limbs",
+        num_threads: int | None = None,
+    ) -> FullPipeline:
+        """The pixel path built from weights files.
+
+        Args:
+            intrinsics: the camera the frames come from.
+            limb_lengths_m: (8,) the diver's measured limb lengths (m), for the scale correction.
+            camera_rate_hz: the camera's frame rate; the lifter must have been trained at it.
+            detector_weights: our keypoint detector's weights (default: :func:`shipped_weights`;
+                unused with ``detector_backend="onnx"``).
+            localiser_weights: the localiser's weights (default: the shipped one).
+            detector_backend: "torch" (our weights file) or "onnx" (``detector_onnx`` in onnxruntime).
+            detector_onnx: the ONNX heatmap model (required with ``detector_backend="onnx"``).
+            lifter_weights: the lifter's weights.
+            filter_config: Kalman parameters.
+            scale_correction: "limbs" (paper eqs 4–5) or "none".
+            num_threads: CPU threads for the networks (None: the libraries' settings; ONNX: 2).
+
+        Raises:
+            ValueError: a bad backend choice or an unusable weights or ONNX file (one line;
+                :class:`~diverfollow.perception.lifter_weights.WeightsFileError` for weights files).
+            FileNotFoundError: no weights given and none shipped.
+            ImportError: the ONNX backend without onnxruntime installed (says how to install it).
+        """
+        detector = make_detector(detector_weights, detector_backend, detector_onnx, num_threads)
+        localiser = make_localiser(localiser_weights, num_threads)
+        pipeline = PerceptionPipeline.from_weights(
+            intrinsics, limb_lengths_m, camera_rate_hz, lifter_weights, filter_config=filter_config,
+            scale_correction=scale_correction, max_detection_residual=DETECTION_RESIDUAL, scale_range=SCALE_RANGE,
+        )  # fmt: skip
+        return cls(detector, localiser, pipeline)
+
+    def reset(self, limb_lengths_m: ArrayLike | None = None, filter_config: FilterConfig | None = None) -> None:
+        """Start a new track: the tracker forgets its box, the pipeline its history (optionally new diver, filter)."""
+        self.tracker.reset()
+        self.pipeline.reset(limb_lengths_m, filter_config)
+        self._frames_without_detection = 0
+
+    def push(
+        self, frame_rgb: NDArray[np.uint8], dt: float, camera_pose: tuple[FloatArray, FloatArray] | None = None
+    ) -> FullStep:
+        """Process one camera frame.
+
+        Args:
+            frame_rgb: (H, W, 3) uint8 RGB frame of the pipeline's camera.
+            dt: time since the previous frame (s).
+            camera_pose: (R_nav_cam, p_nav_cam), as :meth:`PerceptionPipeline.push`.
+        """
+        frame = np.asarray(frame_rgb)
+        width, height = self.intrinsics.width, self.intrinsics.height
+        if frame.dtype != np.uint8 or frame.shape != (height, width, 3):
+            raise ValueError(f"frame_rgb must be a ({height}, {width}, 3) uint8 RGB image of the pipeline's camera, "
+                             f"got {frame.shape} {frame.dtype}")  # fmt: skip
+        self._localiser.elapsed_ms = 0.0
+        started = time.perf_counter()
+        box = self.tracker.box_for(frame)
+        boxed = time.perf_counter()
+        source = self.tracker.source.value
+        detection: KeypointDetection | None = None
+        keypoints: FloatArray | None = None
+        found = 0
+        if box is not None:
+            detection = self.detector.detect(frame, box)
+            usable = ~np.asarray(detection.missing, dtype=bool) & _inside_image(detection.keypoints_px, width, height)
+            found = int(np.count_nonzero(usable))
+            keypoints = np.where(usable[:, None], detection.keypoints_px, np.nan)
+        detected = time.perf_counter()
+        state = self.tracker.update(detection)
+        tracked = time.perf_counter()
+        if found < MIN_DETECTED_JOINTS:
+            keypoints = None
+            self._frames_without_detection += 1
+        else:
+            if self._frames_without_detection >= RESTART_AFTER_FRAMES:
+                self.pipeline.reset()
+            self._frames_without_detection = 0
+        step = self.pipeline.push(keypoints, dt, camera_pose=camera_pose)
+        localiser_ms = self._localiser.elapsed_ms
+        stage_ms = {
+            "tracker": 1e3 * ((boxed - started) + (tracked - detected)) - localiser_ms,
+            "localiser": localiser_ms,
+            "detector": 1e3 * (detected - boxed),
+            **step.stage_ms,
+        }
+        return FullStep(step, box, source, detection, found, state.value, stage_ms)
+
+
+def make_detector(
+    weights: str | Path | None = None,
+    backend: str = "torch",
+    onnx_path: str | Path | None = None,
+    num_threads: int | None = None,
+) -> KeypointDetector:
+    """The keypoint detector of a backend choice (arguments as :meth:`FullPipeline.from_weights`)."""
+    if backend not in DETECTOR_BACKENDS:
+        raise ValueError(f"detector_backend must be one of {DETECTOR_BACKENDS}, got {backend!r}")
+    if backend == "onnx":
+        if onnx_path is None:
+            raise ValueError("detector_backend 'onnx' needs detector_onnx, the path of the ONNX heatmap model")
+        if weights is not None:
+            raise ValueError("detector_weights and detector_backend 'onnx' exclude each other: the ONNX model "
+                             "is the detector")  # fmt: skip
+        return OnnxKeypointDetector(onnx_path, num_threads=num_threads if num_threads is not None else 2)
+    if onnx_path is not None:
+        raise ValueError(f"detector_onnx {str(onnx_path)!r} needs detector_backend 'onnx', got 'torch'")
+    return TorchKeypointDetector.from_weights(weights if weights is not None else shipped_weights("detector"),
+                                              num_threads=num_threads)  # fmt: skip
+
+
+def make_localiser(weights: str | Path | None = None, num_threads: int | None = None) -> Localiser:
+    """The person localiser of a weights file (None: the shipped one, :func:`shipped_weights`)."""
+    return Localiser.from_weights(weights if weights is not None else shipped_weights("localiser"), num_threads)
