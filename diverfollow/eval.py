@@ -84,6 +84,11 @@ class EvalOptions:
         "ones: the error floor of detector noise, PnP and filter)",
         choices=SHAPES_3D,
     )
+    detector_noise: str = option(
+        "",
+        "synthetic: a fitted detector-noise model JSON (python -m diverfollow.calibrate_detector; "
+        "default: the scenario's perception.detector_* keys)",
+    )
     error_model: str = option("", "noise: error model JSON (default: the shipped one)")
     fit_error_model: str = option(
         "", "synthetic: fit the noise mode's error model to this run and write it here (.json)"
@@ -105,7 +110,10 @@ def make_perception_mode(options: EvalOptions) -> PerceptionMode:
     """The perception module of ``options`` (weights, PnP points and error model applied)."""
     if options.perception == "synthetic":
         return SyntheticPerception(
-            weights=options.lifter_weights or None, points_2d=options.pnp_2d, shape_3d=options.shape_3d
+            weights=options.lifter_weights or None,
+            points_2d=options.pnp_2d,
+            shape_3d=options.shape_3d,
+            detector_noise=options.detector_noise or None,
         )
     if options.perception == "noise":
         return NoisePerception(options.error_model or None)
@@ -157,6 +165,7 @@ def _check_options(options: EvalOptions) -> tuple[list[str], dict[str, Any]]:
     if options.fit_error_model and not options.fit_error_model.endswith(".json"):
         raise SystemExit(f"error: --fit-error-model must name a .json file, got {options.fit_error_model!r}")
     for name, modes in (("lifter_weights", ("synthetic", "full")), ("error_model", ("noise",)),
+                        ("detector_noise", ("synthetic",)),
                         ("detector_weights", ("full",)), ("localiser_weights", ("full",)),
                         ("detector_onnx", ("full",))):  # fmt: skip
         if getattr(options, name) and options.perception not in modes:
@@ -270,6 +279,7 @@ def evaluate(options: EvalOptions, command: str) -> dict[str, Any]:
             [episode.log.errors() for episode in every_episode],
             scenarios[names[0]].camera.rate_hz,
             source={"command": report["command"], "lifter_weights": perception.weights.name,
+                    "detector_noise": options.detector_noise or "the scenario's perception.detector_* keys",
                     "scenarios": names, "episodes_per_scenario": options.episodes, "seed": options.seed,
                     "wall_time_s": summary["wall_time_s"]},
         )  # fmt: skip

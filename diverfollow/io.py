@@ -54,6 +54,25 @@ def write_json(path: Path | str, payload: Any) -> None:
     write_atomic(path, (json.dumps(payload, indent=2, sort_keys=False, allow_nan=False) + "\n").encode())
 
 
+def read_json(path: Path | str, kind: str, expected_format: str) -> dict[str, Any]:
+    """The JSON object of a file written with a ``"format"`` key; ValueError naming ``kind`` and the file.
+
+    The one-line errors read ``<kind> '<path>': no such file`` / ``not a readable JSON file
+    (...)`` / ``expected format '<expected_format>', found ...``.
+    """
+    where = str(path)
+    try:
+        payload = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{kind} {where!r}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{kind} {where!r}: not a readable JSON file ({exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") != expected_format:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ValueError(f"{kind} {where!r}: expected format {expected_format!r}, found {found!r}")
+    return payload
+
+
 def _nearest_existing(path: Path) -> Path:
     probe = path
     while not probe.exists():

@@ -163,8 +163,10 @@ class SyntheticPerception:
     Args:
         weights: lifter weights file (default: the shipped one); its training rate must
             equal the scenario's camera rate.
-        detector_noise: the detector-noise model (default: built from the scenario's
-            ``perception.detector_*`` keys at each reset).
+        detector_noise: the detector-noise model, or the path of a fitted one's JSON
+            (``python -m diverfollow.calibrate_detector``; read here, ValueError naming the
+            file if it is unusable); default: built from the scenario's
+            ``perception.detector_*`` keys at each reset.
         filter_config: Kalman parameters (default: :class:`~diverfollow.perception.kalman.FilterConfig`
             with the scenario's ``perception.filter_*`` keys).
         points_2d: "refined" (the lifter's refined 2D, the paper's) or "detector" for PnP.
@@ -179,7 +181,7 @@ class SyntheticPerception:
     def __init__(
         self,
         weights: str | Path | None = None,
-        detector_noise: DetectorNoiseModel | None = None,
+        detector_noise: DetectorNoiseModel | str | Path | None = None,
         filter_config: FilterConfig | None = None,
         points_2d: str = "refined",
         shape_3d: str = "lifter",
@@ -190,6 +192,10 @@ class SyntheticPerception:
             raise ValueError(f"shape_3d must be one of {SHAPES_3D}, got {shape_3d!r}")
         self.shape_3d = shape_3d
         self.weights = Path(weights) if weights is not None else DEFAULT_LIFTER_WEIGHTS
+        if isinstance(detector_noise, (str, Path)):
+            from diverfollow.perception.detector_noise import DetectorNoiseModel
+
+            detector_noise = DetectorNoiseModel.load(detector_noise)
         self.detector_noise = detector_noise
         self.filter_config = filter_config
         self.points_2d = points_2d

@@ -11,22 +11,32 @@ so the lifter is trained on the errors it meets at run time.
 Pixels follow OpenCV's convention of :mod:`diverfollow.camera`; joints are the 16 of
 :data:`diverfollow.skeleton.JOINT_NAMES`. Every draw comes from the ``numpy.random.Generator``
 passed in. This module imports neither torch nor the training-data generators.
+
+A model fitted to a learned detector's measured errors
+(:mod:`~diverfollow.perception.detector_noise_fit`, ``python -m diverfollow.calibrate_detector``)
+is a JSON file (:meth:`DetectorNoiseModel.save` / :meth:`DetectorNoiseModel.load`, format
+:data:`DETECTOR_NOISE_FORMAT`), written atomically and validated on load.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.signal import lfilter
 
 from diverfollow.geometry import FloatArray
+from diverfollow.io import read_json, write_json
 from diverfollow.perception.sequences import check_joint_array
 from diverfollow.skeleton import FLIP_PERMUTATION, LIMBS, NUM_JOINTS
 
-__all__ = ["DetectorNoiseModel", "DetectorNoiseStream"]
+__all__ = ["DETECTOR_NOISE_FORMAT", "DetectorNoiseModel", "DetectorNoiseStream"]
+
+DETECTOR_NOISE_FORMAT = "diverfollow.detector_noise_model/1"
 
 
 @dataclass(frozen=True)
@@ -89,6 +99,48 @@ class DetectorNoiseModel:
         f = self.joint_sigma_factors
         if len(f) != NUM_JOINTS or not all(math.isfinite(x) and x >= 0.0 for x in f):
             raise ValueError(f"DetectorNoiseModel.joint_sigma_factors must be {NUM_JOINTS} values >= 0, got {f!r}")
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path, source: dict[str, Any] | None = None) -> None:
+        """Write the model as JSON, atomically: ``format``, ``model`` (every field) and ``source``
+        (what it was fitted to: command, weights, frames; free-form, JSON-serialisable)."""
+        write_json(Path(path), {"format": DETECTOR_NOISE_FORMAT, "model": asdict(self), "source": source or {}})
+
+    @classmethod
+    def load(cls, path: str | Path) -> DetectorNoiseModel:
+        """Read a model written by :meth:`save`; ValueError naming the file, the field and the problem.
+
+        Every field must be present (a fitted model states all of its parameters) and no
+        other; values are checked as the constructor checks them.
+        """
+        where = str(path)
+        payload = read_json(path, "detector noise model", DETECTOR_NOISE_FORMAT)
+        values = payload.get("model")
+        if not isinstance(values, dict):
+            raise ValueError(f"detector noise model {where!r}: 'model' must be an object of the model's fields, "
+                             f"got {type(values).__name__}")  # fmt: skip
+        names = [f.name for f in fields(cls)]
+        missing = [n for n in names if n not in values]
+        unknown = sorted(set(values) - set(names))
+        if missing or unknown:
+            raise ValueError(f"detector noise model {where!r}: fields missing {missing}, unknown {unknown}; "
+                             f"expected exactly {names}")  # fmt: skip
+        kwargs: dict[str, Any] = {}
+        for name in names:
+            value = values[name]
+            if name == "joint_sigma_factors":
+                if not isinstance(value, list) or not all(_is_number(v) for v in value):
+                    raise ValueError(f"detector noise model {where!r}: joint_sigma_factors must be a list of "
+                                     f"{NUM_JOINTS} numbers, got {value!r}")  # fmt: skip
+                kwargs[name] = tuple(float(v) for v in value)
+            elif not _is_number(value):
+                raise ValueError(f"detector noise model {where!r}: {name} must be a number, got {value!r}")
+            else:
+                kwargs[name] = float(value)
+        try:
+            return cls(**kwargs)
+        except ValueError as exc:
+            raise ValueError(f"detector noise model {where!r}: {exc}") from None
 
     @classmethod
     def noiseless(cls) -> DetectorNoiseModel:
@@ -223,6 +275,11 @@ class DetectorNoiseStream:
             error = rho * self._error + math.sqrt(1.0 - rho * rho) * sigma * xi
         self._error = error
         return self.model._corrupt(k, k + error[None], self.rng, image_size, None if occ is None else occ[None])[0]
+
+
+def _is_number(value: Any) -> bool:
+    """A JSON number (bool is not one, although Python counts it as an int)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _check_mask(name: str, mask: ArrayLike | None, shape: tuple[int, ...]) -> np.ndarray | None:

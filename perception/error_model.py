@@ -26,7 +26,6 @@ frame at a time. Files are JSON, written atomically and validated on load.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -36,7 +35,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from diverfollow.geometry import FloatArray, mat_from_rotvec, rotvec_from_mat
-from diverfollow.io import write_json
+from diverfollow.io import read_json, write_json
 
 __all__ = [
     "DEFAULT_ERROR_MODEL",
@@ -170,15 +169,7 @@ class PerceptionErrorModel:
     def load(cls, path: str | Path) -> PerceptionErrorModel:
         """Read a model written by :meth:`save`; ValueError naming the file and the problem."""
         where = str(path)
-        try:
-            payload = json.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ValueError(f"error model {where!r}: no such file") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"error model {where!r}: not a readable JSON file ({exc})") from None
-        if not isinstance(payload, dict) or payload.get("format") != ERROR_MODEL_FORMAT:
-            found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-            raise ValueError(f"error model {where!r}: expected format {ERROR_MODEL_FORMAT!r}, found {found!r}")
+        payload = read_json(path, "error model", ERROR_MODEL_FORMAT)
         try:
             channels = {name: _load_channel(name, payload[name]) for name in CHANNELS}
             return cls(
