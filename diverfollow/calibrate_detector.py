@@ -1,0 +1,379 @@
+"""``python -m diverfollow.calibrate_detector``: fit synthetic's detector-noise model to the learned detector.
+
+Runs the scripted follower in ``full``-mode episodes (rendered video through the crop
+tracker / localiser and the keypoint detector: the errors' temporal correlation needs
+sequences, not stills) on each scenario of ``--scenario``, ``--episodes`` each from
+``--seed`` (held out: the detector's training and validation data are stills drawn from
+their own seeds). Per camera frame it records the true 2D joints with their in-image and
+occlusion flags (``World.diver_keypoints_2d``), the detector's joints, confidences and
+missing flags, the apparent size, the range and the water; then fits every parameter of
+:class:`~diverfollow.perception.detector_noise.DetectorNoiseModel`
+(:func:`~diverfollow.perception.detector_noise_fit.fit_detector_noise`) and writes
+
+* ``--out`` (JSON, :meth:`DetectorNoiseModel.save`; load it with ``python -m diverfollow.eval
+  --perception synthetic --detector-noise PATH``), and
+* its card beside it (same name, ``.md``): the command, the weights, the frames, the
+  fitted values beside the placeholder defaults, the measured error statistics by range
+  band, occlusion and water, and the check — the fitted model's simulated errors on the
+  same true joints against the measured ones (median and p90 px error, missing rate).
+
+``--records PATH.npz`` also keeps the per-frame records, to refit without re-rendering.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import math
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm import tqdm
+
+import diverfollow  # noqa: F401  (registers the environments)
+from diverfollow.cli import error_exit, option, parse_options
+from diverfollow.config import RANGE_BANDS_M, Scenario, make_scenario, parse_set_args
+from diverfollow.envs.perception_modes import FullPerception
+from diverfollow.io import check_output_file, write_atomic
+from diverfollow.perception.detector_noise import DetectorNoiseModel
+from diverfollow.perception.detector_noise_fit import (
+    DetectorErrorFrames,
+    DetectorNoiseFit,
+    ErrorStatistics,
+    error_statistics,
+    fit_detector_noise,
+    joint_bias,
+    simulate_detections,
+)
+from diverfollow.perception.full_pipeline import shipped_weights
+from diverfollow.perception.metrics import range_band
+from diverfollow.policies.scripted import ScriptedFollower
+from diverfollow.rollout import run_episode
+from diverfollow.skeleton import JOINT_NAMES, NUM_JOINTS
+
+__all__ = ["CalibrateDetectorOptions", "FrameRecorder", "calibrate", "main"]
+
+
+@dataclass
+class CalibrateDetectorOptions:
+    """Options of ``python -m diverfollow.calibrate_detector``."""
+
+    scenario: str = option("close,medium,long,turbid", "scenario presets, comma-separated")
+    episodes: int = option(3, "full-mode episodes per scenario")
+    seed: int = option(100, "seed of each scenario's first episode; episode i uses seed + i")
+    out: str = option("perception/weights/detector_noise.json", "the fitted model (.json); its card goes beside (.md)")
+    set: list[str] = option(None, "scenario override key=value (repeatable)", repeat=True)
+    detector_weights: str = option("", "keypoint detector weights file (default: the shipped one)")
+    localiser_weights: str = option("", "person localiser weights file (default: the shipped one)")
+    detector_onnx: str = option("", "run this ONNX heatmap model (onnxruntime) as the keypoint detector")
+    lifter_weights: str = option("", "lifter weights file (default: the shipped one)")
+    threads: int = option(0, "CPU threads for the networks; 0: the libraries' settings")
+    check_seed: int = option(0, "seed of the fitted model's simulation in the card's check")
+    records: str = option("", "also write the per-frame records to this .npz")
+    quiet: bool = option(False, "no progress bar")
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be at least 1, got {self.episodes}")
+        if self.threads < 0:
+            raise ValueError(f"--threads must be >= 0, got {self.threads}")
+        if not self.out.endswith(".json"):
+            raise ValueError(f"--out must name a .json file, got {self.out!r}")
+        if self.records and not self.records.endswith(".npz"):
+            raise ValueError(f"--records must name an .npz file, got {self.records!r}")
+        if self.detector_weights and self.detector_onnx:
+            raise ValueError(
+                "--detector-weights and --detector-onnx exclude each other (the ONNX model is the detector)"
+            )
+
+    @property
+    def scenarios(self) -> list[str]:
+        names = [name.strip() for name in self.scenario.split(",")]
+        if len(set(names)) != len(names):
+            raise ValueError(f"--scenario names a preset twice: {self.scenario!r}")
+        return names
+
+
+def water_label(scenario: Scenario) -> str:
+    """How the card names a scenario's water (Jerlov type and the extra turbidity)."""
+    return f"Jerlov {scenario.water.jerlov_type}, turbidity {scenario.water.turbidity:g}"
+
+
+class FrameRecorder:
+    """A :class:`~diverfollow.rollout.FrameSink` that keeps, per camera frame of a ``full``-mode env,
+    the truth and the detector's answer (the rows of :class:`DetectorErrorFrames`)."""
+
+    def __init__(self) -> None:
+        self.rows: dict[str, list[Any]] = {name: [] for name in (
+            "true_px", "in_image", "occluded", "detected_px", "confidence", "detector_ran", "range_m", "water", "track",
+        )}  # fmt: skip
+        self.track = -1
+        self.image_size: tuple[int, int] | None = None
+
+    def start_track(self) -> None:
+        """The frames that follow are a new sequence (an episode)."""
+        self.track += 1
+
+    def add(self, env: Any, info: dict[str, Any]) -> None:
+        if not info["camera_frame"]:
+            return
+        unwrapped = env.unwrapped
+        world, perception = unwrapped.world, unwrapped.perception
+        if not isinstance(perception, FullPerception) or perception.last_step is None:
+            raise ValueError("FrameRecorder needs a full-mode env that has processed this frame")
+        width, height = world.intrinsics.width, world.intrinsics.height
+        self.image_size = (width, height)
+        truth = world.diver_keypoints_2d()
+        detection = perception.last_step.detection
+        detected = np.full((NUM_JOINTS, 2), np.nan)
+        confidence = np.zeros(NUM_JOINTS)
+        if detection is not None:
+            u, v = detection.keypoints_px[:, 0], detection.keypoints_px[:, 1]
+            # As the full pipeline passes them on: confident and inside the image (pixel edges).
+            usable = ~detection.missing & (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
+            detected = np.where(usable[:, None], detection.keypoints_px, np.nan)
+            confidence = np.asarray(detection.confidence, dtype=np.float64)
+        values = {
+            "true_px": truth.pixels, "in_image": truth.in_image, "occluded": truth.occluded, "detected_px": detected,
+            "confidence": confidence, "detector_ran": detection is not None,
+            "range_m": float(np.linalg.norm(info["true_diver_position_camera"])),
+            "water": water_label(world.scenario), "track": self.track,
+        }  # fmt: skip
+        for name, value in values.items():
+            self.rows[name].append(value)
+
+    def frames(self) -> DetectorErrorFrames:
+        if self.image_size is None:
+            raise ValueError("no camera frame was recorded")
+        arrays = {name: np.asarray(values) for name, values in self.rows.items()}
+        return DetectorErrorFrames(
+            true_px=arrays["true_px"].astype(np.float64), in_image=arrays["in_image"].astype(bool),
+            occluded=arrays["occluded"].astype(bool), detected_px=arrays["detected_px"].astype(np.float64),
+            confidence=arrays["confidence"].astype(np.float64), detector_ran=arrays["detector_ran"].astype(bool),
+            range_m=arrays["range_m"].astype(np.float64), water=arrays["water"].astype(str),
+            track=arrays["track"].astype(np.int64), image_size=self.image_size,
+        )  # fmt: skip
+
+
+def _weights_line(path: Path) -> str:
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    return f"`{path.name}` (sha256 {digest}…)"
+
+
+def _figure(value: float, digits: int = 2, sign: str = "") -> str:
+    return "–" if not math.isfinite(value) else f"{value:{sign}.{digits}f}"
+
+
+def _stats_row(label: str, stats: ErrorStatistics) -> str:
+    return (
+        f"| {label} | {stats.frames} | {stats.joints} | {_figure(stats.median_px)} | {_figure(stats.p90_px)} | "
+        f"{_figure(100 * stats.median_size_fraction, 1)} | {_figure(stats.missing_rate, 3)} | "
+        f"{_figure(stats.no_detection_rate, 3)} |"
+    )
+
+
+def _groups(frames: DetectorErrorFrames) -> list[tuple[str, np.ndarray, str]]:
+    """(label, frame rows, joints) of the card's measured-statistics table."""
+    bands = range_band(frames.range_m)
+    groups: list[tuple[str, np.ndarray, str]] = []
+    for band, (low, high) in RANGE_BANDS_M.items():
+        groups.append((f"range {band} ({low:.2f}–{high:.2f} m)", bands == band, "all"))
+    groups.append(("range outside the bands", bands == "", "all"))
+    everything = np.ones(len(frames), dtype=bool)
+    groups += [("visible joints", everything, "visible"), ("occluded joints", everything, "occluded")]
+    groups += [(f"water {label}", frames.water == label, "all") for label in sorted(set(frames.water.tolist()))]
+    groups.append(("all", everything, "all"))
+    return groups
+
+
+def card(
+    options: CalibrateDetectorOptions,
+    command: str,
+    fit: DetectorNoiseFit,
+    frames: DetectorErrorFrames,
+    simulated: DetectorErrorFrames,
+    weights: dict[str, str],
+    wall_s: float,
+) -> str:
+    """The model card (Markdown) of a fit: what it was fitted to, the values, the statistics and the check."""
+    model, defaults = fit.model, DetectorNoiseModel()
+    parameters = []
+    for f in dataclasses.fields(DetectorNoiseModel):
+        if f.name != "joint_sigma_factors":
+            parameters.append(f"| `{f.name}` | {getattr(model, f.name):.4g} | {getattr(defaults, f.name):.4g} |")
+    bias = joint_bias(frames)
+    found = frames.in_image & ~frames.occluded & np.isfinite(frames.detected_px).all(axis=-1)
+    joints = [
+        f"| {JOINT_NAMES[j]} | {int(found[:, j].sum())} | {model.joint_sigma_factors[j]:.3f} | "
+        f"{defaults.joint_sigma_factors[j]:.2f} | {_figure(100 * bias[j, 0], 1, '+')} | "
+        f"{_figure(100 * bias[j, 1], 1, '+')} |"
+        for j in range(NUM_JOINTS)
+    ]
+    header = (
+        "| group | frames with a detection | joints in the image | median error (px) | p90 error (px) "
+        "| median error (% of L) | missing rate | no-detection rate |\n"
+        "| --- | --- | --- | --- | --- | --- | --- | --- |"
+    )
+    measured = [_stats_row(label, error_statistics(frames, rows, kind)) for label, rows, kind in _groups(frames)]
+    check = []
+    for label, rows, kind in _groups(frames):
+        ours, sim = error_statistics(frames, rows, kind), error_statistics(simulated, rows, kind, simulated=True)
+        if ours.joints == 0:
+            continue
+        check.append(
+            f"| {label} | {_figure(ours.median_px)} / {_figure(sim.median_px)} | {_figure(ours.p90_px)} / "
+            f"{_figure(sim.p90_px)} | {_figure(ours.missing_rate, 3)} / {_figure(sim.missing_rate, 3)} |"
+        )
+    counts = fit.counts
+    line_note = ""
+    if fit.proportional:
+        line_note = " (σ₀ fixed at 0: the apparent sizes spread too little to separate it from f)"
+    nl = "\n"
+    return f"""# Detector-noise model — the `synthetic` mode's, fitted to the learned detector
+
+Written by `python -m diverfollow.calibrate_detector` with `{Path(options.out).name}` beside it; do not edit by
+hand. The model is described in `diverfollow.perception.detector_noise`, the fit in
+`diverfollow.perception.detector_noise_fit`. Use it with
+`python -m diverfollow.eval --perception synthetic --detector-noise {options.out}`.
+
+## What it was fitted to
+
+* detector: {weights["detector"]}; localiser: {weights["localiser"]}; lifter: {weights["lifter"]}
+* scripted follower, `full` perception, scenarios {", ".join(options.scenarios)}, {options.episodes} episodes each
+  from seed {options.seed} (scenario overrides: {", ".join(options.set) or "none"})
+* {counts["frames"]} camera frames, {counts["detected_frames"]} with a detection; {counts["visible_detections"]}
+  visible and {counts["occluded_detections"]} occluded joints found; {counts["decidable_frames"]} frames where a
+  left/right swap is decidable, {counts["swapped_frames"]} of them swapped; {counts["outliers"]} gross outliers;
+  {counts["ar_pairs"]} lag-1 pairs
+* wall time {wall_s / 60:.1f} min
+
+```
+{command}
+```
+
+## Fitted values
+
+σ_tj = (σ₀ + f·L_t)·c_j px per axis, L_t the mean 2D length of the 8 limbs{line_note}.
+
+| parameter | fitted | placeholder default |
+| --- | --- | --- |
+{nl.join(parameters)}
+
+| joint | visible detections | c_j (fitted) | c_j (default) | mean offset x (% of L) | mean offset y (% of L) |
+| --- | --- | --- | --- | --- | --- |
+{nl.join(joints)}
+
+A joint without visible detections keeps the mean factor. The mean offsets are the detector's
+constant displacement of a joint from its label (visible joints found); the model has no term
+for them, so they show as persistence in the fitted AR coefficient and as spread.
+
+## Measured errors
+
+Distances between the detected and the true joint over the joints found, as the pipeline gets
+them (a left/right swap counts as its error); missing rate over the joints in the image on
+frames where the detector ran; no-detection rate: frames with ≥ 8 joints in the image on which
+no box was found (the detector did not run) — the model has no term for these, which reach
+`synthetic` as frames with every joint detected.
+
+{header}
+{nl.join(measured)}
+
+## Check: measured / simulated
+
+The fitted model run on the same true joints (each episode one sequence, seed {options.check_seed}), on the
+frames where the detector ran.
+
+| group | median error (px) | p90 error (px) | missing rate |
+| --- | --- | --- | --- |
+{nl.join(check)}
+"""
+
+
+def _save_records(path: Path, frames: DetectorErrorFrames) -> None:
+    buffer = io.BytesIO()
+    arrays = {f.name: getattr(frames, f.name) for f in dataclasses.fields(frames)}
+    np.savez_compressed(buffer, **arrays)
+    write_atomic(path, buffer.getvalue())
+
+
+def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseFit:
+    """Run the episodes, fit the model, write the JSON and its card (and the records); return the fit.
+
+    Raises:
+        ValueError, OSError, ImportError: options that cannot run, unusable weights (one line each).
+    """
+    out = check_output_file(options.out, "--out")
+    check_output_file(out.with_suffix(".md"), "--out")
+    if options.records:
+        check_output_file(options.records, "--records")
+    overrides = parse_set_args(options.set)
+    scenarios = {name: make_scenario(name, overrides) for name in options.scenarios}
+    paths: dict[str, Path] = {
+        "detector": Path(options.detector_onnx or options.detector_weights or shipped_weights("detector")),
+        "localiser": Path(options.localiser_weights or shipped_weights("localiser")),
+    }
+    perception = FullPerception(
+        detector_weights=None if options.detector_onnx else paths["detector"], localiser_weights=paths["localiser"],
+        detector_backend="onnx" if options.detector_onnx else "torch", detector_onnx=options.detector_onnx or None,
+        lifter_weights=options.lifter_weights or None, num_threads=options.threads or None,
+    )  # fmt: skip
+    paths["lifter"] = perception.lifter_weights
+    recorder = FrameRecorder()
+    started = time.perf_counter()
+    for name, scenario in scenarios.items():
+        env = gym.make("diverfollow/Follow-v0", perception=perception, scenario=scenario,
+                       max_episode_steps=scenario.max_episode_steps)  # fmt: skip
+        try:
+            policy = ScriptedFollower.from_scenario(scenario)
+            for index in tqdm(range(options.episodes), desc=f"calibrate/{name}", disable=options.quiet, unit="ep"):
+                recorder.start_track()
+                run_episode(env, policy, options.seed + index, recorder)
+        finally:
+            env.close()
+    frames = recorder.frames()
+    fit = fit_detector_noise(frames)
+    wall = time.perf_counter() - started
+    simulated = simulate_detections(fit.model, frames, np.random.default_rng(options.check_seed))
+    weights = {kind: _weights_line(path) for kind, path in paths.items()}
+    source = {
+        "command": command, "detector_weights": paths["detector"].name,
+        "localiser_weights": paths["localiser"].name, "lifter_weights": paths["lifter"].name,
+        "scenarios": options.scenarios, "episodes_per_scenario": options.episodes, "seed": options.seed,
+        "set": list(options.set), "counts": fit.counts, "proportional": fit.proportional, "wall_time_s": wall,
+    }  # fmt: skip
+    fit.model.save(out, source)
+    text = card(options, command, fit, frames, simulated, weights, wall)
+    write_atomic(out.with_suffix(".md"), text.encode())
+    if options.records:
+        _save_records(Path(options.records), frames)
+    return fit
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
+    try:
+        options = parse_options(CalibrateDetectorOptions, args, __doc__.splitlines()[0])
+    except ValueError as error:  # a setting __post_init__ refuses
+        raise error_exit(error) from None
+    command = " ".join(shlex.quote(a) for a in ["python", "-m", "diverfollow.calibrate_detector", *args])
+    try:
+        fit = calibrate(options, command)
+    except (KeyError, ValueError, OSError, ImportError) as error:
+        raise error_exit(error) from None
+    print(f"detector-noise model: {options.out} (card {Path(options.out).with_suffix('.md')})")
+    for f in dataclasses.fields(DetectorNoiseModel):
+        value = getattr(fit.model, f.name)
+        text = ", ".join(f"{v:.3f}" for v in value) if isinstance(value, tuple) else f"{value:.4g}"
+        print(f"  {f.name}: {text}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

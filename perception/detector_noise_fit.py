@@ -1,0 +1,439 @@
+"""Fitting :class:`~diverfollow.perception.detector_noise.DetectorNoiseModel` to a detector's measured 2D errors.
+
+The ``synthetic`` perception mode stands in for ``full`` only if its detector-noise model
+has the learned detector's statistics. :func:`fit_detector_noise` estimates every
+parameter of the model from :class:`DetectorErrorFrames` — per camera frame the true 2D
+joints with their in-image and occlusion flags (the world's projections and ray casts),
+and the detector's output on that frame (``python -m diverfollow.calibrate_detector``
+records them from ``full``-mode episodes, so that the detector sees video and the
+errors' temporal correlation can be measured). :func:`error_statistics` summarises
+measured or simulated errors (median and p90 px error, missing rate), and
+:func:`simulate_detections` runs a model on the same true joints, for the check that a
+fit reproduces what it was fitted to.
+
+The fit, in the order the parameters depend on each other (steps of the model's docstring):
+
+1. **L/R swaps** (step 3): a frame is *decidable* when its left and right joints lie
+   apart (median distance between the paired true joints ≥ :data:`SWAP_MIN_SEPARATION`
+   × the apparent size L_t); a decidable frame is *swapped* when the detections are
+   much closer to the L/R-flipped truth (median distance below :data:`SWAP_RATIO` × the
+   unflipped one). ``swap_probability`` = swapped / decidable (a swap in an undecidable
+   frame costs nothing and cannot be seen). Swapped frames are flipped back before the
+   jitter is measured, so they keep their jitter and the AR pairs.
+2. **Jitter scale** (step 1) on the visible joints (in the image, not occluded): the
+   per-axis error e follows N(0, σ²) with σ_tj = (σ₀ + f·L_t)·c_j, so E|e| = σ·√(2/π);
+   σ₀ and f are the non-negative least-squares line through |e|·√(π/2)/c_j against L_t,
+   c_j the mean of |e|·√(π/2)/(σ₀ + f·L_t) over joint j's errors, normalised to mean 1.
+   The line and the factors alternate with the outlier rejection below (a few rounds
+   from a robust start), so outliers never enter them. When L_t spreads less than
+   :data:`MIN_SIZE_SPREAD` of its mean, σ₀ and f cannot be told apart: the fit takes σ
+   proportional to the size (σ₀ = 0).
+3. **Occluded joints** (step 6): ``occluded_sigma_factor`` is the same mean over the
+   occluded joints' inlier errors relative to the visible σ. (The model's AR(1) jitter
+   carries a joint's spread over from frame to frame, so this reads true where
+   occlusion lasts several frames, as it does on video; flags that flipped every frame
+   would mix the two spreads.)
+4. **Gross outliers** (step 4): an error beyond :data:`OUTLIER_SIGMAS` σ is an outlier
+   (a Gaussian passes that with probability exp(−τ²/2), 3·10⁻⁴ for τ = 4). An outlier of
+   the model lands uniformly in a disc of radius R·L_t, so u = |e|/L_t has u² uniform on
+   [a², R²] above the threshold a = τσ/L_t: R² = mean(2u² − a²); and the flagged share
+   is p·mean(1 − (a/R)²) (outliers that land inside the threshold pass as inliers), which
+   gives ``outlier_probability`` p.
+5. **Temporal correlation** (step 2): ``ar_coefficient`` is the lag-1 correlation of the
+   normalised inlier errors e/σ over consecutive camera frames of one track (both frames
+   with a detection, the joint an inlier in both). A constant per-joint offset of the
+   detector has no term in the model; it shows as persistence here (and is reported by
+   :func:`joint_bias` for the card).
+6. **Missing joints** (steps 5–6): ``dropout_probability`` is the share of visible joints
+   reported missing on frames where the detector ran; ``occluded_dropout_probability``
+   follows from the occluded joints' missing share m as 1 − (1 − m)/(1 − p_dropout),
+   since the model drops an occluded joint by either draw. Frames on which the detector
+   did not run at all (no box) are not joint dropouts: the model has no term for them,
+   and :func:`error_statistics` reports their rate separately.
+
+Pixels are OpenCV's (:mod:`diverfollow.camera`), joints the 16 of
+:data:`diverfollow.skeleton.JOINT_NAMES`. Pure numpy/scipy: no torch, no envs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import lsq_linear
+
+from diverfollow.geometry import FloatArray
+from diverfollow.perception.detector_noise import DetectorNoiseModel
+from diverfollow.skeleton import FLIP_PERMUTATION, NUM_JOINTS
+
+__all__ = [
+    "MIN_DETECTED_FRAMES",
+    "MIN_SIZE_SPREAD",
+    "OUTLIER_SIGMAS",
+    "SWAP_MIN_SEPARATION",
+    "SWAP_RATIO",
+    "DetectorErrorFrames",
+    "DetectorNoiseFit",
+    "ErrorStatistics",
+    "error_statistics",
+    "fit_detector_noise",
+    "joint_bias",
+    "simulate_detections",
+]
+
+#: A decidable frame is swapped when its detections' median distance to the L/R-flipped
+#: truth is below this share of their median distance to the truth.
+SWAP_RATIO = 0.5
+#: A frame's swap is decidable when its paired left and right true joints lie at least this
+#: many apparent sizes L_t apart (median over the pairs): closer, a swap is within the jitter.
+SWAP_MIN_SEPARATION = 0.3
+#: An error beyond this many σ of the jitter is a gross outlier.
+OUTLIER_SIGMAS = 4.0
+#: Apparent sizes spreading less than this share of their mean (std / mean) fit σ ∝ L_t.
+MIN_SIZE_SPREAD = 0.1
+#: The fewest frames with a detection a fit accepts.
+MIN_DETECTED_FRAMES = 10
+#: The fewest visible joint detections a fit accepts.
+MIN_VISIBLE_DETECTIONS = 20
+#: Rounds of the alternating jitter fit and outlier rejection (it settles in two or three).
+FIT_ROUNDS = 6
+
+_PAIRED = np.array([j for j in range(NUM_JOINTS) if FLIP_PERMUTATION[j] != j])
+_FLIP = np.array(FLIP_PERMUTATION)
+_SQRT_HALF_PI = math.sqrt(math.pi / 2.0)
+
+
+@dataclass(frozen=True)
+class DetectorErrorFrames:
+    """A detector's output beside the truth, one row per camera frame (N rows).
+
+    Attributes:
+        true_px: (N, 16, 2) the joints' true projections (px); NaN behind the camera.
+        in_image: (N, 16) bool, the true joint lies in the image.
+        occluded: (N, 16) bool, the ray from the camera to the joint is blocked (diver's own body, tank).
+        detected_px: (N, 16, 2) the detector's joints (px), NaN where it reported the joint
+            missing (below its confidence threshold, or placed outside the image) or did not run.
+        confidence: (N, 16) the detector's per-joint confidence in [0, 1] (0 where it did not run).
+        detector_ran: (N,) bool, the detector ran on this frame (a box was found).
+        range_m: (N,) the diver's true range ‖t‖ (m, camera frame).
+        water: (N,) str, a label of the frame's water (e.g. ``"II turbidity 0.20"``).
+        track: (N,) int, the sequence each row belongs to (an episode): rows i and i + 1 of
+            one track are consecutive camera frames.
+        image_size: (width, height) px of the frames.
+    """
+
+    true_px: FloatArray
+    in_image: NDArray[np.bool_]
+    occluded: NDArray[np.bool_]
+    detected_px: FloatArray
+    confidence: FloatArray
+    detector_ran: NDArray[np.bool_]
+    range_m: FloatArray
+    water: NDArray[np.str_]
+    track: NDArray[np.int64]
+    image_size: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        n = len(self.detector_ran)
+        shapes = {
+            "true_px": (n, NUM_JOINTS, 2), "in_image": (n, NUM_JOINTS), "occluded": (n, NUM_JOINTS),
+            "detected_px": (n, NUM_JOINTS, 2), "confidence": (n, NUM_JOINTS), "detector_ran": (n,),
+            "range_m": (n,), "water": (n,), "track": (n,),
+        }  # fmt: skip
+        for name, shape in shapes.items():
+            got = np.shape(getattr(self, name))
+            if got != shape:
+                raise ValueError(f"DetectorErrorFrames.{name} must have shape {shape} ({n} frames), got {got}")
+        width, height = self.image_size
+        if width <= 0 or height <= 0:
+            raise ValueError(f"DetectorErrorFrames.image_size must be (width, height) > 0 px, got {self.image_size}")
+        if np.isfinite(self.detected_px[~self.detector_ran]).any():
+            raise ValueError("DetectorErrorFrames.detected_px must be NaN on frames where detector_ran is False")
+
+    def __len__(self) -> int:
+        return len(self.detector_ran)
+
+    def select(self, rows: NDArray[np.bool_]) -> DetectorErrorFrames:
+        """The rows where ``rows`` (N,) is True, track ids kept (select whole tracks, or runs of
+        consecutive rows, to keep the lag-1 pairs meaningful)."""
+        values = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "image_size"}
+        return DetectorErrorFrames(**{k: v[rows] for k, v in values.items()}, image_size=self.image_size)
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[DetectorErrorFrames]) -> DetectorErrorFrames:
+        """The rows of ``parts`` in order (same image size; their track ids must already differ)."""
+        if not parts:
+            raise ValueError("DetectorErrorFrames.concatenate needs at least one part")
+        sizes = {p.image_size for p in parts}
+        if len(sizes) != 1:
+            raise ValueError(f"DetectorErrorFrames.concatenate: parts of several image sizes {sorted(sizes)}")
+        names = [f.name for f in fields(cls) if f.name != "image_size"]
+        return cls(**{n: np.concatenate([getattr(p, n) for p in parts]) for n in names}, image_size=parts[0].image_size)
+
+
+class DetectorNoiseFit(NamedTuple):
+    """The fitted model and what it was fitted on (counts of frames and joint detections).
+
+    ``counts``: ``frames`` (rows), ``detected_frames`` (the detector ran), ``decidable_frames``
+    and ``swapped_frames`` (step 1), ``visible_detections`` and ``occluded_detections``
+    (joints found), ``outliers`` (flagged, both kinds), ``ar_pairs`` (joint-axis lag-1
+    pairs). ``proportional``: the size spread was too small and σ₀ was fixed at 0.
+    """
+
+    model: DetectorNoiseModel
+    counts: dict[str, int]
+    proportional: bool
+
+
+class ErrorStatistics(NamedTuple):
+    """Measured (or simulated) 2D errors of one group of frames and joints.
+
+    ``median_px`` and ``p90_px``: the distance between the detected and the true joint (px)
+    over the joints found, as the pipeline gets them (a swap counts as its error);
+    ``median_size_fraction``: the median of that distance over L_t; ``missing_rate``: the
+    share of the joints (in the image) reported missing on frames where the detector ran;
+    ``frames``: frames on which the detector ran with the diver in front of the camera;
+    ``no_detection_rate``: the share of frames with ≥ 8 joints in the image on which the
+    detector did not run (no box; NaN for simulated errors, whose model always runs).
+    """
+
+    frames: int
+    joints: int
+    median_px: float
+    p90_px: float
+    median_size_fraction: float
+    missing_rate: float
+    no_detection_rate: float
+
+
+def _apparent_size(true_px: FloatArray) -> FloatArray:
+    # The model's own definition of L_t (an instance method that reads no parameter).
+    return DetectorNoiseModel.noiseless().apparent_size_px(true_px)
+
+
+def _median_distance(a: FloatArray, b: FloatArray) -> FloatArray:
+    """(N,) median over joints of ‖a − b‖ (NaN joints ignored; NaN if none)."""
+    d = np.linalg.norm(a - b, axis=-1)
+    out = np.full(len(d), np.nan)
+    some = np.isfinite(d).any(axis=1)
+    out[some] = np.nanmedian(d[some], axis=1)
+    return out
+
+
+def _swaps(frames: DetectorErrorFrames, size: FloatArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """(decidable, swapped) per frame (module docstring, step 1)."""
+    k, d = frames.true_px[:, _PAIRED], frames.detected_px[:, _PAIRED]
+    flipped_truth = frames.true_px[:, _FLIP[_PAIRED]]
+    with np.errstate(invalid="ignore"):
+        separation = _median_distance(k, flipped_truth)
+        direct = _median_distance(d, k)
+        flipped = _median_distance(d, flipped_truth)
+        usable = np.isfinite(d).all(axis=-1) & np.isfinite(k).all(axis=-1) & np.isfinite(flipped_truth).all(axis=-1)
+        decidable = frames.detector_ran & (usable.sum(axis=1) >= 4) & (separation >= SWAP_MIN_SEPARATION * size)
+        swapped = decidable & (flipped < SWAP_RATIO * direct)
+    return decidable, swapped
+
+
+def _fit_line(abs_error: FloatArray, size: FloatArray, factor: FloatArray, proportional: bool) -> tuple[float, float]:
+    """σ₀, f ≥ 0: least squares of |e|·√(π/2) ≈ (σ₀ + f·L)·c over the given errors (1-D arrays)."""
+    target = _SQRT_HALF_PI * abs_error
+    if proportional:
+        slope = float(np.sum(target * factor * size) / max(float(np.sum((factor * size) ** 2)), 1e-300))
+        return 0.0, max(slope, 0.0)
+    design = np.column_stack([factor, factor * size])
+    solution = lsq_linear(design, target, bounds=(0.0, np.inf)).x
+    return float(solution[0]), float(solution[1])
+
+
+def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
+    """Fit every parameter of :class:`DetectorNoiseModel` to measured errors (module docstring).
+
+    Raises:
+        ValueError: fewer than :data:`MIN_DETECTED_FRAMES` frames with a detection or
+            :data:`MIN_VISIBLE_DETECTIONS` visible joints found (the message gives both counts).
+    """
+    n = len(frames)
+    size = _apparent_size(frames.true_px)
+    ran = frames.detector_ran & (size > 0.0)
+    in_image = frames.in_image & np.isfinite(frames.true_px).all(axis=-1) & ran[:, None]
+    occluded = frames.occluded & in_image
+    visible = in_image & ~frames.occluded
+    found = np.isfinite(frames.detected_px).all(axis=-1) & in_image
+    if ran.sum() < MIN_DETECTED_FRAMES or (found & visible).sum() < MIN_VISIBLE_DETECTIONS:
+        raise ValueError(
+            f"fit_detector_noise needs >= {MIN_DETECTED_FRAMES} frames with a detection and >= "
+            f"{MIN_VISIBLE_DETECTIONS} visible joints found, got {int(ran.sum())} frames and "
+            f"{int((found & visible).sum())} joints (run more or longer episodes)"
+        )
+
+    # Step 6 first: the missing shares are taken on the detector's own output slots.
+    dropout = float((~found[visible]).mean())
+    occluded_missing = float((~found[occluded]).mean()) if occluded.any() else math.nan
+    occluded_dropout = 0.0 if not math.isfinite(occluded_missing) else (
+        float(np.clip(1.0 - (1.0 - occluded_missing) / max(1.0 - dropout, 1e-12), 0.0, 1.0))
+    )  # fmt: skip
+
+    # Step 1: swaps, then every swapped frame flipped back (detections, and which were found).
+    decidable, swapped = _swaps(frames, size)
+    detected = frames.detected_px.copy()
+    detected[swapped] = detected[swapped][:, _FLIP]
+    error = detected - frames.true_px
+    found = np.isfinite(error).all(axis=-1) & in_image
+    radius = np.linalg.norm(np.where(found[..., None], error, 0.0), axis=-1)
+    abs_error = np.abs(np.where(found[..., None], error, 0.0))  # (N, 16, 2)
+    size_tj = np.broadcast_to(size[:, None], (n, NUM_JOINTS))
+
+    # Steps 2-4: alternate the jitter line and factors with the outlier rejection.
+    spread = float(np.std(size[ran]) / max(float(np.mean(size[ran])), 1e-12))
+    proportional = spread < MIN_SIZE_SPREAD
+    vis_found = visible & found
+    # Robust start: σ ∝ L from the median radius (a 2D Gaussian's median radius is 1.1774 σ).
+    sigma0, slope = 0.0, float(np.median(radius[vis_found] / size_tj[vis_found])) / math.sqrt(2.0 * math.log(2.0))
+    factors = np.ones(NUM_JOINTS)
+    occluded_factor = 1.0
+    inlier = found
+    for _ in range(FIT_ROUNDS):
+        sigma = np.maximum((sigma0 + slope * size_tj) * factors, 1e-9)
+        sigma = np.where(occluded, occluded_factor * sigma, sigma)
+        inlier = found & (radius <= OUTLIER_SIGMAS * sigma)
+        rows = vis_found & inlier
+        if rows.sum() < 2:
+            break
+        joint_of = np.broadcast_to(np.arange(NUM_JOINTS), (n, NUM_JOINTS))[rows]
+        e_rows = abs_error[rows]  # (M, 2)
+        l_rows = size_tj[rows]
+        sigma0, slope = _fit_line(e_rows.ravel(), np.repeat(l_rows, 2), np.repeat(factors[joint_of], 2), proportional)
+        base = np.maximum(sigma0 + slope * l_rows, 1e-9)
+        ratio = _SQRT_HALF_PI * e_rows.mean(axis=1) / base  # per detection, both axes
+        per_joint = np.bincount(joint_of, minlength=NUM_JOINTS)
+        sums = np.bincount(joint_of, weights=ratio, minlength=NUM_JOINTS)
+        factors = np.where(per_joint > 0, sums / np.maximum(per_joint, 1), np.nan)
+        factors = np.where(np.isfinite(factors), factors, np.nanmean(factors))
+        mean_factor = float(factors.mean())
+        if not mean_factor > 0.0:  # no jitter at all (a noiseless detector): nothing to apportion
+            factors = np.ones(NUM_JOINTS)
+            break
+        factors, sigma0, slope = factors / mean_factor, sigma0 * mean_factor, slope * mean_factor
+        occ_rows = occluded & found & inlier
+        if occ_rows.any():
+            visible_sigma = np.maximum((sigma0 + slope * size_tj) * factors, 1e-9)
+            occluded_factor = float(_SQRT_HALF_PI * np.mean(abs_error[occ_rows] / visible_sigma[occ_rows][:, None]))
+
+    sigma = np.maximum((sigma0 + slope * size_tj) * factors, 1e-9)
+    sigma = np.where(occluded, occluded_factor * sigma, sigma)
+    inlier = found & (radius <= OUTLIER_SIGMAS * sigma)
+    flagged = found & ~inlier
+
+    # Step 4: outlier radius and probability.
+    defaults = DetectorNoiseModel()
+    if flagged.any():
+        u2 = (radius[flagged] / size_tj[flagged]) ** 2
+        a2 = (OUTLIER_SIGMAS * sigma[flagged] / size_tj[flagged]) ** 2
+        outlier_radius = math.sqrt(max(float(np.mean(2.0 * u2 - a2)), float(np.max(a2))))
+        threshold = np.minimum(OUTLIER_SIGMAS * sigma[found] / size_tj[found] / outlier_radius, 1.0)
+        gaussian_false = math.exp(-0.5 * OUTLIER_SIGMAS**2)
+        seen = max(float(np.mean(1.0 - threshold**2)), 1e-12)
+        outlier_probability = float(np.clip((flagged.sum() / found.sum() - gaussian_false) / seen, 0.0, 1.0))
+    else:
+        outlier_radius, outlier_probability = defaults.outlier_radius_limbs, 0.0
+
+    # Step 5: lag-1 correlation of the normalised inlier errors within a track.
+    z = np.where(inlier[..., None], error / sigma[..., None], 0.0)
+    pair = inlier[1:] & inlier[:-1] & (frames.track[1:] == frames.track[:-1])[:, None]
+    now, before = z[1:][pair], z[:-1][pair]
+    denominator = math.sqrt(float(np.sum(now**2)) * float(np.sum(before**2)))
+    ar = float(np.clip(np.sum(now * before) / denominator, 0.0, 0.99)) if denominator > 0 else 0.0
+
+    model = DetectorNoiseModel(
+        sigma0_px=sigma0, sigma_limb_fraction=slope, joint_sigma_factors=tuple(float(f) for f in factors),
+        ar_coefficient=ar, swap_probability=float(swapped.sum() / max(int(decidable.sum()), 1)),
+        outlier_probability=outlier_probability, outlier_radius_limbs=outlier_radius, dropout_probability=dropout,
+        occluded_sigma_factor=occluded_factor, occluded_dropout_probability=occluded_dropout,
+    )  # fmt: skip
+    counts = {
+        "frames": n,
+        "detected_frames": int(ran.sum()),
+        "decidable_frames": int(decidable.sum()),
+        "swapped_frames": int(swapped.sum()),
+        "visible_detections": int((visible & found).sum()),
+        "occluded_detections": int((occluded & found).sum()),
+        "outliers": int(flagged.sum()),
+        "ar_pairs": int(2 * pair.sum()),
+    }
+    return DetectorNoiseFit(model, counts, proportional)
+
+
+def simulate_detections(
+    model: DetectorNoiseModel, frames: DetectorErrorFrames, rng: np.random.Generator
+) -> DetectorErrorFrames:
+    """``frames`` with the detections replaced by ``model``'s on the same true joints (each track one sequence).
+
+    The detector runs where it ran in ``frames`` (the model has no term for frames without a
+    box, so those stay without a detection); confidences are 1 where a joint was found.
+    """
+    detected = np.full_like(frames.true_px, np.nan)
+    for track in np.unique(frames.track):
+        rows = np.flatnonzero(frames.track == track)
+        detected[rows] = model.apply(frames.true_px[rows], rng, frames.image_size, frames.occluded[rows])
+    detected[~frames.detector_ran] = np.nan
+    confidence = np.isfinite(detected).all(axis=-1).astype(np.float64)
+    values = {f.name: getattr(frames, f.name) for f in fields(frames)}
+    return DetectorErrorFrames(**{**values, "detected_px": detected, "confidence": confidence})
+
+
+def error_statistics(
+    frames: DetectorErrorFrames, rows: NDArray[np.bool_] | None = None, joints: str = "all", simulated: bool = False
+) -> ErrorStatistics:
+    """The errors of ``frames`` (rows where ``rows`` is True; all by default) (:class:`ErrorStatistics`).
+
+    Args:
+        joints: which joints count: "all" in the image, "visible" (not occluded) or "occluded".
+        simulated: the detections are a model's (``no_detection_rate`` is then NaN).
+    """
+    if joints not in ("all", "visible", "occluded"):
+        raise ValueError(f"joints must be 'all', 'visible' or 'occluded', got {joints!r}")
+    selected = np.ones(len(frames), dtype=bool) if rows is None else np.asarray(rows, dtype=bool)
+    size = _apparent_size(frames.true_px)
+    in_view = selected & (frames.in_image.sum(axis=1) >= 8)
+    ran = selected & frames.detector_ran & (size > 0.0)  # as the fit counts them
+    mask = frames.in_image & np.isfinite(frames.true_px).all(axis=-1) & ran[:, None]
+    if joints == "visible":
+        mask &= ~frames.occluded
+    elif joints == "occluded":
+        mask &= frames.occluded
+    found = mask & np.isfinite(frames.detected_px).all(axis=-1)
+    distance = np.linalg.norm(frames.detected_px - frames.true_px, axis=-1)[found]
+    relative = distance / np.broadcast_to(size[:, None], found.shape)[found]
+    no_detection = math.nan
+    if not simulated and in_view.any():
+        no_detection = float((~frames.detector_ran[in_view]).mean())
+    return ErrorStatistics(
+        frames=int(ran.sum()),
+        joints=int(mask.sum()),
+        median_px=float(np.median(distance)) if distance.size else math.nan,
+        p90_px=float(np.percentile(distance, 90)) if distance.size else math.nan,
+        median_size_fraction=float(np.median(relative)) if relative.size else math.nan,
+        missing_rate=float((~found[mask]).mean()) if mask.any() else math.nan,
+        no_detection_rate=no_detection,
+    )
+
+
+def joint_bias(frames: DetectorErrorFrames) -> FloatArray:
+    """(16, 2) mean error of each visible joint found, as a share of L_t (no term of the model; for the card).
+
+    A detector that places a joint consistently off its label (e.g. the hip centre a little
+    low) shows here; NaN for a joint never found.
+    """
+    size = _apparent_size(frames.true_px)
+    mask = frames.in_image & ~frames.occluded & frames.detector_ran[:, None] & (size > 0)[:, None]
+    mask &= np.isfinite(frames.detected_px).all(axis=-1) & np.isfinite(frames.true_px).all(axis=-1)
+    relative = (frames.detected_px - frames.true_px) / np.where(size > 0, size, 1.0)[:, None, None]
+    out = np.full((NUM_JOINTS, 2), np.nan)
+    for j in range(NUM_JOINTS):
+        if mask[:, j].any():
+            out[j] = relative[mask[:, j], j].mean(axis=0)
+    return out

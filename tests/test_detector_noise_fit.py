@@ -1,0 +1,174 @@
+"""Promises of the detector-noise calibration: the fit recovers a model from data that model made,
+the fitted model's JSON round-trips and refuses bad files naming the field, and the
+calibration command runs on a tiny budget and writes the model and its card."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diverfollow.perception.detector_noise import DETECTOR_NOISE_FORMAT, DetectorNoiseModel
+from diverfollow.perception.detector_noise_fit import (
+    DetectorErrorFrames,
+    error_statistics,
+    fit_detector_noise,
+    simulate_detections,
+)
+
+IMAGE = (640, 480)
+#: A frontal 2D pose as fractions of body height (x right, y down), Human3.6M order.
+TEMPLATE = np.array([
+    (0.0, 0.47), (-0.095, 0.47), (-0.1, 0.715), (-0.1, 0.96), (0.095, 0.47), (0.1, 0.715), (0.1, 0.96),
+    (0.0, 0.33), (0.0, 0.18), (0.0, 0.07), (0.13, 0.18), (0.2, 0.35), (0.25, 0.48), (-0.13, 0.18), (-0.2, 0.35),
+    (-0.25, 0.48),
+])  # fmt: skip
+TRUTH = DetectorNoiseModel(
+    sigma0_px=1.5, sigma_limb_fraction=0.03,
+    joint_sigma_factors=(1.0, 0.8, 1.2, 1.6, 0.8, 1.2, 1.6, 0.9, 0.9, 1.1, 1.0, 1.3, 1.7, 1.0, 1.3, 1.7),
+    ar_coefficient=0.7, swap_probability=0.03, outlier_probability=0.02, outlier_radius_limbs=1.5,
+    dropout_probability=0.03, occluded_sigma_factor=2.0, occluded_dropout_probability=0.3,
+)  # fmt: skip
+
+
+def _generated(model: DetectorNoiseModel, tracks: int = 24, frames: int = 250, seed: int = 0) -> DetectorErrorFrames:
+    """Tracks of a drifting diver 100-440 px tall (sizes L ≈ 20-90 px), each with its own occluded joints."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for track in range(tracks):
+        height = rng.uniform(100.0, 440.0)
+        drift = rng.normal(0.0, 0.5, (frames, 1, 2)).cumsum(axis=0)
+        true = TEMPLATE * height + np.array([320.0, 20.0]) + drift
+        # Occlusion persists over a track, as it does on video (flags that flip every frame
+        # would mix the occluded and visible spreads through the AR(1) jitter).
+        occluded = np.broadcast_to(rng.random(16) < 0.15, (frames, 16)).copy()
+        detected = model.apply(true, rng, IMAGE, occluded)
+        parts.append(DetectorErrorFrames(
+            true, np.ones((frames, 16), dtype=bool), occluded, detected, np.isfinite(detected[..., 0]).astype(float),
+            np.ones(frames, dtype=bool), np.full(frames, 5.0), np.full(frames, "II"), np.full(frames, track), IMAGE,
+        ))  # fmt: skip
+    return DetectorErrorFrames.concatenate(parts)
+
+
+def test_fit_recovers_the_model_that_made_the_data() -> None:
+    frames = _generated(TRUTH)
+    fit = fit_detector_noise(frames)
+    model = fit.model
+    assert not fit.proportional
+    # The factors are normalised to mean 1; σ₀ and f carry the scale.
+    scale = float(np.mean(TRUTH.joint_sigma_factors))
+    np.testing.assert_allclose(model.joint_sigma_factors, np.array(TRUTH.joint_sigma_factors) / scale, rtol=0.05)
+    assert model.sigma0_px == pytest.approx(TRUTH.sigma0_px * scale, rel=0.1)
+    assert model.sigma_limb_fraction == pytest.approx(TRUTH.sigma_limb_fraction * scale, rel=0.06)
+    np.testing.assert_allclose(model.sigma_px(frames.true_px[::250]), TRUTH.sigma_px(frames.true_px[::250]), rtol=0.06)
+    assert model.ar_coefficient == pytest.approx(0.7, abs=0.03)
+    assert model.swap_probability == pytest.approx(0.03, abs=0.008)
+    assert model.outlier_probability == pytest.approx(0.02, abs=0.003)
+    assert model.outlier_radius_limbs == pytest.approx(1.5, rel=0.06)
+    assert model.dropout_probability == pytest.approx(0.03, abs=0.004)
+    assert model.occluded_sigma_factor == pytest.approx(2.0, rel=0.06)
+    assert model.occluded_dropout_probability == pytest.approx(0.3, abs=0.03)
+    assert fit.counts["frames"] == fit.counts["detected_frames"] == 6000
+    # The check the card prints: the fitted model reproduces the measured errors.
+    measured = error_statistics(frames)
+    simulated = error_statistics(simulate_detections(model, frames, np.random.default_rng(1)), simulated=True)
+    assert simulated.median_px == pytest.approx(measured.median_px, rel=0.05)
+    assert simulated.p90_px == pytest.approx(measured.p90_px, rel=0.05)
+    assert simulated.missing_rate == pytest.approx(measured.missing_rate, abs=0.005)
+
+
+def test_fit_without_noise_and_without_data() -> None:
+    frames = _generated(DetectorNoiseModel.noiseless(), tracks=3, frames=40)
+    fit = fit_detector_noise(frames)
+    assert fit.model.sigma0_px == pytest.approx(0.0, abs=1e-9)
+    assert fit.model.sigma_limb_fraction == pytest.approx(0.0, abs=1e-9)
+    assert fit.model.swap_probability == fit.model.outlier_probability == fit.model.dropout_probability == 0.0
+    # Frames without a detection are not joint dropouts: the detector did not run.
+    blank = dataclasses.replace(frames, detected_px=np.full_like(frames.detected_px, np.nan),
+                                detector_ran=np.zeros(len(frames), dtype=bool))  # fmt: skip
+    with pytest.raises(ValueError, match="needs >= 10 frames with a detection .* got 0 frames"):
+        fit_detector_noise(blank)
+    assert error_statistics(blank).no_detection_rate == 1.0
+    with pytest.raises(ValueError, match=r"DetectorErrorFrames.range_m must have shape \(120,\)"):
+        dataclasses.replace(frames, range_m=np.zeros(3))
+
+
+def test_json_round_trip_and_validation(tmp_path: Path) -> None:
+    path = tmp_path / "noise.json"
+    TRUTH.save(path, source={"command": "test"})
+    assert DetectorNoiseModel.load(path) == TRUTH
+    payload = json.loads(path.read_text())
+    assert payload["format"] == DETECTOR_NOISE_FORMAT and payload["source"] == {"command": "test"}
+
+    def write(model: object, **top: object) -> Path:
+        bad = tmp_path / f"bad_{len(list(tmp_path.iterdir()))}.json"
+        bad.write_text(json.dumps({**payload, "model": model, **top}))
+        return bad
+
+    good = payload["model"]
+    cases = [
+        (write(good, format="other/1"), "expected format 'diverfollow.detector_noise_model/1', found 'other/1'"),
+        (write({k: v for k, v in good.items() if k != "ar_coefficient"}), r"fields missing \['ar_coefficient'\]"),
+        (write({**good, "jitter": 1.0}), r"unknown \['jitter'\]"),
+        (write({**good, "swap_probability": 1.5}), "swap_probability must be a probability in \\[0, 1\\], got 1.5"),
+        (write({**good, "sigma0_px": "2"}), "sigma0_px must be a number, got '2'"),
+        (write({**good, "dropout_probability": True}), "dropout_probability must be a number, got True"),
+        (write({**good, "joint_sigma_factors": [1.0] * 15}), "joint_sigma_factors must be 16 values"),
+        (write([1, 2]), "'model' must be an object"),
+    ]
+    for bad, message in cases:
+        with pytest.raises(ValueError, match=message):
+            DetectorNoiseModel.load(bad)
+    path.write_text("{")
+    with pytest.raises(ValueError, match="not a readable JSON file"):
+        DetectorNoiseModel.load(path)
+    with pytest.raises(ValueError, match="no such file"):
+        DetectorNoiseModel.load(tmp_path / "absent.json")
+
+
+def test_synthetic_mode_loads_a_fitted_model(tmp_path: Path) -> None:
+    from diverfollow.envs.perception_modes import SyntheticPerception
+
+    path = tmp_path / "noise.json"
+    TRUTH.save(path)
+    assert SyntheticPerception(detector_noise=path).detector_noise == TRUTH
+    assert SyntheticPerception(detector_noise=str(path)).detector_noise == TRUTH
+    with pytest.raises(ValueError, match="absent.json'.*no such file"):
+        SyntheticPerception(detector_noise=tmp_path / "absent.json")
+    from diverfollow import eval as evaluate
+
+    with pytest.raises(SystemExit, match="--detector-noise applies to --perception synthetic only"):
+        evaluate.main(["--perception", "oracle", "--detector-noise", str(path), "--out", str(tmp_path / "run")])
+    with pytest.raises(SystemExit, match="error: detector noise model .*absent.json'.*no such file"):
+        evaluate.main(["--perception", "synthetic", "--detector-noise", str(tmp_path / "absent.json"),
+                       "--out", str(tmp_path / "run")])  # fmt: skip
+
+
+@pytest.mark.gl
+@pytest.mark.slow
+def test_calibrate_command_on_a_tiny_budget(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from test_full_mode import _tiny_weights
+
+    from diverfollow import calibrate_detector
+
+    detector, localiser = _tiny_weights(tmp_path)
+    out = tmp_path / "model" / "detector_noise.json"
+    records = tmp_path / "records.npz"
+    argv = ["--scenario", "medium", "--episodes", "1", "--set", "episode.duration_s=3", "--out", str(out),
+            "--detector-weights", str(detector), "--localiser-weights", str(localiser), "--records", str(records),
+            "--threads", "1", "--quiet"]  # fmt: skip
+    assert calibrate_detector.main(argv) == 0
+    model = DetectorNoiseModel.load(out)  # an untrained detector: large errors, but a valid model
+    source = json.loads(out.read_text())["source"]
+    assert source["detector_weights"] == "detector_tiny.pt" and source["counts"]["frames"] == 31
+    text = out.with_suffix(".md").read_text()
+    assert "detector_tiny.pt" in text and "## Check: measured / simulated" in text and "range medium" in text
+    assert f"{model.ar_coefficient:.4g}" in text
+    with np.load(records) as saved:
+        assert saved["true_px"].shape == (31, 16, 2)
+    assert "detector-noise model:" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--out must name a .json file"):
+        calibrate_detector.main(["--out", str(tmp_path / "x.txt")])
