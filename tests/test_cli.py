@@ -324,7 +324,9 @@ def test_ablation_tells_a_bad_weights_file_in_one_line(bad_weights, tmp_path, mo
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("module", ["diverfollow.eval", "diverfollow.bench", "diverfollow.ablation"])
+@pytest.mark.parametrize(
+    "module", ["diverfollow.eval", "diverfollow.bench", "diverfollow.ablation", "diverfollow.calibrate_detector"]
+)
 def test_help_reads_as_a_user_meets_it(module):
     result = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
