@@ -104,7 +104,7 @@ class TrainDetectorOptions:
     minutes: float = option(0.0, "wall-time budget (min): stop after the last epoch that fits; 0: none")
     batch_size: int = option(32, "crops per optimisation step")
     samples_per_epoch: int = option(0, "training crops per epoch; 0: every usable frame once")
-    lr: float = option(0.001, "Adam learning rate at the start")
+    lr: float = option(0.002, "Adam learning rate at the start")
     lr_schedule: str = option(
         "cosine", "cosine (to lr/100 at the last epoch) or step (x0.1 at 2/3 and 8/9 of the epochs)",
         choices=("cosine", "step"),
@@ -117,6 +117,10 @@ class TrainDetectorOptions:
     blocks_per_module: int = option(1, "basic blocks per branch in each module")
     sigma: float = option(DEFAULT_SIGMA, "Gaussian sigma of the heatmap targets (heatmap px)")
     occluded_weight: float = option(0.5, "loss weight of an occluded joint inside the image (visible: 1)")
+    foreground_weight: float = option(
+        9.0, "extra loss weight of heatmap pixels under the target peak: w·(1 + a·target)·(pred − target)²; "
+        "0 is plain MSE (measured: plain MSE sat at the all-zero plateau for 7 epochs)",
+    )
     aug_scale: float = option(0.25, "crop scale jitter: U(1 - s, 1 + s)")
     aug_rotation_deg: float = option(30.0, "crop rotation jitter: U(-r, r) degrees")
     aug_translation: float = option(0.1, "crop shift jitter per axis: U(-t, t) x the box's longer side")
@@ -148,8 +152,10 @@ class TrainDetectorOptions:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"--{name.replace('_', '-')} must be a positive number, got {value!r}")
-        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise ValueError(f"--weight-decay must be >= 0, got {self.weight_decay!r}")
+        for name in ("weight_decay", "foreground_weight"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value!r}")
         if not (math.isfinite(self.minutes) and self.minutes >= 0):
             raise ValueError(f"--minutes must be >= 0 (0: no budget), got {self.minutes!r}")
         for name in ("occluded_weight", "min_confidence"):
@@ -349,9 +355,19 @@ def _scheduler(optimiser: torch.optim.Optimizer, opts: TrainDetectorOptions) -> 
     return torch.optim.lr_scheduler.MultiStepLR(optimiser, milestones=milestones, gamma=0.1)
 
 
-def weighted_mse(predicted: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Visibility-weighted heatmap MSE: mean over batch, joints and pixels of w_j · (pred − target)²."""
-    return (weights[:, :, None, None] * (predicted - target) ** 2).mean()
+def weighted_mse(
+    predicted: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, foreground_weight: float = 0.0
+) -> torch.Tensor:
+    """Visibility-weighted heatmap MSE: mean over batch, joints and pixels of w_j·(1 + a·target)·(pred − target)².
+
+    ``a`` = ``foreground_weight`` weighs the pixels under the Gaussian peak up. With plain
+    MSE (a = 0) the ~1 % of pixels near a joint carry almost none of the loss, and a net
+    from scratch first learns to output zeros and stays there for thousands of steps
+    (measured here: 300 steps on 600 frames, median error 62 px of a 128 px crop with
+    a = 0 and lr 1e-3, i.e. chance, against 32 px with a = 9 and lr 2e-3).
+    """
+    pixel_weights = weights[:, :, None, None] * (1.0 + foreground_weight * target)
+    return (pixel_weights * (predicted - target) ** 2).mean()
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -454,7 +470,8 @@ def train(opts: TrainDetectorOptions, command: str = "") -> TrainResult:
         for first in range(0, len(order), opts.batch_size):
             batch = crops.batch(order[first : first + opts.batch_size], rng, augmentation)
             predicted = model(torch.from_numpy(normalise_crops(batch.crops)))
-            loss = weighted_mse(predicted, torch.from_numpy(batch.heatmaps), torch.from_numpy(batch.weights))
+            loss = weighted_mse(predicted, torch.from_numpy(batch.heatmaps), torch.from_numpy(batch.weights),
+                                opts.foreground_weight)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()

@@ -195,3 +195,17 @@ def test_command_end_to_end_and_resume_repeats_an_uninterrupted_run(rendered_dat
     with pytest.raises(SystemExit, match=r"^error: detector checkpoint .*--resume needs the checkpoint's options "
                                          r"\(--lr 0.01 here, 0.003 there\)"):  # fmt: skip
         _run(rendered_dataset, split, "--epochs", "2", "--resume", "--lr", "0.01")
+
+
+def test_foreground_weighted_loss_is_the_weighted_sum_of_its_pixels() -> None:
+    target = torch.zeros(1, 2, 4, 4)
+    target[0, 0, 1, 2] = 1.0
+    predicted = torch.full((1, 2, 4, 4), 0.5)
+    weights = torch.tensor([[1.0, 0.5]])
+    plain = train_detector.weighted_mse(predicted, target, weights)
+    assert float(plain) == pytest.approx((16 * 0.25 + 16 * 0.5 * 0.25) / 32)
+    weighted = train_detector.weighted_mse(predicted, target, weights, foreground_weight=9.0)
+    # only the peak pixel (target 1) of the weighted joint gains (1 + 9·1)
+    assert float(weighted) == pytest.approx(float(plain) + 9.0 * 0.25 / 32)
+    with pytest.raises(ValueError, match="--foreground-weight must be >= 0"):
+        train_detector.TrainDetectorOptions(data="x", val_data="y", foreground_weight=-1.0)
