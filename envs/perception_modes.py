@@ -123,6 +123,31 @@ def _world_filter_estimate(world: World, f: FilteredPose, hold: _HeldEstimate) -
     return hold.keep(estimate, world.time - f.age_s)
 
 
+def _episode_pipeline(
+    world: World, current: PerceptionPipeline | None, weights: Any, filter_config: FilterConfig | None,
+    **options: Any,
+) -> tuple[PerceptionPipeline, FilterConfig]:
+    """The learned stack for this episode's world, and the filter settings to reset it with.
+
+    ``current`` is kept when it suits the world's camera and ``perception.scale_correction``;
+    otherwise a pipeline is built from the lifter ``weights`` with ``options``. The filter
+    settings are ``filter_config`` or the scenario's ``perception.filter_*`` keys.
+    """
+    from diverfollow.perception.kalman import FilterConfig
+    from diverfollow.perception.pipeline import PerceptionPipeline
+
+    keys = world.scenario.perception
+    config = filter_config or FilterConfig(
+        position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s
+    )
+    if current is None or current.intrinsics != world.intrinsics or current.scale_correction != keys.scale_correction:
+        current = PerceptionPipeline.from_weights(
+            world.intrinsics, world.diver_limb_lengths(), world.scenario.camera.rate_hz, weights,
+            filter_config=config, scale_correction=keys.scale_correction, **options,
+        )  # fmt: skip
+    return current, config
+
+
 class OraclePerception:
     """The true relative pose, whenever the camera could see the diver at all."""
 
@@ -207,23 +232,12 @@ class SyntheticPerception:
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
         from diverfollow.perception.detector_noise import DetectorNoiseModel
-        from diverfollow.perception.kalman import FilterConfig
-        from diverfollow.perception.pipeline import PerceptionPipeline
 
-        camera, keys = world.scenario.camera, world.scenario.perception
-        self._period = 1.0 / camera.rate_hz
-        filter_config = self.filter_config or FilterConfig(
-            position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s
+        keys = world.scenario.perception
+        self._period = 1.0 / world.scenario.camera.rate_hz
+        self.pipeline, filter_config = _episode_pipeline(
+            world, self.pipeline, self.weights, self.filter_config, points_2d=self.points_2d
         )
-        if (
-            self.pipeline is None
-            or self.pipeline.intrinsics != world.intrinsics
-            or self.pipeline.scale_correction != keys.scale_correction
-        ):
-            self.pipeline = PerceptionPipeline.from_weights(
-                world.intrinsics, world.diver_limb_lengths(), camera.rate_hz, self.weights,
-                filter_config=filter_config, points_2d=self.points_2d, scale_correction=keys.scale_correction,
-            )  # fmt: skip
         self.pipeline.reset(world.diver_limb_lengths(), filter_config)
         detector = self.detector_noise or DetectorNoiseModel(
             sigma0_px=keys.detector_jitter_px, sigma_limb_fraction=keys.detector_jitter_size_fraction,
@@ -385,27 +399,15 @@ class FullPerception:
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
         from diverfollow.perception.full_pipeline import DETECTION_RESIDUAL, SCALE_RANGE, FullPipeline
-        from diverfollow.perception.kalman import FilterConfig
-        from diverfollow.perception.pipeline import PerceptionPipeline
 
-        camera, keys = world.scenario.camera, world.scenario.perception
-        self._period = 1.0 / camera.rate_hz
-        filter_config = self.filter_config or FilterConfig(
-            position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s
-        )
-        full = self.full
-        if (
-            full is None
-            or full.pipeline.intrinsics != world.intrinsics
-            or full.pipeline.scale_correction != keys.scale_correction
-        ):
-            pipeline = PerceptionPipeline.from_weights(
-                world.intrinsics, world.diver_limb_lengths(), camera.rate_hz, self.lifter_weights,
-                filter_config=filter_config, scale_correction=keys.scale_correction,
-                max_detection_residual=DETECTION_RESIDUAL, scale_range=SCALE_RANGE,
-            )  # fmt: skip
-            full = self.full = FullPipeline(self.detector, self.localiser, pipeline)
-        full.reset(world.diver_limb_lengths(), filter_config)
+        self._period = 1.0 / world.scenario.camera.rate_hz
+        pipeline, filter_config = _episode_pipeline(
+            world, self.full.pipeline if self.full is not None else None, self.lifter_weights, self.filter_config,
+            max_detection_residual=DETECTION_RESIDUAL, scale_range=SCALE_RANGE,
+        )  # fmt: skip
+        if self.full is None or self.full.pipeline is not pipeline:
+            self.full = FullPipeline(self.detector, self.localiser, pipeline)
+        self.full.reset(world.diver_limb_lengths(), filter_config)
         self._hold.reset(world.time)
         self.last_step = None
         self.frame_info = {}
