@@ -65,9 +65,13 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     the camera can see (≥ 8 joints in the image); ``synthetic`` runs the VideoPose5CH stack
     (streaming lifter, scale correction, torso frame, RANSAC PnP, Kalman filter) on the
     true 2D joints through a detector-noise model; ``noise`` draws the stack's errors from
-    a model fitted to measured ``synthetic`` errors (:mod:`diverfollow.envs.perception_modes`).
-    The estimate is refreshed once per camera frame (``info["camera_frame"]``). Ground truth
-    and estimation errors go to ``info`` only.
+    a model fitted to measured ``synthetic`` errors; ``full`` renders the onboard frame and
+    runs it through the crop tracker (the full-frame localiser when there is no track), the
+    heatmap keypoint detector and the same stack (:mod:`diverfollow.envs.perception_modes`).
+    The estimate is refreshed once per camera frame (``info["camera_frame"]``);
+    ``info["perception"]`` holds the mode's report of its latest frame where it keeps one
+    (``full``: tracker state, box and its source, joints found). Ground truth and estimation
+    errors go to ``info`` only.
     An estimate with a non-finite entry (NaN or inf, from any mode) is treated as no
     estimate: ``estimate_valid`` is 0, the last finite estimate is held with its age, and
     ``info["estimate_nonfinite"]`` is set on that step; the observation is always finite.
@@ -110,9 +114,10 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     raises :class:`gymnasium.error.ResetNeeded`.
 
     ## Arguments
-    ``perception`` ("oracle", "synthetic", "noise", or a configured
+    ``perception`` ("oracle", "synthetic", "noise", "full", or a configured
     :class:`~diverfollow.envs.perception_modes.PerceptionMode` such as
-    ``SyntheticPerception(weights=...)``), ``scenario`` (a preset name or a :class:`Scenario`),
+    ``SyntheticPerception(weights=...)`` or ``FullPerception(detector_onnx=...)``),
+    ``scenario`` (a preset name or a :class:`Scenario`),
     ``render_mode`` (None or "rgb_array": the onboard camera with the water model),
     ``reward_weights`` (:class:`RewardWeights`), and any scenario key with its dots
     written as double underscores or passed in ``overrides``
