@@ -104,8 +104,10 @@ def detector_card(
     )
     resumed = ""
     if lineage:
-        resumed = "\n\nResumed from a checkpoint; earlier invocations, oldest first:\n\n" + "\n".join(
-            f"{i}. `{stage['command']}` (to epoch {stage['epochs']})" for i, stage in enumerate(lineage, 1)
+        resumed = "\n\nEarlier training of these weights, oldest first:\n\n" + "\n".join(
+            f"{i}. `{stage['command']}` (to epoch {stage['epochs']}"
+            + (f"; its weights `{stage['weights']}` were this run's --init-weights)" if "weights" in stage else ")")
+            for i, stage in enumerate(lineage, 1)
         )
     aug = opts.augmentation()
     schedule = (

@@ -62,6 +62,7 @@ from diverfollow.perception.detector_weights import (
     TRAIN_COMMAND,
     detector_config,
     detector_payload,
+    load_detector,
     save_detector_weights,
 )
 from diverfollow.perception.heatmap_decoding import DEFAULT_MIN_CONFIDENCE, DEFAULT_SIGMA
@@ -100,6 +101,10 @@ class TrainDetectorOptions:
     out: str = option("perception/weights/detector.pt", "weights file; its model card goes beside it as <out>.md")
     checkpoint: str = option("", "per-epoch checkpoint file; empty: <out without .pt>.ckpt.pt")
     resume: bool = option(False, "continue from --checkpoint (same options; --epochs may not change)")
+    init_weights: str = option(
+        "", "start from this detector weights file (fine-tuning; its architecture must match the options); "
+        "its training record joins the card's lineage",
+    )
     epochs: int = option(40, "training epochs (the cosine schedule spans them)")
     minutes: float = option(0.0, "wall-time budget (min): stop after the last epoch that fits; 0: none")
     batch_size: int = option(32, "crops per optimisation step")
@@ -405,6 +410,7 @@ def train(opts: TrainDetectorOptions, command: str = "") -> TrainResult:
         torch.set_num_threads(opts.threads)
     command = command or TRAIN_COMMAND
     resumed = _resumable_checkpoint(opts) if opts.resume else None
+    initial = load_detector(opts.init_weights) if opts.init_weights and resumed is None else None  # before the data
     train_reader = ShardReader(opts.data, opts.max_train_frames)
     val_reader = ShardReader(opts.val_data, opts.max_val_frames)
     crops = KeypointCrops(
@@ -420,7 +426,18 @@ def train(opts: TrainDetectorOptions, command: str = "") -> TrainResult:
     scheduler = _scheduler(optimiser, opts)
     history: list[EpochRecord] = []
     prior_seconds = 0.0
-    lineage: list[dict[str, Any]] = []
+    lineage: list[dict[str, Any]] = []  # earlier training runs, oldest first
+    if initial is not None:
+        if detector_config(initial.model) != detector_config(model):
+            raise WeightsFileError(
+                opts.init_weights, f"--init-weights has the architecture {detector_config(initial.model)}, "
+                f"these options build {detector_config(model)}", "detector weights",
+            )  # fmt: skip
+        model.load_state_dict(initial.model.state_dict())
+        record = initial.training
+        lineage = [*record.get("lineage", []), {
+            "command": record.get("command", ""), "epochs": record.get("epoch", 0), "weights": opts.init_weights,
+        }]  # fmt: skip
     if resumed is not None:
         model.load_state_dict(resumed["state_dict"])
         optimiser.load_state_dict(resumed["optimiser"])

@@ -190,11 +190,23 @@ def test_command_end_to_end_and_resume_repeats_an_uninterrupted_run(rendered_dat
     for name, tensor in theirs["state_dict"].items():
         assert torch.equal(ours["state_dict"][name], tensor), name
     assert [r["train_loss"] for r in ours["history"]] == [r["train_loss"] for r in theirs["history"]]
-    assert "Resumed from a checkpoint" in split.with_suffix(".md").read_text()
+    assert "Earlier training of these weights" in split.with_suffix(".md").read_text()
     # A resume with other options is refused in one line.
     with pytest.raises(SystemExit, match=r"^error: detector checkpoint .*--resume needs the checkpoint's options "
                                          r"\(--lr 0.01 here, 0.003 there\)"):  # fmt: skip
         _run(rendered_dataset, split, "--epochs", "2", "--resume", "--lr", "0.01")
+
+    # Fine-tuning from shipped weights starts from them and names them in the card's lineage.
+    tuned = tmp_path / "tuned" / "det.pt"
+    assert _run(rendered_dataset, tuned, "--epochs", "1", "--lr", "1e-9", "--init-weights", str(whole)) == 0
+    start = load_detector(whole).model.state_dict()
+    for name, tensor in load_detector(tuned).model.state_dict().items():
+        if tensor.is_floating_point() and "running" not in name:  # BN statistics move without the optimiser
+            torch.testing.assert_close(tensor, start[name], atol=1e-5, rtol=0), name
+    card = tuned.with_suffix(".md").read_text()
+    assert "Earlier training of these weights" in card and f"`{whole}` were this run's --init-weights" in card
+    with pytest.raises(SystemExit, match=r"^error: detector weights .*--init-weights has the architecture"):
+        _run(rendered_dataset, tmp_path / "other" / "det.pt", "--widths", "8,24", "--init-weights", str(whole))
 
 
 def test_foreground_weighted_loss_is_the_weighted_sum_of_its_pixels() -> None:
