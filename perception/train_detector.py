@@ -434,9 +434,9 @@ def train(opts: TrainDetectorOptions, command: str = "") -> TrainResult:
                 f"these options build {detector_config(model)}", "detector weights",
             )  # fmt: skip
         model.load_state_dict(initial.model.state_dict())
-        record = initial.training
-        lineage = [*record.get("lineage", []), {
-            "command": record.get("command", ""), "epochs": record.get("epoch", 0), "weights": opts.init_weights,
+        earlier = initial.training
+        lineage = [*earlier.get("lineage", []), {
+            "command": earlier.get("command", ""), "epochs": earlier.get("epoch", 0), "weights": opts.init_weights,
         }]  # fmt: skip
     if resumed is not None:
         model.load_state_dict(resumed["state_dict"])
