@@ -182,11 +182,12 @@ or the crop.
 ## Training
 
 Adam (weight decay {opts.weight_decay:g}), learning rate {schedule}, stepped per epoch; loss: the
-visibility-weighted mean squared heatmap error.
+visibility-weighted squared heatmap error with the pixels under each target peak weighted up,
+w·(1 + {opts.foreground_weight:g}·target)·(pred − target)² (`--foreground-weight`).
 
 ## Machine and speed (measured by this run)
 
-Trained on {device}, {threads} torch threads; {platform.system()} {platform.release()}, Python
+Trained on {device}, {threads} torch threads (in the last invocation); {platform.system()} {platform.release()}, Python
 {platform.python_version()}, torch {torch.__version__}. Wall time {wall_seconds / 60:.1f} min ({wall_seconds:.0f} s),
 data loading and validation included; the training loop took {loop_seconds:.0f} s for {samples} crops:
 {samples / loop_seconds if loop_seconds > 0 else math.nan:.0f} crops/s at batch {opts.batch_size}. These figures are \
