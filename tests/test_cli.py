@@ -69,9 +69,11 @@ def test_eval_rejects_bad_settings_clearly(args, message, tmp_path):
 
 
 @pytest.mark.slow
-def test_eval_help_lists_scenario_keys():
+@pytest.mark.slow
+def test_eval_help_as_a_user_runs_it_lists_scenario_keys():
     result = subprocess.run([sys.executable, "-m", "diverfollow.eval", "--help"], capture_output=True, text=True)
-    assert result.returncode == 0
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("usage: python -m diverfollow.eval ")
     assert "follow.standoff_m" in result.stdout
 
 
@@ -323,20 +325,23 @@ def test_ablation_tells_a_bad_weights_file_in_one_line(bad_weights, tmp_path, mo
     assert "\n" not in text
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize(
     "module", ["diverfollow.eval", "diverfollow.bench", "diverfollow.ablation", "diverfollow.calibrate_detector"]
 )
-def test_help_reads_as_a_user_meets_it(module):
-    result = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.startswith(f"usage: python -m {module} ")
-    assert "(default: )" not in result.stdout
-    assert "``" not in result.stdout
+def test_help_reads_as_a_user_meets_it(module, capsys):
+    import importlib
+
+    with pytest.raises(SystemExit) as exited:
+        importlib.import_module(module).main(["--help"])
+    assert exited.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"usage: python -m {module} ")
+    assert "(default: )" not in text
+    assert "``" not in text
     if module == "diverfollow.eval":
         from diverfollow.config import PRESET_NAMES
 
-        scenario_help = result.stdout.split("\n  --scenario SCENARIO", 1)[1].split("\n  --", 1)[0]
+        scenario_help = text.split("\n  --scenario SCENARIO", 1)[1].split("\n  --", 1)[0]
         assert all(name in scenario_help for name in PRESET_NAMES)
 
 
