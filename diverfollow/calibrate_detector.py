@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 import diverfollow  # noqa: F401  (registers the environments)
 from diverfollow.cli import error_exit, option, parse_options
-from diverfollow.config import RANGE_BANDS_M, Scenario, make_scenario, parse_set_args
+from diverfollow.config import RANGE_BANDS_M, Scenario, make_scenario, parse_scenario_names, parse_set_args
 from diverfollow.envs.perception_modes import FullPerception
 from diverfollow.io import check_output_file, write_atomic
 from diverfollow.perception.detector_noise import DetectorNoiseModel
@@ -95,10 +95,7 @@ class CalibrateDetectorOptions:
 
     @property
     def scenarios(self) -> list[str]:
-        names = [name.strip() for name in self.scenario.split(",")]
-        if len(set(names)) != len(names):
-            raise ValueError(f"--scenario names a preset twice: {self.scenario!r}")
-        return names
+        return parse_scenario_names(self.scenario)
 
 
 def water_label(scenario: Scenario) -> str:

@@ -97,3 +97,11 @@ def error_exit(error: BaseException) -> SystemExit:
     else:
         message = str(error.args[0]) if error.args else type(error).__name__
     return SystemExit(f"error: {message}")
+
+
+def parse_integers(text: str) -> tuple[int, ...]:
+    """A comma-separated list of integers (``"32,64"``), or ``()`` when it is not one (the caller says why)."""
+    try:
+        return tuple(int(item) for item in text.split(","))
+    except ValueError:
+        return ()

@@ -302,6 +302,17 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
 PRESET_NAMES: tuple[str, ...] = tuple(_PRESET_OVERRIDES)
 
 
+def parse_scenario_names(text: str, flag: str = "--scenario") -> list[str]:
+    """Comma-separated preset names (``"close,medium,long"``), each a preset, none twice; ValueError otherwise."""
+    names = [name.strip() for name in text.split(",")]
+    for name in names:
+        if name not in PRESET_NAMES:
+            raise ValueError(f"{flag} must be presets from {{{', '.join(PRESET_NAMES)}}}, got {name!r}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"{flag} names a preset twice: {text!r}")
+    return names
+
+
 def make_scenario(name: str = "default", overrides: Mapping[str, Any] | None = None) -> Scenario:
     """The named preset with ``overrides`` (dotted keys) applied."""
     if name not in _PRESET_OVERRIDES:

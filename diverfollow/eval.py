@@ -33,6 +33,7 @@ from diverfollow.config import (
     PRESET_NAMES,
     describe_keys,
     make_scenario,
+    parse_scenario_names,
     parse_set_args,
 )
 from diverfollow.envs.perception_modes import (
@@ -97,13 +98,7 @@ class EvalOptions:
 
     @property
     def scenarios(self) -> list[str]:
-        names = [name.strip() for name in self.scenario.split(",")]
-        for name in names:
-            if name not in PRESET_NAMES:
-                raise ValueError(f"--scenario must be presets from {{{', '.join(PRESET_NAMES)}}}, got {name!r}")
-        if len(set(names)) != len(names):
-            raise ValueError(f"--scenario names a preset twice: {self.scenario!r}")
-        return names
+        return parse_scenario_names(self.scenario)
 
 
 def make_perception_mode(options: EvalOptions) -> PerceptionMode:

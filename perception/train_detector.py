@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from diverfollow.cli import error_exit, option, parse_options
+from diverfollow.cli import error_exit, option, parse_integers, parse_options
 from diverfollow.config import RANGE_BANDS_M
 from diverfollow.io import OutputPathError, check_output_file, write_atomic
 from diverfollow.perception.detector_card import detector_card
@@ -179,10 +179,7 @@ class TrainDetectorOptions:
     @property
     def branch_widths(self) -> tuple[int, ...]:
         """``widths`` parsed."""
-        try:
-            widths = tuple(int(w) for w in self.widths.split(","))
-        except ValueError:
-            widths = ()
+        widths = parse_integers(self.widths)
         if len(widths) < 2 or min(widths) < 1:
             raise ValueError(f"--widths must be two or more comma-separated positive integers, got {self.widths!r}")
         return widths

@@ -48,7 +48,7 @@ from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
 from diverfollow.camera import normalise_pixels, pixels_from_normalised
-from diverfollow.cli import option, parse_options
+from diverfollow.cli import option, parse_integers, parse_options
 from diverfollow.io import write_atomic
 from diverfollow.perception.augmentation import augment_dataset
 from diverfollow.perception.detector_noise import DetectorNoiseModel
@@ -173,10 +173,7 @@ class TrainLifterOptions:
     @property
     def widths(self) -> tuple[int, ...]:
         """``filter_widths`` parsed: odd positive integers."""
-        try:
-            widths = tuple(int(w) for w in self.filter_widths.split(","))
-        except ValueError:
-            widths = ()
+        widths = parse_integers(self.filter_widths)
         if not widths or not all(w >= 1 and w % 2 == 1 for w in widths):
             raise ValueError(
                 f"--filter-widths must be comma-separated odd positive integers such as 3,3,3,3,3, "

@@ -54,7 +54,7 @@ import torch.nn.functional as F
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from diverfollow.cli import error_exit, option, parse_options
+from diverfollow.cli import error_exit, option, parse_integers, parse_options
 from diverfollow.io import check_output_dir, check_output_file, write_atomic
 from diverfollow.perception.detector_dataset import DatasetError, ShardReader
 from diverfollow.perception.heatmap_decoding import crop_to_heatmap, gaussian_heatmaps
@@ -158,10 +158,7 @@ class TrainLocaliserOptions:
     @property
     def branch_widths(self) -> tuple[int, int]:
         """``widths`` parsed: two positive integers."""
-        try:
-            parsed = tuple(int(w) for w in self.widths.split(","))
-        except ValueError:
-            parsed = ()
+        parsed = parse_integers(self.widths)
         if len(parsed) != 2 or min(parsed) < 1:
             raise ValueError(f"--widths must be two comma-separated positive integers such as 24,48, "
                              f"got {self.widths!r}")  # fmt: skip
