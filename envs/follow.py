@@ -3,33 +3,18 @@
 from __future__ import annotations
 
 import math
-import time
 from typing import Any, NamedTuple
 
-import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
-from gymnasium.error import ResetNeeded
 
-from diverfollow.config import Scenario, make_scenario, with_overrides
-from diverfollow.envs.observation import (
-    OBSERVATION_FIELDS,
-    OBSERVATION_HIGH,
-    OBSERVATION_LOW,
-    OBSERVATION_SIZE,
-    build_observation,
-)
-from diverfollow.envs.perception_modes import (
-    MIN_VISIBLE_JOINTS,
-    DiverEstimate,
-    PerceptionMode,
-    make_perception,
-    relative_velocity_camera,
-)
+from diverfollow.config import Scenario
+from diverfollow.envs.base import RESET_OPTIONS, DiverEnv
+from diverfollow.envs.perception_modes import PerceptionMode
 from diverfollow.envs.reward import DEFAULT_REWARD_WEIGHTS, RewardWeights, follow_reward
-from diverfollow.geometry import FloatArray, rotation_angle
+from diverfollow.geometry import FloatArray
 from diverfollow.skeleton import SPINE
-from diverfollow.world.world import CHASE_CAMERA, CHASE_SIZE, ONBOARD_CAMERA, World
+
+__all__ = ["RESET_OPTIONS", "FollowEnv", "Truth"]
 
 
 class Truth(NamedTuple):
@@ -43,18 +28,7 @@ class Truth(NamedTuple):
     joints_in_image: int
 
 
-#: The keys ``reset(options=...)`` accepts (none yet: every episode setting is a scenario key).
-RESET_OPTIONS: tuple[str, ...] = ()
-
-
-def _is_finite(estimate: DiverEstimate) -> bool:
-    return bool(
-        np.isfinite(estimate.position).all() and np.isfinite(estimate.rotation).all()
-        and np.isfinite(estimate.velocity).all() and math.isfinite(estimate.age_s)
-    )  # fmt: skip
-
-
-class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
+class FollowEnv(DiverEnv[Truth]):
     """Follow a swimming diver at a standoff, seeing it through the onboard camera.
 
     ## Description
@@ -98,7 +72,7 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
     ## Starting state
     A new diver (height ± proportion variation), depth and heading are drawn; the AUV
     starts level and at rest, facing the diver, with its onboard camera at the follow goal
-    (:meth:`~diverfollow.world.world.World.follow_goal_world`: ``follow.standoff_m`` from the
+    (:meth:`~diverfollow.world.world.World.goal_world`: ``follow.standoff_m`` from the
     Spine joint, where the range is measured, ``follow.vertical_offset_m`` above it, at
     ``follow.bearing_deg`` around the diver's heading) plus Gaussian noise of
     ``follow.start_jitter_m`` (m, per axis). ``reset(options=...)`` accepts no keys
@@ -128,8 +102,6 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
       gravity, starts at the goal; the time limit follows ``episode.duration_s``).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
-
     def __init__(
         self,
         perception: str | PerceptionMode = "oracle",
@@ -139,214 +111,21 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
         overrides: dict[str, Any] | None = None,
         **scenario_keys: Any,
     ) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        merged = dict(overrides or {})
-        merged.update({key.replace("__", "."): value for key, value in scenario_keys.items()})
-        if isinstance(scenario, Scenario):
-            self.scenario = with_overrides(scenario, merged)
-        else:
-            self.scenario = make_scenario(scenario, merged)
-        if isinstance(perception, str):
-            self.perception: PerceptionMode = make_perception(perception)
-        elif all(hasattr(perception, a) for a in ("name", "needs_frame", "reset", "update")):
-            self.perception = perception
-        else:
-            raise ValueError(f"perception must be a mode name or a PerceptionMode, got {type(perception).__name__}")
-        self.perception_mode = self.perception.name
-        self.render_mode = render_mode
+        super().__init__(perception, scenario, render_mode, overrides, **scenario_keys)
         self.reward_weights = reward_weights
-        self.metadata = dict(self.metadata, render_fps=int(round(self.scenario.camera.rate_hz)))
-        self.world = World(self.scenario)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
-        self.observation_space = spaces.Box(OBSERVATION_LOW, OBSERVATION_HIGH, dtype=np.float32)
-
-        self._R_body_cam, self._p_body_cam = self.world.camera_mount()
-        self._frames_per_image = int(round(self.scenario.episode.control_hz / self.scenario.camera.rate_hz))
-        self._renderer: Any = None
-        self._image_model: Any = None
-        self._estimate: DiverEstimate | None = None
-        self._last_finite: DiverEstimate | None = None
-        self._last_finite_time = 0.0
-        self._steps = 0
-        self._image_rng = np.random.default_rng(0)
-        self._perceived_frame: np.ndarray | None = None
-        self._render_ms = 0.0
-
-    # ------------------------------------------------------------------ gym API
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
-        unknown = sorted(set(options or {}) - set(RESET_OPTIONS))
-        if unknown:
-            raise ValueError(
-                f"reset(options=...) got unknown key(s) {', '.join(map(repr, unknown))}; accepted keys: "
-                f"{', '.join(RESET_OPTIONS) or 'none'} (episode settings are scenario keys, set at gymnasium.make)"
-            )
-        super().reset(seed=seed)
-        world_seed, perception_seed, image_seed = np.random.SeedSequence(int(self.np_random.integers(2**63))).spawn(3)
-        self._image_rng = np.random.default_rng(image_seed)
-        self.world.reset(np.random.default_rng(world_seed))
-        self.perception.reset(self.world, np.random.default_rng(perception_seed))
-        self._steps = 0
-        self._last_finite, self._last_finite_time = None, self.world.time
-        self._perceived_frame = None
-        estimate, nonfinite = self._perceive()
-        truth = self._truth()
-        info = self._info(estimate, truth, {}, False, None)
-        info["camera_frame"] = True
-        info["estimate_nonfinite"] = nonfinite
-        self._add_perception_info(info)
-        return self._get_obs(estimate), info
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
-        if self._estimate is None:
-            raise ResetNeeded("call reset() before step(): the episode has not started")
-        command, action_invalid = self._sanitise(action)
-        self.world.step(command)
-        self._steps += 1
-        camera_frame = self._steps % self._frames_per_image == 0
-        nonfinite = False
-        if camera_frame:
-            estimate, nonfinite = self._perceive()
-        else:
-            estimate = self._estimate = self._estimate._replace(valid=False, age_s=self._estimate.age_s + self.world.dt)
-        observation = self._get_obs(estimate)
-        truth = self._truth()
-        reward, terms = self._get_rew(truth, command)
-        collision = self.world.collision()
-        lost = estimate.age_s > self.scenario.follow.lost_timeout_s
-        terminated = collision is not None or lost
-        truncated = self._steps >= self.scenario.max_episode_steps
-        info = self._info(estimate, truth, terms, action_invalid, collision)
-        info["lost"] = lost
-        info["camera_frame"] = camera_frame
-        info["estimate_nonfinite"] = nonfinite
-        self._add_perception_info(info)
-        return observation, reward, terminated, truncated, info
-
-    def render(self) -> np.ndarray | None:
-        """The onboard view; for a mode that sees frames (``full``), the last camera frame it was given.
-
-        The perception's frame is rendered once per camera frame and reused here, so that
-        rendering for display neither costs a second render nor draws from the image
-        noise stream the perception's frames come from (same seed, same frames, whether
-        or not the env is rendered).
-        """
-        if self.render_mode is None:
-            return None
-        if self.perception.needs_frame and self._perceived_frame is not None:
-            return self._perceived_frame.copy()
-        return self.render_camera(ONBOARD_CAMERA)
-
-    def render_camera(self, camera: str = ONBOARD_CAMERA) -> np.ndarray:
-        """An RGB frame of ``camera``: 'onboard' (with the water model) or 'chase'."""
-        if camera not in (ONBOARD_CAMERA, CHASE_CAMERA):
-            raise ValueError(f"camera must be {ONBOARD_CAMERA!r} or {CHASE_CAMERA!r}, got {camera!r}")
-        renderer = self._get_renderer()
-        if camera == CHASE_CAMERA:
-            return renderer[CHASE_CAMERA].render(self.world.data, CHASE_CAMERA, with_depth=False).rgb
-        frame = renderer[ONBOARD_CAMERA].render(self.world.data, ONBOARD_CAMERA)
-        return self._image_model.apply(frame.rgb, frame.depth, self._image_rng)
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            for renderer in self._renderer.values():
-                renderer.close()
-            self._renderer = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_renderer"] = None  # a GL context cannot cross processes; it is rebuilt on demand
-        return state
-
-    # ------------------------------------------------------------------ parts
-    def _sanitise(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (4,):
-            raise ValueError(f"action must have shape (4,) (surge, sway, heave, yaw), got {a.shape}")
-        finite = bool(np.isfinite(a).all())
-        if not finite:
-            a = np.where(np.isfinite(a), a, 0.0)
-        return np.minimum(np.maximum(a, -1.0), 1.0), not finite
-
-    def _frame_for_perception(self) -> np.ndarray | None:
-        if not self.perception.needs_frame:
-            return None
-        started = time.perf_counter()
-        self._perceived_frame = self.render_camera(ONBOARD_CAMERA)
-        self._render_ms = 1e3 * (time.perf_counter() - started)
-        return self._perceived_frame
-
-    def _add_perception_info(self, info: dict[str, Any]) -> None:
-        """``info["perception"]``: the mode's report of its latest camera frame, if it keeps one.
-
-        A mode with a ``frame_info`` dict (``full``: tracker state, box, joints found,
-        ``stage_ms``) has it copied here, with the onboard render's time as
-        ``stage_ms["render"]`` (ms). ``info["camera_frame"]`` says whether it is this step's.
-        """
-        frame_info = getattr(self.perception, "frame_info", None)
-        if not isinstance(frame_info, dict):
-            return
-        report = dict(frame_info)
-        if "stage_ms" in report:
-            report["stage_ms"] = {"render": self._render_ms, **report["stage_ms"]}
-        info["perception"] = report
-
-    def _perceive(self) -> tuple[DiverEstimate, bool]:
-        """This camera frame's estimate, and whether the mode's answer was non-finite.
-
-        A non-finite answer becomes an invalid estimate: the last finite one, held, with its
-        age counted from that estimate's measurement (or from the reset if there was none).
-        """
-        estimate = self.perception.update(self.world, self._frame_for_perception())
-        nonfinite = not _is_finite(estimate)
-        if nonfinite:
-            age = self.world.time - self._last_finite_time
-            if self._last_finite is None:
-                estimate = DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, age)
-            else:
-                estimate = self._last_finite._replace(valid=False, age_s=self._last_finite.age_s + age)
-        else:
-            self._last_finite, self._last_finite_time = estimate, self.world.time
-        self._estimate = estimate
-        return estimate, nonfinite
-
-    def _get_obs(self, estimate: DiverEstimate) -> np.ndarray:
-        v_body, w_body = self.world.auv_velocity_body()
-        observation = build_observation(
-            np.empty(OBSERVATION_SIZE, dtype=np.float32),
-            self._R_body_cam,
-            self._p_body_cam,
-            estimate.position,
-            estimate.rotation,
-            estimate.velocity,
-            estimate.valid,
-            min(estimate.age_s, self.scenario.follow.lost_timeout_s),
-            v_body,
-            w_body,
-            self.world.auv_depth(),
-            self.world.auv_pose_world().rotation,
-        )
-        if not np.isfinite(observation).all():  # the estimate is finite here: the vehicle's state is not
-            bad = [name for name, part in OBSERVATION_FIELDS.items() if not np.isfinite(observation[part]).all()]
-            raise RuntimeError(
-                f"the vehicle's simulated state became non-finite at t = {self.world.time:.2f} s "
-                f"(observation fields {', '.join(bad)}); the physics diverged"
-            )
-        return observation
 
     def _truth(self) -> Truth:
         pose = self.world.diver_pose_camera()
         x, y, _ = (self._R_body_cam @ pose.translation + self._p_body_cam).tolist()
         cam = self.world.camera_pose_world()
         vertical = float(cam.translation[2] - self.world.diver_joints_world()[SPINE, 2])
-        in_image = int(np.count_nonzero(self.world.diver_projection().in_image))
         return Truth(
             diver_position_camera=pose.translation,
             diver_rotation_camera=pose.rotation,
             range_m=math.hypot(*pose.translation.tolist()),
             bearing_rad=math.atan2(y, x),
             vertical_error_m=vertical - self.scenario.follow.vertical_offset_m,
-            joints_in_image=in_image,
+            joints_in_image=self._joints_in_image(),
         )
 
     def _get_rew(self, truth: Truth, command: np.ndarray) -> tuple[float, dict[str, float]]:
@@ -358,45 +137,10 @@ class FollowEnv(gym.Env[np.ndarray, np.ndarray]):
             self.reward_weights,
         )
 
-    def _info(
-        self,
-        estimate: DiverEstimate,
-        truth: Truth,
-        terms: dict[str, float],
-        action_invalid: bool,
-        collision: str | None,
-    ) -> dict:
+    def _task_info(self, truth: Truth) -> dict[str, Any]:
         return {
-            "time_s": self.world.time,
-            "reward_terms": terms,
             "range_m": truth.range_m,
             "range_error_m": truth.range_m - self.scenario.follow.standoff_m,
             "bearing_rad": truth.bearing_rad,
             "vertical_error_m": truth.vertical_error_m,
-            "in_view": truth.joints_in_image >= MIN_VISIBLE_JOINTS,
-            "true_diver_position_camera": truth.diver_position_camera,
-            "true_diver_rotation_camera": truth.diver_rotation_camera,
-            "true_diver_velocity_camera": relative_velocity_camera(self.world),
-            "estimate_valid": estimate.valid,
-            "estimate_age_s": estimate.age_s,
-            "estimate_position_camera": estimate.position.copy(),  # held estimates share arrays
-            "estimate_rotation_camera": estimate.rotation.copy(),
-            "estimate_velocity_camera": estimate.velocity.copy(),
-            "estimate_position_error_m": math.hypot(*(estimate.position - truth.diver_position_camera).tolist()),
-            "estimate_rotation_error_rad": rotation_angle(estimate.rotation, truth.diver_rotation_camera),
-            "collision": collision,
-            "action_invalid": action_invalid,
         }
-
-    def _get_renderer(self) -> dict[str, Any]:
-        if self._renderer is None:
-            from diverfollow.rendering import SceneRenderer
-            from diverfollow.world.water import image_model_for
-
-            cam = self.scenario.camera
-            self._renderer = {
-                ONBOARD_CAMERA: SceneRenderer(self.world.model, cam.width, cam.height),
-                CHASE_CAMERA: SceneRenderer(self.world.model, *CHASE_SIZE, fog=True, skybox=True),
-            }
-            self._image_model = image_model_for(self.scenario.water, self.world.intrinsics)
-        return self._renderer

@@ -57,6 +57,26 @@ class Keypoints2D(NamedTuple):
     occluded: np.ndarray
 
 
+class StandoffGoal(NamedTuple):
+    """Where the onboard camera should sit relative to the diver, and how far from it an episode may start.
+
+    ``distance_m`` from the diver's Spine joint along the sight line, ``vertical_offset_m``
+    above it, at ``bearing_deg`` around the diver's heading (0 in front of it, 180 behind,
+    90 on its left); the start is that point plus Gaussian noise of ``start_jitter_m`` per axis.
+    """
+
+    distance_m: float
+    bearing_deg: float
+    vertical_offset_m: float
+    start_jitter_m: float
+
+    @classmethod
+    def follow(cls, scenario: Scenario) -> StandoffGoal:
+        """The follow task's goal: the scenario's ``follow.*`` keys."""
+        f = scenario.follow
+        return cls(f.standoff_m, f.bearing_deg, f.vertical_offset_m, f.start_jitter_m)
+
+
 class _GroundTruth(NamedTuple):
     """Everything the accessors report about the current state, computed once per step."""
 
@@ -94,8 +114,12 @@ class World:
     :meth:`step`, computed once per step and shared between callers: do not modify them.
     """
 
-    def __init__(self, scenario: Scenario, auv_params: AUVParams = AUVParams()) -> None:
+    def __init__(
+        self, scenario: Scenario, auv_params: AUVParams = AUVParams(), goal: StandoffGoal | None = None
+    ) -> None:
         self.scenario = scenario
+        #: Where the camera should sit relative to the diver (:meth:`goal_world`); the follow goal unless given.
+        self.goal = StandoffGoal.follow(scenario) if goal is None else goal
         self.auv_params = auv_params
         self.dt = 1.0 / scenario.episode.control_hz
         self.substeps = scenario.substeps
@@ -238,9 +262,9 @@ class World:
 
         mujoco.mj_resetData(self.model, self.data)
         mujoco.mj_resetData(self.physics_model, self.physics_data)
-        f = s.follow
-        goal = self.follow_goal_world()
-        jitter = rng.normal(0.0, f.start_jitter_m, size=3) if f.start_jitter_m > 0 else np.zeros(3)
+        jitter_m = self.goal.start_jitter_m
+        goal = self.goal_world()
+        jitter = rng.normal(0.0, jitter_m, size=3) if jitter_m > 0 else np.zeros(3)
         camera_start = goal + jitter
         to_diver = self._diver.joints_world()[SPINE] - camera_start
         yaw = math.atan2(to_diver[1], to_diver[0])
@@ -287,20 +311,21 @@ class World:
         """Ids, in :attr:`model`, of the geoms that draw the diver (e.g. to mask it in a segmentation render)."""
         return self._mirror_geoms.copy()
 
-    def follow_goal_world(self) -> FloatArray:
+    def goal_world(self) -> FloatArray:
         """Where the onboard camera should be (world frame, m), as the env's range is measured.
 
-        At ``follow.bearing_deg`` around the diver's heading, ``follow.vertical_offset_m`` above
-        its Spine joint and ``follow.standoff_m`` from it along the sight line: the horizontal
-        leg is √(standoff² − offset²), at least 0.5 m. :meth:`reset` puts the camera (not the
-        centre of gravity) there, plus ``follow.start_jitter_m``.
+        At the :attr:`goal`'s bearing around the diver's heading, its vertical offset above the
+        Spine joint and its distance from it along the sight line: the horizontal leg is
+        √(distance² − offset²), at least 0.5 m. :meth:`reset` puts the camera (not the centre
+        of gravity) there, plus the goal's start jitter. The follow goal (the default) is
+        ``follow.standoff_m``, ``follow.bearing_deg`` and ``follow.vertical_offset_m``.
         """
         assert self.motion is not None, "reset() first"
-        f = self.scenario.follow
-        angle = self.motion.heading_rad + math.radians(f.bearing_deg)
+        g = self.goal
+        angle = self.motion.heading_rad + math.radians(g.bearing_deg)
         spine = self._diver.joints_world()[SPINE]
-        horizontal = math.sqrt(max(f.standoff_m**2 - f.vertical_offset_m**2, 0.25))
-        return spine + np.array([horizontal * math.cos(angle), horizontal * math.sin(angle), f.vertical_offset_m])
+        horizontal = math.sqrt(max(g.distance_m**2 - g.vertical_offset_m**2, 0.25))
+        return spine + np.array([horizontal * math.cos(angle), horizontal * math.sin(angle), g.vertical_offset_m])
 
     def _current_at(self, t: float) -> FloatArray:
         """Water current (m/s, world frame) at time ``t``: a constant flow plus a slow seeded variation."""
