@@ -111,8 +111,29 @@ def rotation_angle(R_a: ArrayLike, R_b: ArrayLike) -> float:
 
 
 def mat_from_rotvec(phi: ArrayLike) -> FloatArray:
-    """Rotation matrix exp([φ]×) of a rotation vector φ (rad) (SciPy's ``Rotation``)."""
-    return np.asarray(Rotation.from_rotvec(np.asarray(phi, dtype=np.float64).reshape(3)).as_matrix(), dtype=np.float64)
+    """Rotation matrix exp([φ]×) of a rotation vector φ (rad).
+
+    SciPy's ``Rotation.from_rotvec(φ).as_matrix()`` operation for operation (the unit
+    quaternion (sin(θ/2)/θ · φ, cos(θ/2)), its Taylor series below θ = 1e-3, then the
+    quaternion's matrix), so the result is SciPy's bit for bit (tests/test_frames.py checks
+    it), in scalar arithmetic: it runs every camera frame of the ``noise`` mode and the
+    Kalman filter, where building a ``Rotation`` cost 6× the arithmetic.
+    """
+    x, y, z = np.asarray(phi, dtype=np.float64).reshape(3).tolist()
+    angle = math.sqrt(x * x + y * y + z * z)
+    if angle <= 1e-3:
+        angle2 = angle * angle
+        scale = 0.5 - angle2 / 48 + angle2 * angle2 / 3840
+    else:
+        scale = math.sin(angle / 2) / angle
+    qx, qy, qz, qw = scale * x, scale * y, scale * z, math.cos(angle / 2)
+    xx, yy, zz, ww = qx * qx, qy * qy, qz * qz, qw * qw
+    xy, zw, xz, yw, yz, xw = qx * qy, qz * qw, qx * qz, qy * qw, qy * qz, qx * qw
+    return np.array([
+        [xx - yy - zz + ww, 2 * (xy - zw), 2 * (xz + yw)],
+        [2 * (xy + zw), -xx + yy - zz + ww, 2 * (yz - xw)],
+        [2 * (xz - yw), 2 * (yz + xw), -xx - yy + zz + ww],
+    ])  # fmt: skip
 
 
 def rotvec_from_mat(R: ArrayLike) -> FloatArray:

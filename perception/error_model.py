@@ -250,10 +250,10 @@ class ErrorModelStream:
         self.model = model
         self.rng = rng
         channels = [getattr(model, name) for name in CHANNELS]
-        self._bias = np.array([c.bias for c in channels])
-        self._bias_slope = np.array([c.bias_slope for c in channels])
-        self._std = np.array([c.std for c in channels])
-        self._std_slope = np.array([c.std_slope for c in channels])
+        # The spread and bias lines of every channel and axis, stacked so that one frame's
+        # lines at its depth take two array operations: (2, 3, 3) = (spread | bias, channel, axis).
+        self._intercepts = np.array([[c.std for c in channels], [c.bias for c in channels]])
+        self._slopes = np.array([[c.std_slope for c in channels], [c.bias_slope for c in channels]])
         self._ar = np.array([c.ar for c in channels])
         self._innovation = np.sqrt(1.0 - self._ar**2)
         self.reset()
@@ -272,8 +272,8 @@ class ErrorModelStream:
         else:
             self._missing = draw < self.model.miss_after_hit
         depth = max(float(position[2]), MIN_DEPTH_M)
-        std = np.maximum(self._std + self._std_slope * depth, 0.0)
-        error = self._bias + self._bias_slope * depth + std * self._eta
+        spread, bias = self._intercepts + self._slopes * depth
+        error = bias + np.maximum(spread, 0.0) * self._eta
         return NoisyPose(
             position + error[0], rotation @ mat_from_rotvec(error[1]), velocity + error[2], not self._missing
         )

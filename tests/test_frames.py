@@ -34,6 +34,22 @@ def test_euler_round_trip_and_order():
     assert np.allclose(G.mat_from_euler(0, 0, math.pi / 2) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
 
 
+def test_mat_from_rotvec_is_scipys_bit_for_bit():
+    # The noise mode's seeded rollouts stay as they were with SciPy's Rotation only if
+    # the scalar exponential map is SciPy's arithmetic exactly, on both sides of its
+    # small-angle Taylor branch (1e-3 rad) and up to and beyond a half turn.
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(4)
+    for magnitude in (0.0, 1e-9, 1e-5, 5e-4, 1e-3, 1.0001e-3, 0.02, 0.3, 1.0, math.pi, 7.0):
+        directions = rng.normal(size=(100, 3))
+        for phi in magnitude * directions / np.linalg.norm(directions, axis=1, keepdims=True):
+            R = G.mat_from_rotvec(phi)
+            assert np.array_equal(R, Rotation.from_rotvec(phi).as_matrix()), (magnitude, phi)
+    assert np.allclose(G.mat_from_rotvec([0.0, 0.0, 0.4]), G.rot_z(0.4), atol=1e-15)
+    assert np.allclose(G.rotvec_from_mat(G.mat_from_rotvec([0.3, -0.2, 0.1])), [0.3, -0.2, 0.1], atol=1e-14)
+
+
 def test_world_frame_round_trip():
     rng = np.random.default_rng(3)
     R, p = random_rotation(rng), rng.normal(size=3)
