@@ -16,7 +16,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from diverfollow.world.diver import HEIGHT_RANGE_M
-from diverfollow.world.motion import BEHAVIOURS, MEAN_BEHAVIOUR_DURATION_RANGE_S, MIN_DEPTH_SPAN_M, SPEED_RANGE_MPS
+from diverfollow.world.motion import (
+    ALL_BEHAVIOURS,
+    BEHAVIOURS,
+    MEAN_BEHAVIOUR_DURATION_RANGE_S,
+    MIN_DEPTH_SPAN_M,
+    SPEED_RANGE_MPS,
+    STATION_BEHAVIOURS,
+)
 
 #: Jerlov water types, oceanic I–III and coastal 1C–9C, clearest to murkiest.
 JERLOV_TYPE_NAMES: tuple[str, ...] = ("I", "IA", "IB", "II", "III", "1C", "3C", "5C", "7C", "9C")
@@ -98,6 +105,23 @@ class FollowConfig:
 
 
 @dataclass(frozen=True)
+class StationConfig:
+    """StationKeep-v0's goal: the pose the AUV holds relative to the diver, and the diver's behaviours."""
+
+    distance_m: float = _field(3.0, "distance to hold from the diver's Spine joint (m)", (1.0, 10.0))
+    bearing_deg: float = _field(
+        0.0, "where to hold around the diver's heading: 0 in front of it, 180 behind, 90 on its left (deg)",
+        (-180.0, 180.0),
+    )
+    vertical_offset_m: float = _field(0.0, "height to hold above the diver's Spine joint (m)", (-3.0, 3.0))
+    start_jitter_m: float = _field(0.3, "random error of the AUV's start position (m)", (0.0, 3.0))
+    behaviours: tuple[str, ...] = _field(
+        STATION_BEHAVIOURS, "behaviours of StationKeep-v0's diver (in place of diver.behaviours)",
+        choices=ALL_BEHAVIOURS,
+    )
+
+
+@dataclass(frozen=True)
 class EpisodeConfig:
     duration_s: float = _field(60.0, "episode length (s); sets the time limit", (1.0, 3600.0))
     control_hz: float = _field(10.0, "control rate (Hz)", (1.0, 50.0))
@@ -133,6 +157,26 @@ class PerceptionConfig:
 
 
 @dataclass(frozen=True)
+class FaultsConfig:
+    """Injected faults of the camera, the perception's timing and the vehicle; all off by default."""
+
+    latency_s: float = _field(
+        0.0, "age of the estimate the policy receives: the perception's processing delay (s)", (0.0, 1.0)
+    )
+    frame_drop_probability: float = _field(0.0, "chance per camera frame that it does not arrive", (0.0, 1.0))
+    blackout_every_s: float = _field(
+        0.0, "mean time between the onsets of camera blackouts (s; exponential gaps; 0 never)", (0.0, 3600.0)
+    )
+    blackout_s: float = _field(0.0, "length of one camera blackout, black or saturated frames (s)", (0.0, 60.0))
+    failed_thruster: int = _field(
+        -1, "thruster that produces no thrust, unknown to the allocation (-1 none, 0-7)", (-1, 7)
+    )
+    current_gust_mps: float = _field(
+        0.0, "peak speed of random current gusts on top of the mean current (m/s)", (0.0, 1.5)
+    )
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = "default"
     diver: DiverConfig = DiverConfig()
@@ -140,8 +184,10 @@ class Scenario:
     water: WaterConfig = WaterConfig()
     current: CurrentConfig = CurrentConfig()
     follow: FollowConfig = FollowConfig()
+    station: StationConfig = StationConfig()
     episode: EpisodeConfig = EpisodeConfig()
     perception: PerceptionConfig = PerceptionConfig()
+    faults: FaultsConfig = FaultsConfig()
 
     def __post_init__(self) -> None:
         _check_consistency(self)
@@ -168,8 +214,10 @@ _SECTIONS: dict[str, type] = {
     "water": WaterConfig,
     "current": CurrentConfig,
     "follow": FollowConfig,
+    "station": StationConfig,
     "episode": EpisodeConfig,
     "perception": PerceptionConfig,
+    "faults": FaultsConfig,
 }
 
 
@@ -278,6 +326,22 @@ def _check_consistency(s: Scenario) -> None:
         raise ValueError(
             f"camera.rate_hz ({s.camera.rate_hz:g}) must divide episode.control_hz ({s.episode.control_hz:g})"
         )
+    if abs(s.station.vertical_offset_m) >= s.station.distance_m:
+        raise ValueError(
+            f"station.vertical_offset_m ({s.station.vertical_offset_m:g}) must be smaller in size than "
+            f"station.distance_m ({s.station.distance_m:g}): the offset is one leg of the distance"
+        )
+    faults = s.faults
+    if (faults.blackout_s > 0.0) != (faults.blackout_every_s > 0.0):
+        raise ValueError(
+            f"faults.blackout_s ({faults.blackout_s:g}) and faults.blackout_every_s ({faults.blackout_every_s:g}) "
+            "must both be 0 (no blackouts) or both be positive"
+        )
+    if faults.blackout_s > 0.0 and faults.blackout_every_s <= faults.blackout_s:
+        raise ValueError(
+            f"faults.blackout_every_s ({faults.blackout_every_s:g}), the mean time from one blackout's onset to "
+            f"the next, must be longer than faults.blackout_s ({faults.blackout_s:g})"
+        )
 
 
 #: The paper's range bands (Wang et al. 2026, §4), (low, high) in metres of the true
@@ -298,6 +362,8 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
                "water.light_level": 0.5, "water.blur_sigma_px": 1.0, "water.marine_snow": 1.0,
                "water.noise_std": 0.03},
     "current": {"current.speed_mps": 0.4, "current.variation_mps": 0.15, "current.variation_period_s": 45.0},
+    # StationKeep-v0's reference: a light tidal flow (its diver's behaviours are station.behaviours in any preset).
+    "station": {"current.speed_mps": 0.15, "current.variation_mps": 0.05, "current.variation_period_s": 60.0},
 }
 PRESET_NAMES: tuple[str, ...] = tuple(_PRESET_OVERRIDES)
 

@@ -58,6 +58,14 @@ class DiverEstimate(NamedTuple):
 
 
 class PerceptionMode(Protocol):
+    """What the env calls: :meth:`reset` per episode and :meth:`update` per camera frame.
+
+    A mode that keeps a clock (a filter, a temporal lifter) may also have
+    ``no_frame(world)``, which the env calls for a camera frame that gives it nothing (the
+    ``faults.*`` keys: a dropped frame, or a blackout for a mode that reads no pixels), so
+    that time moves on in it without a measurement.
+    """
+
     name: str
     #: Whether :meth:`update` needs the rendered onboard frame.
     needs_frame: bool
@@ -263,6 +271,13 @@ class SyntheticPerception:
         self.last_step = step
         return _world_filter_estimate(world, step.filtered, self._hold)
 
+    def no_frame(self, world: World) -> None:
+        """A camera frame that gave nothing (dropped, or dark): lifter and filter move on without a detection."""
+        if self.pipeline is None:
+            raise RuntimeError("SyntheticPerception.no_frame() before reset(): call reset(world, rng) first")
+        camera = world.camera_pose_world()
+        self.last_step = self.pipeline.push(None, self._period, camera_pose=(camera.rotation, camera.translation))
+
 
 class NoisePerception:
     """The true pose corrupted by a :class:`~diverfollow.perception.error_model.PerceptionErrorModel`.
@@ -429,6 +444,13 @@ class FullPerception:
         if self.stage_timings:
             self.frame_info["stage_ms"] = dict(step.stage_ms)
         return _world_filter_estimate(world, step.pipeline.filtered, self._hold)
+
+    def no_frame(self, world: World) -> None:
+        """A camera frame that did not arrive: the tracker keeps its box, lifter and filter move on without one."""
+        if self.full is None:
+            raise RuntimeError("FullPerception.no_frame() before reset(): call reset(world, rng) first")
+        camera = world.camera_pose_world()
+        self.full.no_frame(self._period, camera_pose=(camera.rotation, camera.translation))
 
 
 def make_perception(mode: str) -> PerceptionMode:

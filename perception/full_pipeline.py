@@ -290,6 +290,15 @@ class FullPipeline:
         }
         return FullStep(step, box, source, detection, found, state.value, stage_ms)
 
+    def no_frame(self, dt: float, camera_pose: tuple[FloatArray, FloatArray] | None = None) -> PipelineStep:
+        """A camera frame that did not arrive: the tracker keeps its state; lifter and filter see no detection.
+
+        It counts as a frame without a detection (towards the new track after
+        :data:`RESTART_AFTER_FRAMES`). Arguments as :meth:`push`.
+        """
+        self._frames_without_detection += 1
+        return self.pipeline.push(None, dt, camera_pose=camera_pose)
+
 
 def make_detector(
     weights: str | Path | None = None,

@@ -203,13 +203,20 @@ class Hydrodynamics:
     implicitfast) reproduces Fossen's acceleration exactly; RK4 would hold the applied
     wrench over its stages.
 
+    A failed thruster (``failed_thruster``, the scenario's ``faults.failed_thruster``)
+    produces no thrust in :meth:`step`: its column of the thrust-to-wrench map is zero,
+    while the allocation, which does not know, still commands it.
+
     Attributes:
         params: the vehicle's parameters.
         allocation: the :class:`ThrusterAllocation` of ``params`` that :meth:`step` uses.
         body_id: the AUV body's id in the model.
+        failed_thruster: index (0–7) of the thruster that produces nothing in :meth:`step`, or −1.
     """
 
-    def __init__(self, params: AUVParams, model: mujoco.MjModel, body_name: str = "auv") -> None:
+    def __init__(
+        self, params: AUVParams, model: mujoco.MjModel, body_name: str = "auv", failed_thruster: int = -1
+    ) -> None:
         body_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body_name)
         if body_id < 0:
             raise ValueError(f"the MuJoCo model has no body named {body_name!r}; build it with auv_body_xml()")
@@ -239,6 +246,17 @@ class Hydrodynamics:
             )
         self.params = params
         self.allocation = ThrusterAllocation(params)
+        n_thrusters = self.allocation.matrix.shape[1]
+        if isinstance(failed_thruster, bool) or failed_thruster not in range(-1, n_thrusters):
+            raise ValueError(
+                f"failed_thruster must be -1 (none) or a thruster index 0-{n_thrusters - 1}, got {failed_thruster!r}"
+            )
+        self.failed_thruster = int(failed_thruster)
+        # What the thrusts really produce: the allocation's map, less a failed thruster's column.
+        self._thrust_matrix = self.allocation.matrix
+        if self.failed_thruster >= 0:
+            self._thrust_matrix = self.allocation.matrix.copy()
+            self._thrust_matrix[:, self.failed_thruster] = 0.0
         self.body_id = int(body_id)
         self._model = model
         self._qpos_adr = int(model.jnt_qposadr[joint])
@@ -265,9 +283,13 @@ class Hydrodynamics:
     def last_thrusts(self) -> FloatArray:
         """The thrusts (8,) in N of the last substep of the last :meth:`step` (zeros before the first).
 
-        Order of ``thruster_0`` … ``thruster_7``; positive is forward thrust. A copy.
+        Order of ``thruster_0`` … ``thruster_7``; positive is forward thrust; a failed
+        thruster's is 0 (what it produced, not what the allocation asked of it). A copy.
         """
-        return self._work[0].copy()
+        thrusts = self._work[0].copy()
+        if self.failed_thruster >= 0:
+            thrusts[self.failed_thruster] = 0.0
+        return thrusts
 
     def _bind(self, data: mujoco.MjData) -> None:
         """Take views of ``data``'s free-joint state and of the AUV's ``xfrc_applied`` row."""
@@ -298,11 +320,11 @@ class Hydrodynamics:
         return np.array(_attitude_hold_torque(qpos, qvel, self._gains))
 
     def thrusts(self, data: mujoco.MjData, command: FloatArray) -> FloatArray:
-        """The thrusts (8,) in N that :meth:`step` would apply for ``command`` (4,) at the state in ``data``.
+        """The thrusts (8,) in N that :meth:`step` would command for ``command`` (4,) at the state in ``data``.
 
         ``self.allocation.allocate(command, self.attitude_torque(data))``: attitude hold
         first, pilot command scaled into the headroom left (see
-        :meth:`ThrusterAllocation.allocate`).
+        :meth:`ThrusterAllocation.allocate`). A failed thruster is commanded all the same.
         """
         return self.allocation.allocate(self._command(command), self.attitude_torque(data))
 
@@ -349,7 +371,8 @@ class Hydrodynamics:
         The loop runs compiled and calls MuJoCo's C ``mj_step`` directly (where that cannot
         be built, the same loop runs in Python, with a warning: see the module docstring);
         either way the result is bit for bit that of the Python loop ``t = thrusts(data,
-        command); apply(data, allocation.wrench(t), ...); mujoco.mj_step(model, data)``.
+        command); apply(data, allocation.wrench(t), ...); mujoco.mj_step(model, data)``
+        (with a failed thruster, ``t`` has 0 in its place before the wrench).
 
         Raises:
             ValueError: ``command`` is not four finite numbers, or ``model`` is not this one's.
@@ -381,7 +404,7 @@ class Hydrodynamics:
             self._hold,
             self._gains,
             a.unit_thrusts,
-            a.matrix,
+            self._thrust_matrix,
             a.max_wrench,
             a.forward_limit_n,
             a.reverse_limit_n,

@@ -30,6 +30,7 @@ from diverfollow.world.auv import Hydrodynamics
 from diverfollow.world.auv_model import auv_body_xml, auv_default_classes_xml
 from diverfollow.world.auv_params import AUVParams
 from diverfollow.world.diver import DiverAppearance, DiverBody, DiverKinematics
+from diverfollow.world.faults import CurrentGusts
 from diverfollow.world.motion import DiverMotion, MotionConfig
 
 ONBOARD_CAMERA = "onboard"
@@ -81,6 +82,7 @@ class _GroundTruth(NamedTuple):
     """Everything the accessors report about the current state, computed once per step."""
 
     current_world: FloatArray
+    current_gust_world: FloatArray
     auv: Pose
     auv_velocity_body: FloatArray
     auv_angular_velocity_body: FloatArray
@@ -129,7 +131,9 @@ class World:
         self.data = mujoco.MjData(self.model)
         self.physics_model = mujoco.MjModel.from_xml_string(self._physics_xml())
         self.physics_data = mujoco.MjData(self.physics_model)
-        self.hydro = Hydrodynamics(auv_params, self.physics_model, "auv")
+        self.hydro = Hydrodynamics(
+            auv_params, self.physics_model, "auv", failed_thruster=scenario.faults.failed_thruster
+        )
         for model in (self.model, self.physics_model):
             if model.jnt_qposadr[model.joint("auv_root").id] != 0:
                 raise RuntimeError("the AUV's free joint must come first in every world model")
@@ -150,6 +154,7 @@ class World:
         self.time = 0.0
         self.motion: DiverMotion | None = None
         self._current_phase = np.zeros(2)
+        self._gusts = CurrentGusts(scenario.faults.current_gust_mps)
         self._drift = np.zeros(3)
         self._truth: _GroundTruth | None = None
 
@@ -258,6 +263,8 @@ class World:
         qpos = self.motion.reset(np.array([0.0, 0.0, -depth]), heading)
         self._drift[:] = 0.0
         self._current_phase = rng.uniform(0.0, 2.0 * math.pi, size=2)
+        # A child generator: the gusts' draws leave this rng's stream as it was.
+        self._gusts.reset(rng.spawn(1)[0] if self._gusts.enabled else None)
         self._set_diver(qpos)
 
         mujoco.mj_resetData(self.model, self.data)
@@ -295,6 +302,7 @@ class World:
         self._copy_mirror_geometry()
         self.model.geom_rgba[self._mirror_geoms] = diver.model.geom_rgba
         self._drift[:] = 0.0
+        self._gusts.reset(None)
         self.time = 0.0
         mujoco.mj_resetData(self.model, self.data)
         mujoco.mj_resetData(self.physics_model, self.physics_data)
@@ -338,8 +346,12 @@ class World:
         return np.array([along * ax - across * ay, along * ay + across * ax, 0.0])
 
     def current_world(self) -> FloatArray:
-        """Water current (m/s, world frame) now."""
+        """Water current (m/s, world frame) now: the mean current with its slow variation, plus any gust."""
         return self._state().current_world
+
+    def current_gust_world(self) -> FloatArray:
+        """The gust part of :meth:`current_world` now (m/s, world frame; zeros without ``faults.current_gust_mps``)."""
+        return self._state().current_gust_world
 
     def step(self, command: FloatArray) -> None:
         """Apply the normalised body command (surge, sway, heave, yaw) for one control period."""
@@ -368,8 +380,11 @@ class World:
         R_auv = self.data.xmat[self._auv_body].reshape(3, 3).copy()
         velocity = self.physics_data.qvel
         v_world, w_body = velocity[0:3].copy(), velocity[3:6].copy()
+        gust = self._gusts.velocity(self.time)
+        current = self._current_at(self.time)
         self._truth = _GroundTruth(
-            self._current_at(self.time),
+            current + gust if self._gusts.enabled else current,
+            gust,
             Pose(R_auv, self.data.xpos[self._auv_body].copy()),
             v_world @ R_auv,
             w_body,
