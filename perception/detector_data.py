@@ -1,6 +1,8 @@
 """Rendered, exactly labelled onboard frames of the diver, for training the 2D keypoint detector.
 
-Each frame is drawn from ``(seed, index)`` alone (:func:`frame_generator`), so shards can be
+Each frame is drawn from ``(seed, index)`` alone (:func:`frame_generator`) and the dataset's
+scene limits (:class:`~diverfollow.perception.detector_scenes.SceneLimits`: a fixed water, the
+suits, behaviours and body heights allowed), so shards can be
 made in any order, on any number of machines, and a run resumes where it stopped. A
 frame's scene (:mod:`diverfollow.perception.detector_scenes`) poses a fresh diver from the
 motion library and places the onboard camera directly (``World.show_still``); it is then
@@ -56,7 +58,9 @@ from diverfollow.io import write_atomic, write_json
 from diverfollow.perception.detector_scenes import (
     CAMERA_CLEARANCE_M,
     CATEGORIES,
+    RANDOM_WATER,
     SceneDraw,
+    SceneLimits,
     config_bounds,
     draw_scene,
     spine_in_camera,
@@ -111,6 +115,9 @@ class DatasetSpec:
         shard_size: frames per shard file (the last shard may hold fewer).
         width, height: image size (px); the vertical field of view stays the scenario's.
         range_min_m, range_max_m: camera-to-Spine range (m), drawn log-uniformly between them.
+        water, suits, behaviours, height_range_m: the scene limits (:class:`SceneLimits`, which
+            validates them): ``"random"`` or a preset's water; the suit colours and behaviours
+            drawn from (empty: all); the body heights (m; ``None``: the config's bounds).
     """
 
     seed: int = 0
@@ -120,6 +127,10 @@ class DatasetSpec:
     height: int = 480
     range_min_m: float = 1.5
     range_max_m: float = 14.0
+    water: str = RANDOM_WATER
+    suits: tuple[str, ...] = ()
+    behaviours: tuple[str, ...] = ()
+    height_range_m: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         for name in ("seed", "frames", "shard_size", "width", "height"):
@@ -143,6 +154,15 @@ class DatasetSpec:
             raise ValueError(
                 f"--range-min-m and --range-max-m must satisfy 1 <= min < max <= 50 m, got {near!r} and {far!r}"
             )
+        _ = self.limits
+
+    @property
+    def limits(self) -> SceneLimits:
+        """The scene limits of this dataset (validated)."""
+        heights = (
+            None if self.height_range_m is None else (float(self.height_range_m[0]), float(self.height_range_m[1]))
+        )
+        return SceneLimits(self.water, tuple(self.suits), tuple(self.behaviours), heights)
 
     @property
     def shards(self) -> int:
@@ -153,17 +173,20 @@ class DatasetSpec:
         return range(shard * self.shard_size, min((shard + 1) * self.shard_size, self.frames))
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The spec as plain JSON values (tuples as lists), as the manifest's ``options`` holds it."""
+        return {
+            key: list(value) if isinstance(value, tuple) else value for key, value in dataclasses.asdict(self).items()
+        }
 
 
 def shard_path(out: Path, shard: int) -> Path:
     return out / f"shard_{shard:05d}.npz"
 
 
-def frame_generator(seed: int, index: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
-    """The three independent streams of frame ``index`` of dataset ``seed``: scene, body and motion, image."""
-    scene, body, image = np.random.SeedSequence([seed, index]).spawn(3)
-    return np.random.default_rng(scene), np.random.default_rng(body), np.random.default_rng(image)
+def frame_generator(seed: int, index: int) -> tuple[np.random.Generator, ...]:
+    """The four independent streams of frame ``index`` of dataset ``seed``: scene, body and motion, image, and
+    the restricted categories' choices (:class:`SceneLimits`; the first three are as before it existed)."""
+    return tuple(np.random.default_rng(child) for child in np.random.SeedSequence([seed, index]).spawn(4))
 
 
 def tight_box(mask: NDArray[np.bool_]) -> NDArray[np.float64]:
@@ -186,6 +209,7 @@ class DetectorFrameRenderer:
         from diverfollow.rendering import SceneRenderer
 
         self.spec = spec
+        self._limits = spec.limits
         self.scenario: Scenario = make_scenario("default", {"camera.width": spec.width, "camera.height": spec.height})
         self.world = World(self.scenario)
         self.intrinsics = self.world.intrinsics
@@ -230,9 +254,10 @@ class DetectorFrameRenderer:
 
     def render(self, index: int) -> DetectorFrame:
         """Frame ``index`` of the dataset with its labels."""
-        scene_rng, body_rng, image_rng = frame_generator(self.spec.seed, index)
+        scene_rng, body_rng, image_rng, choice_rng = frame_generator(self.spec.seed, index)
         spec = self.spec
-        draw = draw_scene(scene_rng, self.intrinsics, (spec.range_min_m, spec.range_max_m), self.scenario)
+        draw = draw_scene(scene_rng, self.intrinsics, (spec.range_min_m, spec.range_max_m), self.scenario,
+                          self._limits, choice_rng)  # fmt: skip
         diver, camera = self._posed_diver(draw, body_rng)
         self.world.show_still(diver, camera)
 
@@ -308,6 +333,10 @@ def manifest_for(spec: DatasetSpec, command: str) -> dict[str, Any]:
     }
 
 
+#: The DatasetSpec fields that came with the scene limits (absent from older manifests).
+_LIMIT_FIELDS = ("water", "suits", "behaviours", "height_range_m")
+
+
 def check_resumable(out: Path, spec: DatasetSpec) -> None:
     """Raise ``ValueError`` if ``out`` holds a dataset made with other options, or shards without a manifest."""
     manifest_path = out / MANIFEST
@@ -322,6 +351,9 @@ def check_resumable(out: Path, spec: DatasetSpec) -> None:
     except (OSError, ValueError, KeyError, TypeError) as error:
         raise ValueError(f"--out {str(out)!r}: {MANIFEST} is unreadable ({error}); use a new folder") from None
     ours = spec.to_dict()
+    # A manifest written before the scene limits existed has none: the defaults are what it drew.
+    defaults = DatasetSpec().to_dict()
+    theirs = {**{key: defaults[key] for key in _LIMIT_FIELDS}, **theirs}
     differences = [
         f"{key} {ours[key]!r} here, {theirs.get(key)!r} there" for key in ours if theirs.get(key) != ours[key]
     ]

@@ -28,6 +28,16 @@ Distributions (all from one ``numpy.random.Generator``):
   hi − (hi − lo)·u² (dim light is the severe end); vignetting uniform;
 - diver depth uniform in [diver.depth_min_m, diver.depth_max_m] of the default scenario,
   moved as needed to keep the camera between 1 m below the surface and 1 m above the seafloor.
+
+Held-out sets (:class:`SceneLimits`): a dataset may fix the water to a scenario preset's
+``water`` section (``medium``: nominal water, ``turbid``) and restrict the suits, the
+behaviours and the body heights it draws, so that a training set can leave out what a
+held-out set shows. A limit never moves the other fields' draws: every value is still drawn
+from the scene stream in the same order (a fixed water still draws its seven values and
+discards them; a height range is the same one uniform draw between other bounds), and a
+restricted suit or behaviour is drawn from its own stream (``choice_rng``), uniform over the
+allowed names. So frame i depends on (seed, limits, i) alone, and without limits every
+frame is the one drawn before limits existed.
 """
 
 from __future__ import annotations
@@ -40,7 +50,16 @@ from typing import Any
 import numpy as np
 
 from diverfollow.camera import CameraIntrinsics, normalise_pixels
-from diverfollow.config import JERLOV_TYPE_NAMES, SUIT_COLOURS, CameraConfig, DiverConfig, Scenario, WaterConfig
+from diverfollow.config import (
+    JERLOV_TYPE_NAMES,
+    PRESET_NAMES,
+    SUIT_COLOURS,
+    CameraConfig,
+    DiverConfig,
+    Scenario,
+    WaterConfig,
+    make_scenario,
+)
 from diverfollow.world.motion import BEHAVIOURS, SPEED_RANGE_MPS
 
 #: The longest time (s) the motion library runs before a frame is taken.
@@ -69,6 +88,89 @@ def config_bounds(section: type, name: str) -> tuple[float, float]:
             low, high = f.metadata["bounds"]
             return float(low), float(high)
     raise KeyError(f"{section.__name__} has no bounded field {name!r}")
+
+
+#: ``SceneLimits.water`` that draws every water type and degradation (the default).
+RANDOM_WATER = "random"
+#: The water keys a scene draws (``WaterConfig`` fields; the seafloor is the scenario's).
+DRAWN_WATER_KEYS = (
+    "jerlov_type",
+    "turbidity",
+    "light_level",
+    "noise_std",
+    "blur_sigma_px",
+    "marine_snow",
+    "vignetting",
+)
+
+
+@dataclass(frozen=True)
+class SceneLimits:
+    """What a dataset's scenes may show: the default draws everything the scenarios allow.
+
+    Attributes:
+        water: ``"random"`` (every water type and degradation, drawn per frame) or a scenario
+            preset's name, whose ``water`` section every frame then shows (``medium``: the
+            nominal water, ``turbid``).
+        suits: the suit colours to draw from (names of ``SUIT_COLOURS``); empty: all.
+        behaviours: the behaviours to draw from (names of ``BEHAVIOURS``); empty: all.
+        height_range_m: (low, high) body heights to draw from (m), inside ``diver.height_m``'s
+            bounds; ``None``: those bounds.
+
+    Raises:
+        ValueError: a value outside its choices or bounds, named as the CLI flag.
+    """
+
+    water: str = RANDOM_WATER
+    suits: tuple[str, ...] = ()
+    behaviours: tuple[str, ...] = ()
+    height_range_m: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.water != RANDOM_WATER and self.water not in PRESET_NAMES:
+            raise ValueError(
+                f"--water must be {RANDOM_WATER} or a scenario preset from {{{', '.join(PRESET_NAMES)}}}, "
+                f"got {self.water!r}"
+            )
+        for flag, names, choices in (("--suits", self.suits, tuple(SUIT_COLOURS)),
+                                     ("--behaviours", self.behaviours, BEHAVIOURS)):  # fmt: skip
+            unknown = [name for name in names if name not in choices]
+            if unknown:
+                raise ValueError(f"{flag} must be names from {{{', '.join(choices)}}}, got {unknown[0]!r}")
+            if len(set(names)) != len(names):
+                raise ValueError(f"{flag} names one twice: {','.join(names)!r}")
+        if self.height_range_m is not None:
+            low, high = self.height_range_m
+            bound_low, bound_high = config_bounds(DiverConfig, "height_m")
+            if not (math.isfinite(low) and math.isfinite(high) and bound_low <= low < high <= bound_high):
+                raise ValueError(
+                    f"--height-range must be lo:hi with {bound_low:g} <= lo < hi <= {bound_high:g} m "
+                    f"(diver.height_m), got {low:g}:{high:g}"
+                )
+
+    @classmethod
+    def parse(cls, water: str, suits: str, behaviours: str, height_range: str) -> SceneLimits:
+        """The limits from the CLI's text: comma-separated names ("" for all) and ``lo:hi`` ("" for all)."""
+        heights: tuple[float, float] | None = None
+        if height_range:
+            parts = height_range.split(":")
+            try:
+                if len(parts) != 2:
+                    raise ValueError
+                heights = (float(parts[0]), float(parts[1]))
+            except ValueError:
+                raise ValueError(
+                    f"--height-range must be lo:hi in metres (e.g. 1.6:1.8), got {height_range!r}"
+                ) from None
+        return cls(water, _names(suits), _names(behaviours), heights)
+
+    def water_config(self) -> WaterConfig | None:
+        """The fixed water section (the preset's), or ``None`` when the water is drawn."""
+        return None if self.water == RANDOM_WATER else make_scenario(self.water).water
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(name.strip() for name in text.split(",")) if text.strip() else ()
 
 
 @dataclass(frozen=True)
@@ -141,26 +243,43 @@ def _mild_to_severe(rng: np.random.Generator, bounds: tuple[float, float]) -> fl
     return low + (high - low) * float(rng.random()) ** 2
 
 
+def _choose(
+    rng: np.random.Generator, choice_rng: np.random.Generator | None, names: tuple[str, ...], allowed: tuple[str, ...]
+) -> str:
+    """A name uniform over ``names`` from ``rng``; with ``allowed``, that draw is made and discarded and the name
+    is drawn uniform over ``allowed`` from ``choice_rng`` instead (so ``rng``'s later draws do not move)."""
+    drawn = names[int(rng.integers(len(names)))]
+    if not allowed:
+        return drawn
+    if choice_rng is None:
+        raise ValueError("draw_scene: restricted suits or behaviours need a choice_rng")
+    return allowed[int(choice_rng.integers(len(allowed)))]
+
+
 def draw_scene(
-    rng: np.random.Generator, intrinsics: CameraIntrinsics, range_m: tuple[float, float], scenario: Scenario
-) -> SceneDraw:
+    rng: np.random.Generator, intrinsics: CameraIntrinsics, range_m: tuple[float, float], scenario: Scenario,
+    limits: SceneLimits = SceneLimits(), choice_rng: np.random.Generator | None = None,
+) -> SceneDraw:  # fmt: skip
     """Draw one frame's scene (see the module docstring for every distribution).
 
     ``range_m`` is the (min, max) camera-to-Spine range (m); ``scenario`` gives the diver's
     depth range and the seafloor (the other ranges are the config's bounds, not its values).
+    ``limits`` restricts the draws (module docstring); restricted suits or behaviours are
+    drawn from ``choice_rng``, which must then be given.
     """
     near, far = range_m
     width, height = intrinsics.width, intrinsics.height
     u = rng.uniform(-OUTSIDE_MARGIN * width - 0.5, (1.0 + OUTSIDE_MARGIN) * width - 0.5)
     v = rng.uniform(-OUTSIDE_MARGIN * height - 0.5, (1.0 + OUTSIDE_MARGIN) * height - 0.5)
     pitch_low, pitch_high = config_bounds(CameraConfig, "mount_pitch_deg")
-    return SceneDraw(
-        behaviour=BEHAVIOURS[int(rng.integers(len(BEHAVIOURS)))],
+    heights = limits.height_range_m or config_bounds(DiverConfig, "height_m")
+    draw = SceneDraw(
+        behaviour=_choose(rng, choice_rng, BEHAVIOURS, limits.behaviours),
         motion_time_s=float(rng.uniform(0.0, MAX_MOTION_S)),
         speed_mps=float(rng.uniform(*SPEED_RANGE_MPS)),
-        height_m=float(rng.uniform(*config_bounds(DiverConfig, "height_m"))),
+        height_m=float(rng.uniform(*heights)),
         height_variation=float(rng.uniform(*config_bounds(DiverConfig, "height_variation"))),
-        suit_colour=CATEGORIES["suit_colour"][int(rng.integers(len(SUIT_COLOURS)))],
+        suit_colour=_choose(rng, choice_rng, CATEGORIES["suit_colour"], limits.suits),
         range_m=float(math.exp(rng.uniform(math.log(near), math.log(far)))),
         spine_u_px=float(u),
         spine_v_px=float(v),
@@ -180,6 +299,10 @@ def draw_scene(
         marine_snow=_mild_to_severe(rng, config_bounds(WaterConfig, "marine_snow")),
         vignetting=float(rng.uniform(*config_bounds(WaterConfig, "vignetting"))),
     )
+    fixed = limits.water_config()
+    if fixed is None:
+        return draw
+    return dataclasses.replace(draw, **{key: getattr(fixed, key) for key in DRAWN_WATER_KEYS})
 
 
 def spine_in_camera(draw: SceneDraw, intrinsics: CameraIntrinsics) -> np.ndarray:

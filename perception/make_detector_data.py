@@ -4,8 +4,16 @@
 
 Writes ``OUT/manifest.json`` and ``OUT/shard_00000.npz``…; a rerun with the same options
 skips the complete shards, so an interrupted run continues where it stopped. Frame i
-depends on (seed, i) alone: held-out sets are other seeds. ``--workers N`` renders whole
-shards in N spawned processes, one OpenGL context each.
+depends on (seed, scene limits, i) alone: held-out sets are other seeds. ``--workers N`` renders
+whole shards in N spawned processes, one OpenGL context each.
+
+Scene limits, for held-out sets (recorded in the manifest; by default everything is drawn):
+``--water medium`` fixes every frame's water to a preset's (``medium`` is nominal water,
+``turbid`` the murky preset); ``--suits``, ``--behaviours`` and ``--height-range lo:hi``
+restrict the draws, so that a training set can leave out what a held-out set shows::
+
+    python -m diverfollow.perception.make_detector_data --out runs/det_heldout_nominal --frames 800 \
+        --seed 2000 --water medium
 """
 
 from __future__ import annotations
@@ -29,6 +37,13 @@ class MakeDetectorDataOptions:
     height: int = option(480, "image height (px)")
     range_min_m: float = option(1.5, "nearest camera-to-diver range (m)")
     range_max_m: float = option(14.0, "farthest camera-to-diver range (m)")
+    water: str = option(
+        "random",
+        "random (every water type and degradation) or a scenario preset's water: medium (nominal), turbid, ...",
+    )
+    suits: str = option("", "comma-separated suit colours to draw from; empty: all")
+    behaviours: str = option("", "comma-separated diver behaviours to draw from; empty: all")
+    height_range: str = option("", "lo:hi body heights to draw from (m); empty: the scenario's bounds")
     workers: int = option(1, "worker processes, each rendering whole shards (the shards do not depend on it)")
     progress: bool = option(True, "show a progress bar")
 
@@ -37,16 +52,19 @@ def main(argv: list[str] | None = None) -> list[int]:
     """Run the command; returns the shards written (one ``error: ...`` line and exit status 1 on bad options)."""
     options = parse_options(MakeDetectorDataOptions, argv, __doc__ or "")
     from diverfollow.perception.detector_data import DatasetSpec, GenerationError, generate
+    from diverfollow.perception.detector_scenes import SceneLimits
     from diverfollow.rendering import RenderingUnavailable
 
     try:
         if not options.out:
             raise ValueError("--out is required: the folder to write the shards to")
-        out = check_output_dir(options.out, "--out")
+        limits = SceneLimits.parse(options.water, options.suits, options.behaviours, options.height_range)
         spec = DatasetSpec(
             seed=options.seed, frames=options.frames, shard_size=options.shard_size, width=options.width,
             height=options.height, range_min_m=options.range_min_m, range_max_m=options.range_max_m,
+            water=limits.water, suits=limits.suits, behaviours=limits.behaviours, height_range_m=limits.height_range_m,
         )  # fmt: skip
+        out = check_output_dir(options.out, "--out")
         arguments = sys.argv[1:] if argv is None else argv
         command = " ".join([command_name(MakeDetectorDataOptions), *arguments])
         return generate(spec, out, command=command, progress=options.progress, workers=options.workers)
