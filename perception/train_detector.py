@@ -16,8 +16,9 @@ The recipe:
    order, augmentation) comes from ``--seed``: epoch e's order and augmentation from
    ``SeedSequence([seed, 3, e])`` alone, so a resumed run repeats an uninterrupted one bit
    for bit.
-3. **Validation** each epoch through the frame-level path the env uses
-   (:class:`~diverfollow.perception.keypoint_detector.TorchKeypointDetector.detect_batch` on
+3. **Validation** each epoch through the frame-level path the env uses, shared with the
+   held-out evaluation command (:mod:`~diverfollow.perception.detector_eval`;
+   :class:`~diverfollow.perception.keypoint_detector.TorchKeypointDetector.detect_batch` on
    the full frame, crop cut around the true diver box grown by ``--val-box-expand`` as a
    tracker's box would be): PCK@0.05 of the box diagonal over the visible joints (a joint
    reported missing counts as a miss), the mean pixel error of the found visible joints and
@@ -43,19 +44,21 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 
 from diverfollow.cli import error_exit, option, parse_integers, parse_options
-from diverfollow.config import RANGE_BANDS_M
 from diverfollow.io import OutputPathError, check_output_file, write_atomic
 from diverfollow.perception.detector_card import detector_card
-from diverfollow.perception.detector_dataset import (
-    Augmentation,
-    DatasetError,
-    KeypointCrops,
-    ShardReader,
-    usable_for_keypoints,
-    visible_joints,
+from diverfollow.perception.detector_dataset import Augmentation, KeypointCrops, ShardReader
+from diverfollow.perception.detector_eval import (
+    BANDS,
+    DEFAULT_BOX_EXPAND,
+    PCK_FRACTION,
+    BandResult,
+    band_of,
+    band_results,
+    detect_dataset,
+    expand_box,
+    pck_hits,
 )
 from diverfollow.perception.detector_net import HeatmapNet, normalise_crops
 from diverfollow.perception.detector_weights import (
@@ -71,10 +74,14 @@ from diverfollow.perception.lifter_card import describe_device
 from diverfollow.perception.lifter_weights import WeightsFileError, read_weights
 
 __all__ = [
+    "BANDS",
+    "PCK_FRACTION",
     "BandResult",
     "EpochRecord",
     "TrainDetectorOptions",
     "TrainResult",
+    "band_of",
+    "expand_box",
     "main",
     "pck_hits",
     "read_checkpoint",
@@ -87,9 +94,6 @@ CHECKPOINT_FORMAT = "diverfollow.detector-checkpoint/1"
 CHECKPOINT_FIELDS = ("options", "epoch", "model_config", "state_dict", "optimiser", "scheduler", "history")
 #: Options that may differ between a checkpoint's run and the run resuming it (they change no result).
 RESUMABLE_CHANGES = ("resume", "minutes", "threads", "quiet", "checkpoint")
-#: PCK threshold as a fraction of the person box's diagonal (the issue's metric).
-PCK_FRACTION = 0.05
-BANDS = ("close", "medium", "long", "all")
 
 
 @dataclass
@@ -134,7 +138,9 @@ class TrainDetectorOptions:
     store_size: int = option(160, "side (px) of the region kept in memory per training frame")
     max_train_frames: int = option(0, "read at most this many training frames (the first); 0: all")
     max_val_frames: int = option(0, "read at most this many validation frames (the first); 0: all")
-    val_box_expand: float = option(1.1, "validation box: the true box's sides scaled by this about its centre")
+    val_box_expand: float = option(
+        DEFAULT_BOX_EXPAND, "validation box: the true box's sides scaled by this about its centre"
+    )
     min_confidence: float = option(DEFAULT_MIN_CONFIDENCE, "heatmap peak below which a joint is missing")
     seed: int = option(0, "seed of every random draw (initialisation, sample order, augmentation)")
     threads: int = option(0, "torch CPU threads; 0: torch's default")
@@ -206,22 +212,6 @@ class TrainDetectorOptions:
         )  # fmt: skip
 
 
-class BandResult(NamedTuple):
-    """Validation figures of one range band.
-
-    frames: validation frames in the band; joints: visible joints among them.
-    pck: share of visible joints found within 0.05 × the box diagonal (missing ones count as misses).
-    mean_px: mean pixel error of the visible joints found (not missing).
-    missing_rate: share of visible joints reported missing (confidence below the threshold).
-    """
-
-    frames: int
-    joints: int
-    pck: float
-    mean_px: float
-    missing_rate: float
-
-
 class EpochRecord(NamedTuple):
     """One epoch: ``seconds`` its whole wall time, ``train_seconds`` its training loop's (s)."""
 
@@ -252,94 +242,22 @@ class TrainResult(NamedTuple):
 
 
 # --------------------------------------------------------------------------- validation
-def pck_hits(
-    predicted_px: NDArray[np.floating], true_px: NDArray[np.floating], visible: NDArray[np.bool_],
-    missing: NDArray[np.bool_], box_px: NDArray[np.floating], fraction: float = PCK_FRACTION,
-) -> NDArray[np.bool_]:  # fmt: skip
-    """Per-joint PCK hits: visible, not missing, and within ``fraction`` × the box diagonal of the truth.
-
-    Args:
-        predicted_px, true_px: (N, 16, 2) joints (px).
-        visible: (N, 16) the joints that count (the others are never hits).
-        missing: (N, 16) joints the detector reported missing (never hits).
-        box_px: (N, 4) the true person boxes (x0, y0, x1, y1), px.
-        fraction: the threshold as a share of the box diagonal (0.05: PCK@0.05).
-
-    Returns:
-        (N, 16) bool; PCK = hits.sum() / visible.sum().
-    """
-    box = np.asarray(box_px, dtype=np.float64)
-    diagonal = np.hypot(box[:, 2] - box[:, 0], box[:, 3] - box[:, 1])
-    error = np.linalg.norm(np.asarray(predicted_px, np.float64) - np.asarray(true_px, np.float64), axis=-1)
-    return np.asarray(visible, bool) & ~np.asarray(missing, bool) & (error <= fraction * diagonal[:, None])
-
-
-def expand_box(box_px: NDArray[np.floating], factor: float) -> NDArray[np.float64]:
-    """``box_px`` (…, 4) with its width and height scaled by ``factor`` about its centre."""
-    box = np.asarray(box_px, dtype=np.float64)
-    centre, half = 0.5 * (box[..., :2] + box[..., 2:]), 0.5 * factor * (box[..., 2:] - box[..., :2])
-    return np.concatenate([centre - half, centre + half], axis=-1)
-
-
-def band_of(range_m: NDArray[np.floating]) -> NDArray[np.str_]:
-    """The eval's range band of each range (``RANGE_BANDS_M``), "" outside every band."""
-    ranges = np.asarray(range_m, dtype=np.float64)
-    names = np.full(ranges.shape, "", dtype=object)
-    for name, (low, high) in RANGE_BANDS_M.items():
-        names[(ranges >= low) & (ranges <= high)] = name
-    return names.astype(str)
-
-
 def validate(
     model: HeatmapNet, reader: ShardReader, *, sigma: float, min_confidence: float, box_expand: float,
     batch_size: int = 32,
 ) -> dict[str, BandResult]:  # fmt: skip
-    """The detector's figures per range band on ``reader``'s usable frames, through ``detect_batch`` (module doc)."""
+    """The detector's figures per range band on ``reader``'s usable frames, through ``detect_batch`` (module doc).
+
+    The path is :mod:`~diverfollow.perception.detector_eval`'s, which the held-out evaluation
+    command shares: the figures here are the ones it reports for the same weights and data.
+    """
     was_training = model.training
     detector = TorchKeypointDetector(model, sigma=sigma, min_confidence=min_confidence)
-    hits, visible, missing, errors, ranges = [], [], [], [], []
-
-    def run(chunk: list[Any]) -> None:
-        boxes = [expand_box(f.box_px, box_expand) for f in chunk]
-        for frame, found in zip(chunk, detector.detect_batch([f.image for f in chunk], boxes), strict=True):
-            seen = visible_joints(frame.in_image, frame.occluded)
-            hit = pck_hits(found.keypoints_px[None], frame.joints_px[None], seen[None], found.missing[None],
-                           frame.box_px[None])[0]  # fmt: skip
-            hits.append(hit)
-            visible.append(seen)
-            missing.append(found.missing & seen)
-            errors.append(np.where(seen & ~found.missing, np.linalg.norm(found.keypoints_px - frame.joints_px, axis=-1),
-                                   np.nan))  # fmt: skip
-            ranges.append(frame.range_m)
-
     try:
-        chunk: list[Any] = []
-        for frame in reader.frames():
-            if usable_for_keypoints(frame.box_px, frame.in_image, frame.occluded, frame.range_m,
-                                    frame.visibility_range_m):  # fmt: skip
-                chunk.append(frame)
-            if len(chunk) == batch_size:
-                run(chunk)
-                chunk = []
-        if chunk:
-            run(chunk)
+        detections = detect_dataset(detector, reader, box_expand=box_expand, batch_size=batch_size)
     finally:
         model.train(was_training)
-    if not hits:
-        raise DatasetError(f"dataset {str(reader.folder)!r}: no validation frame is usable (a diver box, "
-                           "enough visible joints, within the visibility range)")  # fmt: skip
-    hit, seen, miss, error = np.stack(hits), np.stack(visible), np.stack(missing), np.stack(errors)
-    bands = band_of(np.asarray(ranges))
-    results = {}
-    for band in BANDS:
-        rows = np.ones(len(bands), bool) if band == "all" else bands == band
-        joints = int(seen[rows].sum())
-        found = error[rows][np.isfinite(error[rows])]
-        results[band] = BandResult(
-            int(rows.sum()), joints, float(hit[rows].sum() / joints) if joints else math.nan,
-            float(found.mean()) if found.size else math.nan, float(miss[rows].sum() / joints) if joints else math.nan,
-        )  # fmt: skip
-    return results
+    return band_results(detections, PCK_FRACTION)
 
 
 # --------------------------------------------------------------------------- training
