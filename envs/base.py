@@ -23,6 +23,7 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
 from diverfollow.config import Scenario, make_scenario, with_overrides
+from diverfollow.envs.faults import PerceptionFaults, dark_frame
 from diverfollow.envs.observation import (
     OBSERVATION_FIELDS,
     OBSERVATION_HIGH,
@@ -118,6 +119,7 @@ class DiverEnv(gym.Env[np.ndarray, np.ndarray], Generic[TruthT]):
         self._image_rng = np.random.default_rng(0)
         self._perceived_frame: np.ndarray | None = None
         self._render_ms = 0.0
+        self._faults = PerceptionFaults(self.scenario.faults)
 
     @property
     def lost_timeout_s(self) -> float:
@@ -133,18 +135,23 @@ class DiverEnv(gym.Env[np.ndarray, np.ndarray], Generic[TruthT]):
                 f"{', '.join(RESET_OPTIONS) or 'none'} (episode settings are scenario keys, set at gymnasium.make)"
             )
         super().reset(seed=seed)
-        world_seed, perception_seed, image_seed = np.random.SeedSequence(int(self.np_random.integers(2**63))).spawn(3)
+        # The fault stream is the last child, so the others are those of a spawn(3), as before faults.
+        seeds = np.random.SeedSequence(int(self.np_random.integers(2**63))).spawn(4)
+        world_seed, perception_seed, image_seed, fault_seed = seeds
         self._image_rng = np.random.default_rng(image_seed)
         self.world.reset(np.random.default_rng(world_seed))
         self.perception.reset(self.world, np.random.default_rng(perception_seed))
+        self._faults.reset(np.random.default_rng(fault_seed), self.world.time)
         self._steps = 0
         self._last_finite, self._last_finite_time = None, self.world.time
         self._perceived_frame = None
         estimate, nonfinite = self._perceive()
+        estimate = self._faults.deliver(estimate, self.world.time)
         truth = self._truth()
         info = self._info(estimate, truth, {}, False, None)
         info["camera_frame"] = True
         info["estimate_nonfinite"] = nonfinite
+        info["faults"] = self._faults.step_info(self.world)
         self._add_perception_info(info)
         return self._get_obs(estimate), info
 
@@ -160,6 +167,7 @@ class DiverEnv(gym.Env[np.ndarray, np.ndarray], Generic[TruthT]):
             estimate, nonfinite = self._perceive()
         else:
             estimate = self._estimate = self._estimate._replace(valid=False, age_s=self._estimate.age_s + self.world.dt)
+        estimate = self._faults.deliver(estimate, self.world.time)  # what the policy has: latency_s old
         observation = self._get_obs(estimate)
         truth = self._truth()
         reward, terms = self._get_rew(truth, command)
@@ -171,6 +179,7 @@ class DiverEnv(gym.Env[np.ndarray, np.ndarray], Generic[TruthT]):
         info["lost"] = lost
         info["camera_frame"] = camera_frame
         info["estimate_nonfinite"] = nonfinite
+        info["faults"] = self._faults.step_info(self.world)
         self._add_perception_info(info)
         return observation, reward, terminated, truncated, info
 
@@ -236,9 +245,14 @@ class DiverEnv(gym.Env[np.ndarray, np.ndarray], Generic[TruthT]):
             a = np.where(np.isfinite(a), a, 0.0)
         return np.minimum(np.maximum(a, -1.0), 1.0), not finite
 
-    def _frame_for_perception(self) -> np.ndarray | None:
+    def _frame_for_perception(self, dark: str | None = None) -> np.ndarray | None:
+        """The onboard frame for a mode that reads pixels; ``dark`` ("black", "saturated"): a blacked-out one."""
         if not self.perception.needs_frame:
             return None
+        if dark is not None:
+            self._perceived_frame = dark_frame(dark, self.scenario.camera.width, self.scenario.camera.height)
+            self._render_ms = 0.0
+            return self._perceived_frame
         started = time.perf_counter()
         self._perceived_frame = self.render_camera(ONBOARD_CAMERA)
         self._render_ms = 1e3 * (time.perf_counter() - started)
@@ -265,9 +279,15 @@ class DiverEnv(gym.Env[np.ndarray, np.ndarray], Generic[TruthT]):
         The one perception path of every task, run once per camera frame (and at reset):
         the onboard frame, for a mode that needs one, then the mode's update. A non-finite
         answer becomes an invalid estimate: the last finite one, held, with its age counted
-        from that estimate's measurement (or from the reset if there was none).
+        from that estimate's measurement (or from the reset if there was none). The camera's
+        faults (``faults.*``) decide first what becomes of the frame: one that gives the mode
+        nothing (dropped; dark, for a mode that reads no pixels) is not perceived
+        (:meth:`_no_frame`); a dark one is what a mode that reads pixels is given.
         """
-        estimate = self.perception.update(self.world, self._frame_for_perception())
+        frame_fault = self._faults.camera_frame(self.world.time)
+        if frame_fault.sees_nothing(self.perception.needs_frame):
+            return self._no_frame(), False
+        estimate = self.perception.update(self.world, self._frame_for_perception(frame_fault.dark))
         nonfinite = not _is_finite(estimate)
         if nonfinite:
             age = self.world.time - self._last_finite_time
@@ -279,6 +299,21 @@ class DiverEnv(gym.Env[np.ndarray, np.ndarray], Generic[TruthT]):
             self._last_finite, self._last_finite_time = estimate, self.world.time
         self._estimate = estimate
         return estimate, nonfinite
+
+    def _no_frame(self) -> DiverEstimate:
+        """A camera frame that gives the perception nothing: the estimate held, invalid, its age growing.
+
+        As on a step without a camera frame; a mode with a clock is told (``no_frame``), so
+        its lifter and filter move on without a measurement. At reset: no estimate yet.
+        """
+        no_frame = getattr(self.perception, "no_frame", None)
+        if no_frame is not None:
+            no_frame(self.world)
+        if self._steps == 0 or self._estimate is None:
+            self._estimate = DiverEstimate(np.zeros(3), np.eye(3), np.zeros(3), False, 0.0)
+        else:
+            self._estimate = self._estimate._replace(valid=False, age_s=self._estimate.age_s + self.world.dt)
+        return self._estimate
 
     def _get_obs(self, estimate: DiverEstimate) -> np.ndarray:
         v_body, w_body = self.world.auv_velocity_body()

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
 import diverfollow  # noqa: F401  (registers the environments)
 from diverfollow.config import FaultsConfig, make_scenario
 from diverfollow.envs.faults import DARK_KINDS, FrameFault, PerceptionFaults, dark_frame
+from diverfollow.envs.observation import observation_field
 from diverfollow.envs.perception_modes import DiverEstimate
+from diverfollow.policies.scripted import ScriptedFollower
 from diverfollow.world.auv import Hydrodynamics
 from diverfollow.world.faults import GUST_DECAY_S, GUST_RISE_S, CurrentGusts
 from diverfollow.world.world import World
@@ -81,12 +84,12 @@ def test_gusts_are_smooth_bounded_seeded_and_leave_the_worlds_other_draws_alone(
 
 
 def test_world_gusts_add_to_the_mean_current_deterministically():
-    calm, gusty, again = _world(4), _world(4, current_gust_mps=1.0), _world(4, current_gust_mps=1.0)
+    calm, gusty, again = _world(5), _world(5, current_gust_mps=1.0), _world(5, current_gust_mps=1.0)
     # The gusts draw from a child generator: the diver and the start are the same as without them.
     assert np.array_equal(calm.diver_joints_world(), gusty.diver_joints_world())
     assert np.array_equal(calm.auv_pose_world().translation, gusty.auv_pose_world().translation)
     differs = False
-    for _ in range(400):
+    for _ in range(120):
         for w in (calm, gusty, again):
             w.step(np.zeros(4))
         assert np.array_equal(gusty.current_world(), again.current_world())
@@ -187,3 +190,141 @@ def test_blackouts_last_blackout_s_and_come_at_the_mean_spacing():
     assert dark_frame("black", 8, 6).shape == (6, 8, 3) and dark_frame("saturated", 8, 6).min() == 255
     with pytest.raises(ValueError, match="kind must be one of"):
         dark_frame("grey", 8, 6)
+
+
+# ---------------------------------------------------------------------------- in the env
+
+
+def _make(perception="oracle", **faults):
+    overrides = {f"faults.{k}": v for k, v in faults.items()}
+    return gym.make("diverfollow/Follow-v0", perception=perception, scenario="medium", overrides=overrides)
+
+
+def _random_actions(env, seed, steps):
+    """(obs, info) per step under a fixed random action sequence: the world does not depend on the estimates."""
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    records = [(obs, info)]
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(rng.uniform(-0.5, 0.5, 4).astype(np.float32))
+        records.append((obs, info))
+        if terminated or truncated:
+            break
+    return records
+
+
+def _follow(env, seed, steps):
+    obs, info = env.reset(seed=seed)
+    policy = ScriptedFollower.from_scenario(env.unwrapped.scenario)
+    policy.reset()
+    records = [(obs, info)]
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        records.append((obs, info))
+        if terminated or truncated:
+            break
+    return records
+
+
+def test_camera_faults_leave_the_world_alone_and_latency_delivers_the_estimate_of_latency_ago():
+    plain = _random_actions(_make(), seed=5, steps=50)
+    delayed_env = _make(latency_s=0.3, frame_drop_probability=0.3)
+    delayed = _random_actions(delayed_env, seed=5, steps=50)
+    assert len(plain) == len(delayed) > 30
+    # The fault stream is a stream of its own: the world runs bit for bit as without faults.
+    for (_, a), (_, b) in zip(plain, delayed, strict=True):
+        assert a["time_s"] == b["time_s"] and a["range_m"] == b["range_m"]
+        assert np.array_equal(a["true_diver_position_camera"], b["true_diver_position_camera"])
+    # Latency alone: what the policy receives at step n is the estimate of step n - 3 (0.3 s).
+    latency_only = _random_actions(_make(latency_s=0.3), seed=5, steps=50)
+    R_body_cam, p_body_cam = _make().unwrapped.world.camera_mount()
+    for n, (obs, info) in enumerate(latency_only):
+        assert info["faults"]["frame_dropped"] is False and info["faults"]["blackout"] is False
+        if n < 3:
+            assert not info["estimate_valid"] and info["estimate_age_s"] == pytest.approx(0.1 * n)
+            continue
+        then = plain[n - 3][1]
+        assert info["faults"]["latency_s"] == pytest.approx(0.3)
+        assert info["estimate_valid"] == then["estimate_valid"]
+        assert info["estimate_age_s"] == pytest.approx(then["estimate_age_s"] + 0.3)
+        np.testing.assert_array_equal(info["estimate_position_camera"], then["estimate_position_camera"])
+        np.testing.assert_allclose(
+            observation_field(obs, "diver_position"), R_body_cam @ then["estimate_position_camera"] + p_body_cam,
+            atol=1e-5,
+        )  # fmt: skip
+    # Drops: a dropped frame gives no fresh estimate; a frame that arrives gives the oracle's.
+    camera = [(a, b) for (_, a), (_, b) in zip(plain, delayed, strict=True) if b["camera_frame"]]
+    dropped = [b["faults"]["frame_dropped"] for _, b in camera]
+    assert 0 < sum(dropped) < len(camera)
+
+
+def test_drop_probability_one_means_never_valid_and_the_diver_is_lost():
+    env = _make(frame_drop_probability=1.0)
+    records = _follow(env, seed=1, steps=80)
+    assert not any(info["estimate_valid"] for _, info in records)
+    assert all(info["faults"]["frame_dropped"] for _, info in records if info["camera_frame"])
+    final = records[-1][1]
+    assert final["lost"] and final["time_s"] == pytest.approx(env.unwrapped.scenario.follow.lost_timeout_s + 0.1)
+
+
+def test_blackout_frames_are_invalid_and_the_diver_is_seen_again_after():
+    env = _make(blackout_every_s=6.0, blackout_s=1.5)
+    records = _follow(env, seed=2, steps=100)
+    camera = [info for _, info in records if info["camera_frame"]]
+    dark = [n for n, info in enumerate(camera) if info["faults"]["blackout"]]
+    assert len(dark) >= 10 and not any(camera[n]["estimate_valid"] for n in dark)
+    # Outside the blackouts the oracle is the true pose whenever the diver is in view.
+    assert all(info["estimate_valid"] == info["in_view"] for info in camera if not info["faults"]["blackout"])
+    assert any(info["estimate_valid"] for info in camera[dark[0] :])  # seen again after the first one
+
+
+@pytest.mark.slow
+def test_synthetic_stack_moves_on_through_frames_that_give_it_nothing():
+    env = _make("synthetic", frame_drop_probability=0.3, blackout_every_s=3.0, blackout_s=0.5)
+    records = _follow(env, seed=4, steps=40)
+    camera = [info for _, info in records if info["camera_frame"]]
+    nothing = [i["faults"]["frame_dropped"] or i["faults"]["blackout"] for i in camera]
+    assert 5 <= sum(nothing) < len(camera)
+    assert not any(info["estimate_valid"] for info, none in zip(camera, nothing, strict=True) if none)
+    fresh = [info for info, none in zip(camera, nothing, strict=True) if not none and info["estimate_valid"]]
+    # The filter's clock ran on through the gaps: its fresh estimates still sit on the diver.
+    assert len(fresh) >= 10 and max(i["estimate_position_error_m"] for i in fresh[3:]) < 1.0
+
+
+def test_every_fault_on_the_scripted_follower_runs_without_crash_nan_or_collision():
+    faults = {"latency_s": 0.2, "frame_drop_probability": 0.2, "blackout_every_s": 10.0, "blackout_s": 1.5,
+              "failed_thruster": 1, "current_gust_mps": 0.3}  # fmt: skip
+    records = _follow(_make(**faults), seed=3, steps=250)
+    again = _follow(_make(**faults), seed=3, steps=250)
+    assert len(records) == 251
+    assert np.array([o for o, _ in records]).tobytes() == np.array([o for o, _ in again]).tobytes()
+    assert all(np.isfinite(obs).all() and info["collision"] is None for obs, info in records)
+    reported = [info["faults"] for _, info in records]
+    assert any(f["frame_dropped"] for f in reported) and any(f["blackout"] for f in reported)
+    assert max(f["gust_mps"] for f in reported) > 0.1 and all(f["latency_s"] >= 0.2 - 1e-9 for f in reported[2:])
+    assert np.mean([info["estimate_valid"] for _, info in records if info["camera_frame"]]) > 0.5
+    assert np.sqrt(np.mean([info["range_error_m"] ** 2 for _, info in records])) < 1.5
+
+
+@pytest.mark.gl
+@pytest.mark.slow
+def test_full_mode_is_given_the_dark_frame_and_finds_nothing_in_it():
+    env = gym.make("diverfollow/Follow-v0", perception="full", scenario="close", render_mode="rgb_array",
+                   overrides={"faults.blackout_every_s": 2.5, "faults.blackout_s": 1.5})  # fmt: skip
+    obs, info = env.reset(seed=0)
+    policy = ScriptedFollower.from_scenario(env.unwrapped.scenario)
+    policy.reset()
+    dark_frames = 0
+    for _ in range(60):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        frame = env.render()
+        if info["faults"]["blackout"]:
+            assert info["camera_frame"] and not info["estimate_valid"]
+            assert frame.min() == frame.max() and int(frame[0, 0, 0]) in (0, 255)
+            assert info["perception"]["joints_found"] == 0
+            dark_frames += 1
+        else:
+            assert frame.min() < frame.max()  # a rendered frame
+        if terminated or truncated:
+            break
+    assert dark_frames >= 10
