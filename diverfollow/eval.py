@@ -48,6 +48,7 @@ from diverfollow.io import check_output_dir, check_output_file, write_atomic, wr
 from diverfollow.perception.error_model import fit_error_model
 from diverfollow.perception.metrics import BANDS, format_table
 from diverfollow.perception.pipeline import POINTS_2D, SHAPES_3D
+from diverfollow.policies.trained import SHIPPED_POLICIES
 from diverfollow.rollout import Episode, run_episode
 from diverfollow.scoring import episode_row, summarise
 
@@ -60,8 +61,21 @@ class EvalOptions:
     """Options of ``python -m diverfollow.eval``."""
 
     task: str = option("follow", "task to score", choices=TASKS)
-    policy: str = option("scripted", "policy to score", choices=POLICIES)
-    perception: str = option("oracle", "perception mode in the loop", choices=PERCEPTION_MODES)
+    policy: str = option(
+        "scripted",
+        f"policy to score: {', '.join(POLICIES)}, a shipped trained policy ({', '.join(SHIPPED_POLICIES)}) or the "
+        "path of a policy zip from python -m diverfollow.train",
+    )
+    perception: str = option(
+        "oracle",
+        f"perception mode in the loop ({', '.join(PERCEPTION_MODES)}); with --compare, several comma-separated",
+    )
+    compare: str = option(
+        "",
+        "compare these policies (comma-separated, as --policy takes them) under every --perception mode on the same "
+        "seeds: a side-by-side table, OUT/report.json and OUT/compare.md (e.g. --compare scripted,rl-follow "
+        "--perception noise,synthetic)",
+    )
     scenario: str = option(
         "medium",
         f"scenario preset, or several comma-separated (e.g. close,medium,long); presets: {', '.join(PRESET_NAMES)}",
@@ -126,7 +140,9 @@ def make_policy(options: EvalOptions, scenario: Any) -> Any:
         from diverfollow.policies.scripted import ScriptedFollower
 
         return ScriptedFollower.from_scenario(scenario)
-    raise ValueError(f"policy must be one of {POLICIES}, got {options.policy!r}")
+    from diverfollow.policies.trained import load_policy
+
+    return load_policy(options.policy, options.task, scenario)
 
 
 def print_summary(summary: dict[str, Any], title: str) -> None:
@@ -153,6 +169,9 @@ def _check_options(options: EvalOptions) -> tuple[list[str], dict[str, Any]]:
     """
     if options.episodes < 1:
         raise SystemExit(f"error: --episodes must be at least 1, got {options.episodes}")
+    if options.perception not in PERCEPTION_MODES:
+        raise SystemExit(f"error: --perception must be one of {{{', '.join(PERCEPTION_MODES)}}}, got "
+                         f"{options.perception!r} (several modes need --compare)")  # fmt: skip
     if options.video and not options.video.lower().endswith(".mp4"):
         raise SystemExit(f"error: --video must name an .mp4 file, got {options.video!r}")
     if options.fit_error_model and options.perception != "synthetic":
@@ -188,7 +207,17 @@ def main(argv: list[str] | None = None) -> int:
     options = parse_options(
         EvalOptions, argv, __doc__.splitlines()[0], epilog="scenario keys for --set:\n" + describe_keys()
     )
-    report = evaluate(options, "python -m diverfollow.eval " + " ".join(sys.argv[1:] if argv is None else argv))
+    command = "python -m diverfollow.eval " + " ".join(sys.argv[1:] if argv is None else argv)
+    if options.compare:
+        from diverfollow.compare import compare
+
+        comparison = compare(options, command)
+        print(f"\n{options.task} · compare {options.compare} · perception {options.perception} · scenario "
+              f"{options.scenario} · {options.episodes} episodes each from seed {options.seed}")  # fmt: skip
+        print(comparison["table"])
+        print(f"\nreport: {Path(options.out) / 'report.json'}")
+        return 0
+    report = evaluate(options, command)
     print_summary(
         report["summary"],
         f"{options.task} · policy {options.policy} · perception {options.perception} · "
@@ -230,7 +259,10 @@ def evaluate(options: EvalOptions, command: str) -> dict[str, Any]:
                 max_episode_steps=scenario.max_episode_steps,
             )
             try:
-                policy = make_policy(options, scenario)
+                try:
+                    policy = make_policy(options, scenario)
+                except ValueError as error:  # a trained policy's file that is missing, damaged or of another task
+                    raise error_exit(error) from None
                 progress = tqdm(
                     range(options.episodes), desc=f"{options.task}/{name}", disable=options.quiet, unit="ep"
                 )
