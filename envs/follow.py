@@ -50,6 +50,23 @@ class FollowEnv(DiverEnv[Truth]):
     estimate: ``estimate_valid`` is 0, the last finite estimate is held with its age, and
     ``info["estimate_nonfinite"]`` is set on that step; the observation is always finite.
 
+    ## Faults
+    The ``faults.*`` scenario keys inject faults, all off by default (then nothing is
+    drawn for them and rollouts are those without the section). ``latency_s``: the policy
+    receives the estimate of the first step at least that long ago (whole control steps),
+    in the camera frame it was measured in, its age including the delay.
+    ``frame_drop_probability``: a camera frame does not arrive; the estimate is held,
+    invalid, its age growing. ``blackout_every_s`` / ``blackout_s``: the camera goes black
+    or saturated for ``blackout_s`` at random times, ``blackout_every_s`` apart on average;
+    ``full`` is given the dark frame (and finds nothing in it), the other modes do not see
+    the diver meanwhile. ``failed_thruster`` (0–7): that thruster produces nothing and the
+    allocation does not know. ``current_gust_mps``: smooth random gusts of up to that speed
+    on top of the mean current. The draws come from a stream of their own, spawned at
+    reset after the world's, the perception's and the image's, which stay as they were.
+    ``info["faults"]`` reports each step: ``frame_dropped``, ``blackout``, ``latency_s``
+    (the delivered estimate's delay) and ``gust_mps`` (:mod:`diverfollow.envs.faults`,
+    :mod:`diverfollow.world.faults`).
+
     ## Action space
     ``Box(-1, 1, (4,), float32)``: normalised body command (surge, sway, heave, yaw),
     allocated to the eight thrusters with saturation (50 N forward / 40 N reverse each).
@@ -99,7 +116,8 @@ class FollowEnv(DiverEnv[Truth]):
 
     ## Version history
     * v0: first release (before its first tagged release: the camera, not the centre of
-      gravity, starts at the goal; the time limit follows ``episode.duration_s``).
+      gravity, starts at the goal; the time limit follows ``episode.duration_s``; the
+      ``faults.*`` keys, off by default, leave rollouts without them unchanged).
     """
 
     def __init__(
