@@ -69,7 +69,8 @@ class TrainOptions:
                               repeat=True)  # fmt: skip
     residual: float = option(0.0, "act on top of the scripted controller: command = scripted + RESIDUAL x action, "
                              "clipped (0: a plain policy)")  # fmt: skip
-    workers: int = option(2, "envs, one process each (1: all in this process); a multiple of the scenarios")
+    workers: int = option(0, "envs, one process each (1: in this process); a multiple of the scenarios (0: the "
+                             "CPU cores, rounded down to one, at least one env per scenario)")  # fmt: skip
     eval_freq: int = option(50_000, "env steps between two evaluations (0: none)")
     eval_episodes: int = option(2, "evaluation episodes per scenario")
     checkpoint_freq: int = option(100_000, "env steps between two checkpoints (0: none)")
@@ -230,9 +231,10 @@ def check_options(options: TrainOptions) -> tuple[Hyperparams, dict[str, str]]:
     if options.timesteps < 1:
         raise ValueError(f"--timesteps must be at least 1, got {options.timesteps}")
     names = options.scenarios
-    if options.workers < 1 or options.workers % len(names):
-        raise ValueError(f"--workers must be a positive multiple of the number of scenarios ({len(names)}: "
-                         f"{', '.join(names)}) so that each is trained on equally, got {options.workers}")  # fmt: skip
+    if options.workers < 0 or options.workers % len(names):
+        raise ValueError(f"--workers must be 0 (the cores) or a positive multiple of the number of scenarios "
+                         f"({len(names)}: {', '.join(names)}) so that each is trained on equally, got "
+                         f"{options.workers}")  # fmt: skip
     for name in ("eval_freq", "checkpoint_freq"):
         if getattr(options, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(options, name)}")
@@ -256,6 +258,14 @@ def check_options(options: TrainOptions) -> tuple[Hyperparams, dict[str, str]]:
             raise ValueError("TensorBoard logs need the tensorboard package: pip install -e '.[train]', or pass "
                              "--no-tensorboard") from None  # fmt: skip
     return hyper, overrides
+
+
+def worker_count(options: TrainOptions) -> int:
+    """``--workers``, or for 0 the CPU cores rounded down to a multiple of the scenarios (at least one each)."""
+    if options.workers:
+        return options.workers
+    per_scenario = len(options.scenarios)
+    return max((os.cpu_count() or 1) // per_scenario, 1) * per_scenario
 
 
 def latest_checkpoint(out: Path) -> tuple[Path, Path, int] | None:
@@ -307,7 +317,7 @@ def train(options: TrainOptions, command: str) -> TrainResult:
     torch.set_num_threads(1)  # the envs take the other cores; a tiny MLP gains nothing from threads
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "train_options.json", dataclasses.asdict(options))
-    n_envs = options.workers
+    n_envs = worker_count(options)
     raw = _vec_env(options, n_envs, options.seed, subprocess=n_envs > 1)
     algo_class: Any = PPO if options.algo == "ppo" else SAC
     policy_kwargs: dict[str, Any] = {"net_arch": net_arch(hyper)}

@@ -13,7 +13,8 @@ policy runs no code.
 trained on ``medium`` and ``long``), so it sees the goal it must hold: the policy's input is
 the env's observation (:mod:`diverfollow.envs.observation`) followed by the scenario values
 of :data:`GOAL_KEYS` for its task (follow: ``follow.standoff_m``,
-``follow.vertical_offset_m``). :class:`GoalObservation` appends them during training;
+``follow.vertical_offset_m``; station: ``station.distance_m``, ``station.bearing_deg``,
+``station.vertical_offset_m``). :class:`GoalObservation` appends them during training;
 :class:`TrainedPolicy` appends them at run time from the scenario it is built for, as
 :class:`~diverfollow.policies.scripted.ScriptedFollower` takes its goal from the scenario.
 
@@ -53,6 +54,7 @@ SHIPPED_POLICIES: dict[str, str] = {"rl-follow": "rl-follow.zip", "rl-station": 
 #: The scenario keys a task's policy is conditioned on, in the order appended to the observation.
 GOAL_KEYS: dict[str, tuple[str, ...]] = {
     "follow": ("follow.standoff_m", "follow.vertical_offset_m"),
+    "station": ("station.distance_m", "station.bearing_deg", "station.vertical_offset_m"),
 }
 #: Bounds of the appended goal entries (m): wide enough for every scenario key range.
 _GOAL_BOUND = 100.0
@@ -64,6 +66,10 @@ def base_controller(task: str, scenario: Scenario) -> Any:
         from diverfollow.policies.scripted import ScriptedFollower
 
         return ScriptedFollower.from_scenario(scenario)
+    if task == "station":
+        from diverfollow.policies.station import ScriptedStationKeeper
+
+        return ScriptedStationKeeper.from_scenario(scenario)
     raise ValueError(f"task {task!r} has no scripted base controller for a residual policy")
 
 

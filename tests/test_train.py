@@ -124,8 +124,7 @@ def test_residual_action_with_zero_action_is_the_scripted_controller():
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--scenario", "medium,long", "--workers", "3"], "--workers must be a positive multiple of the number of "
-                                                          "scenarios"),
+        (["--scenario", "medium,long", "--workers", "3"], r"--workers must be 0 \(the cores\) or a positive multiple"),
         (["--hyper", "bogus=1"], "--hyper 'bogus' is not a ppo hyperparameter"),
         (["--hyper", "n_steps=many"], r"--hyper n_steps \(ppo\) must be an integer, got 'many'"),
         (["--hyper", "learning_rate=-1"], "must be a positive finite number"),
