@@ -169,17 +169,18 @@ def report_markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _detector(options: EvaluateDetectorOptions) -> tuple[KeypointDetector, Path]:
-    threads = options.threads or None
-    if options.detector_onnx:
-        from diverfollow.perception.keypoint_detector import OnnxKeypointDetector
-
-        return OnnxKeypointDetector(options.detector_onnx, num_threads=threads or 2), Path(options.detector_onnx)
+def _detector(options: EvaluateDetectorOptions) -> tuple[KeypointDetector, dict[str, str]]:
+    """The detector the options name, and its file with the sha256 of the bytes read before loading it
+    (a training run may replace the file meanwhile)."""
     from diverfollow.perception.full_pipeline import shipped_weights
-    from diverfollow.perception.keypoint_detector import TorchKeypointDetector
+    from diverfollow.perception.keypoint_detector import OnnxKeypointDetector, TorchKeypointDetector
 
-    path = Path(options.detector_weights) if options.detector_weights else shipped_weights("detector")
-    return TorchKeypointDetector.from_weights(path, num_threads=threads), path
+    threads = options.threads or None
+    path = Path(options.detector_onnx or options.detector_weights or shipped_weights("detector"))
+    source = {"file": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""}
+    if options.detector_onnx:
+        return OnnxKeypointDetector(path, num_threads=threads or 2), source
+    return TorchKeypointDetector.from_weights(path, num_threads=threads), source
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -189,13 +190,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         options = parse_options(EvaluateDetectorOptions, args, __doc__ or "")
         check_output_file(options.out, "--out")
         check_output_file(options.markdown_path, "--out's .md")
-        detector, path = _detector(options)
+        detector, source = _detector(options)
         report = evaluate(detector, options.data, box_expand=options.box_expand, max_frames=options.max_frames,
                           batch_size=options.batch_size)  # fmt: skip
     except (ValueError, OutputPathError, OSError, ImportError, FileNotFoundError) as error:
         raise error_exit(error) from None
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    report["detector"] = {**report["detector"], "file": str(path), "sha256": digest}
+    report["detector"] = {**report["detector"], **source}
     report["command"] = " ".join(shlex.quote(a) for a in [*command_name(EvaluateDetectorOptions).split(), *args])
     markdown = report_markdown(report)
     write_json(options.out, report)
