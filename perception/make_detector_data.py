@@ -12,7 +12,7 @@ Scene limits, for held-out sets (recorded in the manifest; by default everything
 ``turbid`` the murky preset); ``--suits``, ``--behaviours`` and ``--height-range lo:hi``
 restrict the draws, so that a training set can leave out what a held-out set shows::
 
-    python -m diverfollow.perception.make_detector_data --out runs/det_heldout_nominal --frames 800 \
+    python -m diverfollow.perception.make_detector_data --out runs/det_heldout_nominal --frames 4000 \\
         --seed 2000 --water medium
 """
 
