@@ -113,14 +113,21 @@ class PerceptionFaults:
         return delayed._replace(age_s=delayed.age_s + self._delay_s)
 
     def step_info(self, world: World) -> dict[str, Any]:
-        """``info["faults"]`` at the world's time: this step's frame dropped, camera dark, delay (s), gust (m/s)."""
+        """``info["faults"]`` at the world's time.
+
+        ``frame_dropped``: this step's camera frame did not arrive; ``blackout``: the camera
+        is dark now; ``latency_s``: how long ago (s) the step whose estimate the policy
+        receives was (0 without latency; before the first, the time since the reset);
+        ``gust_mps``: the current gust's speed now (m/s).
+        """
         time = world.time
         this_frame = abs(self._frame_time - time) <= _TIME_SLACK_S
+        gusts = self.config.current_gust_mps > 0.0
         return {
             "frame_dropped": this_frame and self._frame.dropped,
             "blackout": self._dark_at(time) is not None,
             "latency_s": self._delay_s,
-            "gust_mps": float(np.linalg.norm(world.current_gust_world())),
+            "gust_mps": float(np.linalg.norm(world.current_gust_world())) if gusts else 0.0,
         }
 
     def _dark_at(self, time: float) -> str | None:

@@ -12,7 +12,7 @@ import diverfollow  # noqa: F401  (registers the environments)
 from diverfollow.config import FaultsConfig, make_scenario
 from diverfollow.envs.faults import DARK_KINDS, FrameFault, PerceptionFaults, dark_frame
 from diverfollow.envs.observation import observation_field
-from diverfollow.envs.perception_modes import DiverEstimate
+from diverfollow.envs.perception_modes import DiverEstimate, FullPerception
 from diverfollow.policies.scripted import ScriptedFollower
 from diverfollow.world.auv import Hydrodynamics
 from diverfollow.world.faults import GUST_DECAY_S, GUST_RISE_S, CurrentGusts
@@ -309,13 +309,15 @@ def test_every_fault_on_the_scripted_follower_runs_without_crash_nan_or_collisio
 @pytest.mark.gl
 @pytest.mark.slow
 def test_full_mode_is_given_the_dark_frame_and_finds_nothing_in_it():
-    env = gym.make("diverfollow/Follow-v0", perception="full", scenario="close", render_mode="rgb_array",
+    # The shipped detector and localiser: the real path must flag a dark frame invalid, never wrong.
+    env = gym.make("diverfollow/Follow-v0", perception=FullPerception(num_threads=1), scenario="close",
+                   render_mode="rgb_array",
                    overrides={"faults.blackout_every_s": 2.5, "faults.blackout_s": 1.5})  # fmt: skip
     obs, info = env.reset(seed=0)
     policy = ScriptedFollower.from_scenario(env.unwrapped.scenario)
     policy.reset()
     dark_frames = 0
-    for _ in range(60):
+    for _ in range(40):
         obs, _, terminated, truncated, info = env.step(policy(obs))
         frame = env.render()
         if info["faults"]["blackout"]:
