@@ -297,8 +297,11 @@ def _available_cores() -> int:
 
 
 @contextmanager
-def _ray_session(options: SweepOptions) -> Iterator[int]:
-    """A Ray to run on (this process's if it has one; else a local one, or ``--address``'s); yields the window."""
+def _ray_session(options: SweepOptions) -> Iterator[tuple[int, bool]]:
+    """A Ray to run on (this process's if it has one; else a local one, or ``--address``'s).
+
+    Yields the window (cells at once) and whether the Ray was started here and ends with the sweep.
+    """
     import logging
 
     import ray
@@ -312,7 +315,7 @@ def _ray_session(options: SweepOptions) -> Iterator[int]:
             ray.init(num_cpus=options.workers or _available_cores(), include_dashboard=False, log_to_driver=False,
                      logging_level=logging.WARNING)  # fmt: skip
     try:
-        yield options.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        yield options.workers or max(1, int(ray.cluster_resources().get("CPU", 1))), started_here
     finally:
         if started_here:
             ray.shutdown()
@@ -332,7 +335,7 @@ class RunCounters:
 
 def _run_cells(
     definition: SweepDefinition, pending: list[Cell], window: int, retries: int, runner: CellRunner,
-    folder: SweepFolder, counters: RunCounters, progress: tqdm,
+    folder: SweepFolder, counters: RunCounters, progress: tqdm, ray_ends_with_sweep: bool,
 ) -> None:  # fmt: skip
     """Run ``pending`` as Ray tasks, at most ``window`` at once, retrying failures; write each result.
 
@@ -384,8 +387,12 @@ def _run_cells(
                 progress.update(1)
                 progress.set_postfix(failed=counters.failed, retried=counters.retried)
     except BaseException as stop:
-        for ref in [*probes, *in_flight]:
-            ray.cancel(ref, force=True)
+        # A local Ray started for the sweep ends its tasks as it shuts down; ray.cancel there can
+        # race a task that is just finishing and abort the driver (Ray 2.60), so only a cluster
+        # that outlives the sweep is asked to cancel its tasks.
+        if not ray_ends_with_sweep:
+            for ref in [*probes, *in_flight]:
+                ray.cancel(ref)
         counters.interrupted = isinstance(stop, KeyboardInterrupt)
         raise
 
@@ -481,11 +488,12 @@ def run_sweep(options: SweepOptions, command: str, runner: CellRunner | None = N
     progress = tqdm(total=len(cells), initial=counters.cells_reused, desc="sweep", unit="cell", disable=options.quiet)
     try:
         if pending:
-            with _ray_session(options) as window:
+            with _ray_session(options) as (window, started_here):
                 record["workers"] = window
                 _run_cells(
-                    definition, pending, window, options.retries, runner or run_cell, folder, counters, progress
-                )
+                    definition, pending, window, options.retries, runner or run_cell, folder, counters, progress,
+                    ray_ends_with_sweep=started_here and not options.address,
+                )  # fmt: skip
     except ValueError as error:  # a policy that cannot be built
         raise error_exit(error) from None
     finally:

@@ -75,13 +75,13 @@ def test_a_bad_sweep_is_refused_in_one_line_before_ray_starts(args, message, tmp
 
 def test_cells_are_the_product_of_the_factors_and_random_draws_follow_the_seed():
     options = sweep.parse_sweep_options(
-        ["--grid", "water.turbidity=0.1,0.6", "--grid", "faults.failed_thruster=-1,3", "--random",
+        ["--grid", "water.turbidity=0.1,0.6", "--grid", "camera.width=320,640", "--random",
          "follow.standoff_m=3:6", "--samples", "3", "--perception", "noise,synthetic", "--seed", "4"]
     )  # fmt: skip
     definition = sweep.build_definition(options)
     cells = definition.cells()
     assert len(cells) == 2 * 2 * 2 * 3 and len({c.id for c in cells}) == len(cells)
-    assert {type(dict(c.factors)["faults.failed_thruster"]) for c in cells} == {int}
+    assert {type(dict(c.factors)["camera.width"]) for c in cells} == {int}
     draws = [dict(c.factors)["follow.standoff_m"] for c in cells[:3]]
     assert all(3.0 <= d <= 6.0 for d in draws) and len(set(draws)) == 3
     again = sweep.build_definition(options).cells()
