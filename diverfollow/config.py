@@ -24,6 +24,7 @@ from diverfollow.world.motion import (
     SPEED_RANGE_MPS,
     STATION_BEHAVIOURS,
 )
+from diverfollow.world.thrusters import THRUSTER_POSITIONS_M
 
 #: Jerlov water types, oceanic I–III and coastal 1C–9C, clearest to murkiest.
 JERLOV_TYPE_NAMES: tuple[str, ...] = ("I", "IA", "IB", "II", "III", "1C", "3C", "5C", "7C", "9C")
@@ -169,7 +170,8 @@ class FaultsConfig:
     )
     blackout_s: float = _field(0.0, "length of one camera blackout, black or saturated frames (s)", (0.0, 60.0))
     failed_thruster: int = _field(
-        -1, "thruster that produces no thrust, unknown to the allocation (-1 none, 0-7)", (-1, 7)
+        -1, "thruster that produces no thrust, unknown to the allocation (-1 none, 0-7)",
+        (-1, len(THRUSTER_POSITIONS_M) - 1),
     )
     current_gust_mps: float = _field(
         0.0, "peak speed of random current gusts on top of the mean current (m/s)", (0.0, 1.5)
