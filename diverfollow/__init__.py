@@ -11,3 +11,9 @@ register(
     # episode.duration_s (scenario.max_episode_steps), whatever the rate.
     max_episode_steps=None,
 )
+
+register(
+    id="diverfollow/StationKeep-v0",
+    entry_point="diverfollow.envs.station:StationKeepEnv",
+    max_episode_steps=None,  # as Follow-v0: the env truncates itself at the scenario's time limit
+)

@@ -1,6 +1,8 @@
 """``python -m diverfollow.eval``: score a policy closed-loop on a scenario.
 
-Runs ``--episodes`` seeded episodes of the task on each scenario of ``--scenario``
+Runs ``--episodes`` seeded episodes of the task (``--task follow``: Follow-v0, range and
+bearing errors; ``--task station``: StationKeep-v0, the distance from the station goal and
+the heading error, :mod:`diverfollow.scoring`) on each scenario of ``--scenario``
 (one preset, or several comma-separated), prints a summary table and writes
 ``OUT/report.json`` (options, scenarios, one row per episode, summary; with several
 scenarios also ``summary.by_scenario``). ``summary.perception`` scores the perception
@@ -52,7 +54,10 @@ from diverfollow.policies.trained import SHIPPED_POLICIES
 from diverfollow.rollout import Episode, run_episode
 from diverfollow.scoring import episode_row, summarise
 
-TASKS = ("follow",)
+TASKS = ("follow", "station")
+#: The env each task scores, and the summary figure its progress bar shows.
+TASK_ENV_IDS = {"follow": "diverfollow/Follow-v0", "station": "diverfollow/StationKeep-v0"}
+_PROGRESS_KEY = {"follow": "range_error_rms_m", "station": "position_error_rms_m"}
 POLICIES = ("scripted",)
 
 
@@ -136,6 +141,10 @@ def make_perception_mode(options: EvalOptions) -> PerceptionMode:
 
 
 def make_policy(options: EvalOptions, scenario: Any) -> Any:
+    if options.policy == "scripted" and options.task == "station":
+        from diverfollow.policies.station import ScriptedStationKeeper
+
+        return ScriptedStationKeeper.from_scenario(scenario)
     if options.policy == "scripted":
         from diverfollow.policies.scripted import ScriptedFollower
 
@@ -252,7 +261,7 @@ def evaluate(options: EvalOptions, command: str) -> dict[str, Any]:
     try:
         for name, scenario in scenarios.items():
             env = gym.make(
-                "diverfollow/Follow-v0",
+                TASK_ENV_IDS[options.task],
                 perception=perception,
                 scenario=scenario,
                 render_mode="rgb_array" if options.video else None,
@@ -280,7 +289,7 @@ def evaluate(options: EvalOptions, command: str) -> dict[str, Any]:
                         video.close()
                     episodes[name].append(episode)
                     rows.append(episode_row(episode, scenario=name, episode=index, seed=seed))
-                    progress.set_postfix(rms=f"{rows[-1]['range_error_rms_m']:.3f}")
+                    progress.set_postfix(rms=f"{rows[-1][_PROGRESS_KEY[options.task]]:.3f}")
             finally:
                 env.close()
     finally:

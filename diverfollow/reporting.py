@@ -56,6 +56,8 @@ class VideoRecorder:
         if info["estimate_valid"]:
             draw_axes(frame, intrinsics, info["estimate_rotation_camera"], info["estimate_position_camera"], 1)
         text = f"t={info['time_s']:5.1f}s  range err={info['range_error_m']:+.2f} m"
+        if "position_error_m" in info:  # station keeping
+            text += f"  position err={info['position_error_m']:.2f} m"
         cv2.putText(frame, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
         self._writer.append_data(frame)
 
@@ -104,9 +106,16 @@ def write_plots(out: Path, log: Any, scenario: Any) -> list[Path]:
     written.append(_save(fig, out / "paths.png"))
 
     fig, (rng_ax, brg_ax) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-    rng_ax.plot(t, log.range_error_m)
     rng_ax.axhline(0.0, color="k", lw=0.5)
-    rng_ax.set(ylabel="range error (m)", title=f"standoff {scenario.follow.standoff_m:g} m")
+    if log.position_error_m:  # station keeping: the distance from the goal, and the range error beside it
+        st = scenario.station
+        rng_ax.plot(t, log.position_error_m, label="position error (from the goal)")
+        rng_ax.plot(t, log.range_error_m, lw=0.8, label="range error")
+        rng_ax.legend()
+        rng_ax.set(ylabel="error (m)", title=f"station {st.distance_m:g} m at {st.bearing_deg:g}° around the diver")
+    else:
+        rng_ax.plot(t, log.range_error_m)
+        rng_ax.set(ylabel="range error (m)", title=f"standoff {scenario.follow.standoff_m:g} m")
     brg_ax.plot(t, np.degrees(log.bearing_rad))
     brg_ax.axhline(0.0, color="k", lw=0.5)
     brg_ax.set(xlabel="time (s)", ylabel="bearing error (deg)")

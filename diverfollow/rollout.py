@@ -34,7 +34,8 @@ class EpisodeLog:
     """Per-step records of one episode (lists, one entry per control step or camera frame).
 
     Step records: ``time_s`` (s), ``range_error_m`` (m), ``bearing_rad`` (rad),
-    ``vertical_error_m`` (m), ``in_view``, ``valid`` (an estimate exists), ``tracking``
+    ``vertical_error_m`` (m), ``position_error_m`` (m: the camera's distance from the
+    station goal, StationKeep-v0 only; empty for Follow-v0), ``in_view``, ``valid`` (an estimate exists), ``tracking``
     (the estimate is fresh), ``effort`` (mean squared action), ``auv_position`` and
     ``diver_position`` (world frame, m; the diver's Spine joint), ``true_pose`` and
     ``estimated_pose`` (X, Y, Z in m and roll, pitch, yaw in rad of the diver in the
@@ -48,6 +49,7 @@ class EpisodeLog:
     range_error_m: list[float] = dataclasses.field(default_factory=list)
     bearing_rad: list[float] = dataclasses.field(default_factory=list)
     vertical_error_m: list[float] = dataclasses.field(default_factory=list)
+    position_error_m: list[float] = dataclasses.field(default_factory=list)
     in_view: list[bool] = dataclasses.field(default_factory=list)
     valid: list[bool] = dataclasses.field(default_factory=list)
     tracking: list[bool] = dataclasses.field(default_factory=list)
@@ -135,6 +137,8 @@ def run_episode(env: gym.Env, policy: Callable[[Any], Any], seed: int, frames: F
         log.range_error_m.append(info["range_error_m"])
         log.bearing_rad.append(info["bearing_rad"])
         log.vertical_error_m.append(info["vertical_error_m"])
+        if "position_error_m" in info:  # a station-keeping env
+            log.position_error_m.append(info["position_error_m"])
         log.in_view.append(info["in_view"])
         log.valid.append(info["estimate_valid"])
         log.tracking.append(info["estimate_age_s"] <= track_age_limit)

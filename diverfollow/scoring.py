@@ -2,7 +2,10 @@
 
 Follow figures come from every control step: range error (m; mean, RMS, 95th percentile
 of its magnitude), mean absolute bearing error (deg), RMS vertical error (m), the share
-of steps with the diver in view, lost-track events and the mean squared action. The
+of steps with the diver in view, lost-track events and the mean squared action. Station
+figures (a log with ``position_error_m``, from StationKeep-v0) replace the range and
+bearing errors by the camera's distance from the station goal (m; mean, RMS, 95th
+percentile) and the mean absolute heading error (deg: the diver's bearing from the nose). The
 perception figures are the paper's Table 2 (:func:`~diverfollow.perception.metrics.pose_error_table`)
 on the camera frames with a fresh estimate while the diver was in view, per range band
 and overall; ADD(0.5) uses each episode's own diver's body height.
@@ -70,6 +73,29 @@ def perception_metrics(log: EpisodeLog) -> dict[str, Any]:
 
 
 def episode_metrics(log: EpisodeLog) -> dict[str, float]:
+    """The task's figures of the steps of ``log``: :func:`station_metrics` for a station-keeping log, else
+    :func:`follow_metrics`."""
+    return station_metrics(log) if log.position_error_m else follow_metrics(log)
+
+
+def station_metrics(log: EpisodeLog) -> dict[str, float]:
+    """Station-keeping figures of the steps of ``log`` (m, deg, fractions; see the module docstring)."""
+    e = np.asarray(log.position_error_m)
+    if e.size != len(log.time_s):
+        raise ValueError(f"a station log needs a position error per step, got {e.size} of {len(log.time_s)}")
+    return {
+        "position_error_mean_m": float(np.mean(e)),
+        "position_error_rms_m": float(np.sqrt(np.mean(e**2))),
+        "position_error_p95_m": float(np.percentile(e, 95)),
+        "heading_error_mean_deg": float(np.degrees(np.mean(np.abs(log.bearing_rad)))),
+        "vertical_error_rms_m": float(np.sqrt(np.mean(np.square(log.vertical_error_m)))),
+        "in_view_fraction": float(np.mean(log.in_view)),
+        "lost_track_events": _log_lost_track_events(log),
+        "control_effort": float(np.mean(log.effort)),
+    }
+
+
+def follow_metrics(log: EpisodeLog) -> dict[str, float]:
     """Follow figures of the steps of ``log`` (m, deg, fractions; see the module docstring)."""
     r = np.abs(np.asarray(log.range_error_m))
     return {
@@ -85,8 +111,8 @@ def episode_metrics(log: EpisodeLog) -> dict[str, float]:
 
 
 def episode_row(episode: Episode, /, **labels: Any) -> dict[str, Any]:
-    """The report's row of one episode: ``labels`` (scenario, index, seed), steps, ending, follow and
-    perception figures."""
+    """The report's row of one episode: ``labels`` (scenario, index, seed), steps, ending, the task's
+    figures (:func:`episode_metrics`) and perception figures."""
     perception = perception_metrics(episode.log)
     overall = perception.get("overall", {})
     return {

@@ -5,9 +5,10 @@ The controller is a kinematic guidance law on top of model-based velocity loops:
 * guidance: the wanted AUV velocity (body frame) is the diver's velocity over ground plus
   a proportional pull of the line-of-sight range error, the vertical offset error and a
   slow lateral pull towards the wanted side of the diver (behind it by default);
-* velocity loops: surge, sway and heave forces are the vehicle's own damping at the wanted
-  velocity (feed-forward, from the AUV parameters) plus a proportional-integral correction
-  (the integral takes out the bias a water current puts on the feed-forward);
+* velocity loops (:class:`~diverfollow.policies.velocity_loop.BodyVelocityLoop`): surge, sway
+  and heave forces are the vehicle's own damping at the wanted velocity (feed-forward, from
+  the AUV parameters) plus a proportional-integral correction (the integral takes out the
+  bias a water current puts on the feed-forward);
 * heading: a PD loop on the diver's bearing keeps it centred in the camera.
 
 When the estimate is stale the last estimate is propagated with its relative velocity for
@@ -24,8 +25,8 @@ import numpy as np
 from diverfollow.config import Scenario
 from diverfollow.envs.observation import observation_field
 from diverfollow.geometry import FloatArray
+from diverfollow.policies.velocity_loop import BodyVelocityLoop
 from diverfollow.world.auv_params import AUVParams
-from diverfollow.world.thrusters import ThrusterAllocation
 
 
 @dataclass(frozen=True)
@@ -63,15 +64,11 @@ class ScriptedFollower:
         self.camera_offset = np.asarray(camera_offset_m, dtype=np.float64)
         self.params = auv_params
         self.gains = gains
-        if not (math.isfinite(control_period_s) and control_period_s > 0):
-            raise ValueError(f"control_period_s must be a positive number of seconds, got {control_period_s!r}")
         self.control_period_s = control_period_s
-        self._max_wrench = ThrusterAllocation(auv_params).max_wrench
-        self._velocity_integral = np.zeros(3)
-        # Translational rigid + added mass and damping of the vehicle, for the velocity loops.
-        self._inertia = auv_params.mass + np.asarray(auv_params.added_mass[:3])
-        self._linear_damping = np.asarray(auv_params.linear_damping[:3])
-        self._quadratic_damping = np.asarray(auv_params.quadratic_damping[:3])
+        self._loop = BodyVelocityLoop(
+            control_period_s, gains.velocity_time_constant_s, gains.velocity_integral_gain,
+            gains.velocity_integral_limit, auv_params,
+        )  # fmt: skip
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, gains: FollowGains = FollowGains()) -> ScriptedFollower:
@@ -81,7 +78,7 @@ class ScriptedFollower:
 
     def reset(self) -> None:
         """Clear the velocity integrators (call at the start of every episode)."""
-        self._velocity_integral[:] = 0.0
+        self._loop.reset()
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         return self.act(observation)
@@ -106,7 +103,7 @@ class ScriptedFollower:
         bearing = math.atan2(line_of_sight[1], line_of_sight[0])
         yaw = g.bearing_gain * bearing - g.yaw_rate_damping * yaw_rate
         if not valid and age > g.coast_s:
-            return self._normalise(self._velocity_loop(np.zeros(3), v_auv), yaw)
+            return self._loop.command(self._loop.force(np.zeros(3), v_auv), yaw)
 
         diver_ground_velocity = relative_velocity + v_auv
         horizontal = np.array([line_of_sight[0], line_of_sight[1], 0.0])
@@ -122,18 +119,7 @@ class ScriptedFollower:
         speed = float(np.linalg.norm(wanted))
         if speed > g.max_speed_mps:
             wanted *= g.max_speed_mps / speed
-        return self._normalise(self._velocity_loop(wanted, v_auv), yaw)
-
-    def _velocity_loop(self, wanted: FloatArray, v_auv: FloatArray) -> FloatArray:
-        """Body force (N) that drives the AUV's velocity over ground to ``wanted``."""
-        g = self.gains
-        error = wanted - v_auv
-        limit = g.velocity_integral_limit
-        self._velocity_integral = np.clip(self._velocity_integral + error * self.control_period_s, -limit, limit)
-        correction = error / g.velocity_time_constant_s + g.velocity_integral_gain * self._velocity_integral
-        force = self._damping_force(wanted) + self._inertia * correction
-        force[2] -= self.params.buoyancy_n - self.params.weight_n
-        return force
+        return self._loop.command(self._loop.force(wanted, v_auv), yaw)
 
     def _side_error(self, obs: np.ndarray, line_of_sight: FloatArray) -> FloatArray:
         """Horizontal displacement (body frame) from where the AUV sits to the wanted side of the diver."""
@@ -151,11 +137,3 @@ class ScriptedFollower:
         error = goal - offset_now
         error -= np.dot(error, offset_now) / max(radius**2, 1e-6) * offset_now  # range is the range loop's job
         return weight * error
-
-    def _damping_force(self, velocity: FloatArray) -> FloatArray:
-        return self._linear_damping * velocity + self._quadratic_damping * np.abs(velocity) * velocity
-
-    def _normalise(self, force: FloatArray, yaw: float) -> np.ndarray:
-        command = np.array([force[0], force[1], force[2], 0.0]) / np.maximum(self._max_wrench, 1e-9)
-        command[3] = yaw
-        return np.clip(command, -1.0, 1.0).astype(np.float32)

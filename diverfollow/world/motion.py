@@ -12,11 +12,13 @@ own long axis and bank = −1.2 s · ψ̇ · sin(β − γ), which lowers the in
 turn. Swimming prone, the diver travels head-first along
 x_T = (cos γ cos ψ, cos γ sin ψ, sin γ) at its speed.
 
-Behaviours (:data:`BEHAVIOURS`, each a :class:`BehaviourSpec` of :data:`BEHAVIOUR_SPECS`:
-its posture, speed, path, rhythms and the ranges its random targets are drawn from)
-follow one another at random, each for a gamma-distributed time of mean
-``MotionConfig.mean_behaviour_duration_s``; postures blend over
-:data:`BLEND_S` with a smoothstep, while speed, turn rate, climb angle and roll rate
+Behaviours (each a :class:`BehaviourSpec` of :data:`BEHAVIOUR_SPECS`: its posture, speed,
+path, rhythms and the ranges its random targets are drawn from; :data:`BEHAVIOURS` are the
+swimming diver's, the default of ``diver.behaviours``, and :data:`STATION_BEHAVIOURS` those of
+a diver who hovers or works in place, StationKeep-v0's) follow one another at random (or
+as a behaviour's ``then`` says), each for a gamma-distributed time of mean
+``MotionConfig.mean_behaviour_duration_s``; postures blend over :data:`BLEND_S` with a
+smoothstep, while speed, turn rate, climb angle and roll rate
 follow first-order lags, so no coordinate jumps. Every random draw is made at a
 behaviour or wander event from the Generator given to :class:`DiverMotion`: the same seed
 gives the same qpos sequence bit for bit.
@@ -85,6 +87,14 @@ _MAX_CLIMB = math.radians(40.0)
 _WANDER_INTERVAL_S = (2.0, 5.0)
 #: Standard deviation (rad) of the random perturbation of every posture target.
 _POSTURE_JITTER = math.radians(3.0)
+#: Homing (a bout that swims back to the diver's station): turn rate (1/s) per rad of
+#: heading error, the speed's proportional fall (1/s) near the station, and the distance
+#: (m) inside which the diver counts as back and stops steering. A homing bout lasts until
+#: the diver is back, or at most this long (s) past its drawn duration.
+_HOMING_MAX_EXTENSION_S = 30.0
+_HOMING_TURN_GAIN = 0.8
+_HOMING_SPEED_GAIN = 0.4
+_HOME_RADIUS_M = 0.3
 
 _HINGE_INDEX: dict[str, int] = {name.removeprefix("diver_"): i for i, name in enumerate(HINGE_NAMES)}
 
@@ -161,6 +171,13 @@ class BehaviourSpec:
         turn_wander_share, turn_wander_dps: standard deviation of the path's wandering
             turn rate, as a share of ``max_turn_rate_dps`` plus a fixed rate (deg/s).
         climb_wander_deg: standard deviation (deg) of the wandering climb angle (clipped at 2σ).
+        homing: the bout steers back to the diver's station (where the motion was reset,
+            horizontally), its speed falling to 0 there; the bout lasts until the diver is
+            back (at most :data:`_HOMING_MAX_EXTENSION_S` past its drawn duration).
+        backward: a homing bout back-kicks: the diver keeps facing away from the station and
+            swims tail first toward it (turning so that its back points home), slowing while
+            its back points elsewhere; otherwise it turns toward the station and swims head first.
+        then: the behaviour that follows this one (if enabled), instead of a random draw.
     """
 
     name: str
@@ -182,6 +199,9 @@ class BehaviourSpec:
     turn_wander_share: float = 0.0
     turn_wander_dps: float = 0.0
     climb_wander_deg: float = 0.0
+    homing: bool = False
+    backward: bool = False
+    then: str | None = None
 
 
 #: Plain swimming, which the other swimming behaviours vary: flutter kick at a cruise-like
@@ -209,9 +229,26 @@ BEHAVIOUR_SPECS: Mapping[str, BehaviourSpec] = {
         replace(_SWIM, name="roll", weight=1.0, arms=_ARMS_ALONG, roll_rate_dps=(25.0, 45.0), kick=0.7,
                 speed_factor=0.6),
         BehaviourSpec("gesture", body=_UPRIGHT_BODY, gesture=True, attitude_deg=(15.0, 45.0), scull=0.6, bob=1.0),
+        # A diver at work in place: drifting slowly, turning on the spot, short swims away and back.
+        BehaviourSpec("drift", body=_FROG_BODY, swims=True, speed_factor=0.25, scull=1.0, bob=1.0,
+                      turn_wander_dps=6.0, climb_wander_deg=4.0),
+        BehaviourSpec("turn_in_place", body=_FROG_BODY, turn_rate_share=(0.15, 0.35), scull=1.0, bob=1.0),
+        replace(_SWIM, name="swim_away", weight=0.6, speed_factor=0.5, turn_wander_share=0.05, then="swim_back"),
+        replace(_SWIM, name="swim_back", weight=0.4, speed_factor=0.5, kick=0.7, turn_wander_share=0.0,
+                climb_wander_deg=0.0, homing=True, backward=True),
     )
 }  # fmt: skip
-BEHAVIOURS: tuple[str, ...] = tuple(BEHAVIOUR_SPECS)
+#: The swimming diver's behaviours: Follow-v0's (the default of ``diver.behaviours``) and
+#: the detector dataset's categories.
+BEHAVIOURS: tuple[str, ...] = (
+    "swim", "turn", "climb", "descend", "stop", "hover", "upright", "head_down", "roll", "gesture",
+)  # fmt: skip
+#: A diver who hovers or works in place: StationKeep-v0's (the default of ``station.behaviours``).
+STATION_BEHAVIOURS: tuple[str, ...] = (
+    "hover", "upright", "gesture", "drift", "turn_in_place", "swim_away", "swim_back",
+)  # fmt: skip
+#: Every behaviour of the library.
+ALL_BEHAVIOURS: tuple[str, ...] = tuple(BEHAVIOUR_SPECS)
 
 
 #: Allowed values of the motion settings. ``diverfollow.config`` validates the scenario's
@@ -233,7 +270,7 @@ class MotionConfig:
 
     speed_mps: cruise speed (m/s), in :data:`SPEED_RANGE_MPS`; each swimming bout draws
         its own speed around it.
-    behaviours: the behaviours to choose from (names in :data:`BEHAVIOURS`).
+    behaviours: the behaviours to choose from (names in :data:`ALL_BEHAVIOURS`).
     mean_behaviour_duration_s: mean time (s) spent in one behaviour, in
         :data:`MEAN_BEHAVIOUR_DURATION_RANGE_S`.
     depth_range_m: (min, max) depth (m) the diver keeps inside, by steering; 0 ≤ min and
@@ -258,10 +295,10 @@ class MotionConfig:
         if not (math.isfinite(self.speed_mps) and lo <= self.speed_mps <= hi):
             raise ValueError(f"MotionConfig.speed_mps must be in [{lo:g}, {hi:g}] m/s, got {self.speed_mps!r}")
         if not self.behaviours:
-            raise ValueError(f"MotionConfig.behaviours must name at least one of {BEHAVIOURS}, got ()")
+            raise ValueError(f"MotionConfig.behaviours must name at least one of {ALL_BEHAVIOURS}, got ()")
         for name in self.behaviours:
-            if name not in BEHAVIOURS:
-                raise ValueError(f"MotionConfig.behaviours: unknown behaviour {name!r}; choose from {BEHAVIOURS}")
+            if name not in ALL_BEHAVIOURS:
+                raise ValueError(f"MotionConfig.behaviours: unknown behaviour {name!r}; choose from {ALL_BEHAVIOURS}")
         lo, hi = MEAN_BEHAVIOUR_DURATION_RANGE_S
         if not (math.isfinite(self.mean_behaviour_duration_s) and lo <= self.mean_behaviour_duration_s <= hi):
             raise ValueError(
@@ -322,6 +359,8 @@ class _Targets:
     blended: _Blended
     turn_wander: float  # standard deviation of the wandering turn rate
     climb_wander: float  # standard deviation of the wandering climb angle
+    homing: bool = False  # steer back to the station (BehaviourSpec.homing)
+    backward: bool = False  # ... tail first (BehaviourSpec.backward)
 
 _L_HIP, _R_HIP = _HINGE_INDEX["l_hip_flex"], _HINGE_INDEX["r_hip_flex"]
 _L_KNEE, _R_KNEE = _HINGE_INDEX["l_knee"], _HINGE_INDEX["r_knee"]
@@ -422,6 +461,7 @@ class DiverMotion:
         self._speed = self._turn_rate = self._climb = 0.0
         self._roll = self._roll_rate = self._roll_goal = 0.0
         self._turn_target = self._climb_target = 0.0
+        self._home = (0.0, 0.0)  # the station (world x, y) a homing bout swims back to
         self._phase_kick = 0.0
         self._blend, self._blend_rate = 1.0, 1.0 / BLEND_S
         # Per-step gains of the first-order lags, for the step length _lag_dt (see _set_lags).
@@ -472,6 +512,7 @@ class DiverMotion:
                 f"DiverMotion.reset: the depth must be in MotionConfig.depth_range_m [{lo}, {hi}] m, got {-p[2]!r}"
             )
         self._position = p
+        self._home = (p[0], p[1])
         self._heading = float(heading_rad)
         self._time = 0.0
         self._roll = 0.0
@@ -495,10 +536,10 @@ class DiverMotion:
     def step(self, dt: float) -> np.ndarray:
         """Advance ``dt`` seconds (≥ 0) and return the full diver qpos (a new array)."""
         self._time += dt
-        if self._time >= self._behaviour_end:
+        if self._time >= self._behaviour_end and not self._still_homing():
             if not self._started:
                 raise RuntimeError("DiverMotion.step() called before reset()")
-            self._begin_behaviour(self._draw_behaviour())
+            self._begin_behaviour(self._next_behaviour())
             self._begin_blend()
         if self._time >= self._wander_next:
             self._draw_wander()
@@ -511,6 +552,8 @@ class DiverMotion:
         # Path: first-order lags toward the behaviour's targets; depth keeping bounds the climb.
         speed = self._speed
         target = t.speed_mps
+        if t.homing:
+            target = self._steer_home(target)
         speed += (target - speed) * (self._lag_accel if target > speed else self._lag_glide)
         self._speed = speed
         max_turn = self._max_turn
@@ -536,7 +579,7 @@ class DiverMotion:
         self._roll += self._roll_rate * dt
 
         # Rhythms; the kick quickens with speed, the others keep their rates.
-        ratio = math.sqrt(speed * (1.0 / _KICK_REFERENCE_SPEED_MPS))
+        ratio = math.sqrt(abs(speed) * (1.0 / _KICK_REFERENCE_SPEED_MPS))  # < 0: back-kicking
         lo, hi = _KICK_FREQ_SCALE
         ratio = hi if ratio > hi else lo if ratio < lo else ratio
         kick_phase = self._phase_kick = (self._phase_kick + self._kick_omega * ratio * dt) % _TWO_PI
@@ -627,6 +670,36 @@ class DiverMotion:
             _climb_bound(_DEPTH_GAIN * (depth - self._depth_lo), speed),
         )
 
+    def _steer_home(self, speed_mps: float) -> float:
+        """Aim a homing bout's turn at the station; its target speed (m/s, < 0 tail first), 0 there."""
+        dx, dy = self._home[0] - self._position[0], self._home[1] - self._position[1]
+        distance = math.hypot(dx, dy)
+        if distance < _HOME_RADIUS_M:
+            self._turn_target = 0.0
+            return 0.0
+        backward = self._targets.backward
+        travel = self._heading + math.pi if backward else self._heading  # the direction the diver moves in
+        error = float(wrap_angle(math.atan2(dy, dx) - travel))
+        cap = self._max_turn
+        turn = _HOMING_TURN_GAIN * error
+        self._turn_target = cap if turn > cap else -cap if turn < -cap else turn
+        # Moving away from the station, the diver slows and turns before it swims back.
+        speed = min(speed_mps, _HOMING_SPEED_GAIN * distance) * max(0.0, math.cos(error))
+        return -speed if backward else speed
+
+    def _still_homing(self) -> bool:
+        """Whether a homing bout goes on past its drawn end: the diver is not yet back (for a while)."""
+        if not self._targets.homing or self._time >= self._behaviour_end + _HOMING_MAX_EXTENSION_S:
+            return False
+        return math.hypot(self._home[0] - self._position[0], self._home[1] - self._position[1]) >= _HOME_RADIUS_M
+
+    def _next_behaviour(self) -> str:
+        """The behaviour after the present one: its ``then`` if that is enabled, else a random draw."""
+        follow_up = BEHAVIOUR_SPECS[self._behaviour].then
+        if follow_up is not None and follow_up in self._config.behaviours:
+            return follow_up
+        return self._draw_behaviour()
+
     def _draw_behaviour(self) -> str:
         index = int(np.searchsorted(self._behaviour_cdf, self._rng.random(), side="right"))
         return self._config.behaviours[min(index, len(self._config.behaviours) - 1)]
@@ -704,4 +777,6 @@ class DiverMotion:
             ),
             turn_wander=spec.turn_wander_share * max_turn + deg(spec.turn_wander_dps),
             climb_wander=deg(spec.climb_wander_deg),
+            homing=spec.homing,
+            backward=spec.backward,
         )

@@ -1,0 +1,175 @@
+"""Scripted station keeper: hold a pose relative to the diver, on the observation alone.
+
+The controller is a kinematic guidance law on top of the scripted follower's velocity loops
+(:class:`~diverfollow.policies.velocity_loop.BodyVelocityLoop`), worked in the AUV's level
+frame (its body frame with roll and pitch taken out, from the observation's roll and pitch):
+
+* the diver's heading comes from the estimated torso axes: with ``h`` the body's long axis
+  (hip → thorax) and ``c`` its chest normal, the horizontal direction
+  ``|h_xy|·h_xy + h_z·c_xy`` is the heading for any attitude of an unrolled diver (the head
+  of a horizontal one, the chest of an upright one, and still defined head-down); it is
+  low-passed as a unit vector, turned with the AUV's yaw rate between steps, and so is its
+  rate of turn;
+* the goal is where the environment puts it (:meth:`~diverfollow.world.world.World.goal_world`):
+  ``distance_m`` from the Spine joint, ``vertical_offset_m`` above it, at ``bearing_deg``
+  around the heading; the wanted velocity over ground is the diver's, plus the goal's
+  swing as the diver turns, plus a proportional pull of the camera's offset from the goal;
+* heading: a PD loop on the diver's bearing keeps the AUV facing it.
+
+When the estimate is stale the last one is propagated with its relative velocity for
+``coast_s`` seconds, after which the AUV holds still and turns to the last bearing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from diverfollow.config import Scenario
+from diverfollow.envs.observation import observation_field
+from diverfollow.geometry import FloatArray, rot_x, rot_y, wrap_angle
+from diverfollow.policies.velocity_loop import BodyVelocityLoop
+from diverfollow.world.auv_params import AUVParams
+
+
+@dataclass(frozen=True)
+class StationGains:
+    position_gain: float = 0.7       # 1/s: the camera's offset from the goal → speed
+    max_speed_mps: float = 0.9
+    bearing_gain: float = 1.6        # normalised yaw per rad
+    yaw_rate_damping: float = 0.5    # normalised yaw per rad/s
+    coast_s: float = 1.5
+    heading_time_constant_s: float = 0.8  # low-pass of the diver's estimated heading
+    turn_rate_time_constant_s: float = 1.5  # low-pass of its rate of turn
+    velocity_time_constant_s: float = 0.6
+    velocity_integral_gain: float = 0.8   # 1/s²
+    velocity_integral_limit: float = 0.6  # m/s·s (anti-windup)
+
+
+#: Below this horizontal size of the heading direction (an edge-on diver) the heading is held.
+_MIN_HEADING_NORM = 0.3
+
+
+class ScriptedStationKeeper:
+    """Holds the camera ``distance_m`` from the diver at ``bearing_deg`` around its heading, facing it."""
+
+    def __init__(
+        self,
+        distance_m: float = 3.0,
+        bearing_deg: float = 0.0,
+        vertical_offset_m: float = 0.0,
+        camera_offset_m: tuple[float, float, float] = (0.24, 0.0, 0.0),
+        control_period_s: float = 0.1,
+        auv_params: AUVParams = AUVParams(),
+        gains: StationGains = StationGains(),
+    ) -> None:
+        if not (math.isfinite(distance_m) and distance_m > 0):
+            raise ValueError(f"distance_m must be a positive number of metres, got {distance_m!r}")
+        if not (math.isfinite(vertical_offset_m) and abs(vertical_offset_m) < distance_m):
+            raise ValueError(
+                f"vertical_offset_m must be a number of metres smaller in size than distance_m ({distance_m:g}), "
+                f"got {vertical_offset_m!r}"
+            )
+        if not math.isfinite(bearing_deg):
+            raise ValueError(f"bearing_deg must be a finite number of degrees, got {bearing_deg!r}")
+        self.distance_m = distance_m
+        self.bearing_rad = math.radians(bearing_deg)
+        self.vertical_offset_m = vertical_offset_m
+        self.camera_offset = np.asarray(camera_offset_m, dtype=np.float64)
+        self.control_period_s = control_period_s
+        self.gains = gains
+        self._loop = BodyVelocityLoop(
+            control_period_s, gains.velocity_time_constant_s, gains.velocity_integral_gain,
+            gains.velocity_integral_limit, auv_params,
+        )  # fmt: skip
+        self._horizontal_leg = math.sqrt(max(distance_m**2 - vertical_offset_m**2, 0.25))
+        self._heading: FloatArray | None = None  # filtered unit heading (level frame)
+        self._turn_rate = 0.0  # filtered rate of turn of the diver's heading over ground (rad/s)
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, gains: StationGains = StationGains()) -> ScriptedStationKeeper:
+        st, cam = scenario.station, scenario.camera
+        return cls(st.distance_m, st.bearing_deg, st.vertical_offset_m, (cam.mount_x_m, 0.0, cam.mount_z_m),
+                   1.0 / scenario.episode.control_hz, gains=gains)  # fmt: skip
+
+    def reset(self) -> None:
+        """Clear the velocity integrators and the heading filter (call at the start of every episode)."""
+        self._loop.reset()
+        self._heading = None
+        self._turn_rate = 0.0
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        return self.act(observation)
+
+    def act(self, observation: np.ndarray) -> np.ndarray:
+        """Normalised body command (surge, sway, heave, yaw) in [−1, 1] for one observation."""
+        obs = np.asarray(observation, dtype=np.float64)
+        g = self.gains
+        position = observation_field(obs, "diver_position").copy()
+        relative_velocity = observation_field(obs, "diver_velocity")
+        valid = observation_field(obs, "estimate_valid")[0] > 0.5
+        age = float(observation_field(obs, "estimate_age")[0])
+        v_auv = observation_field(obs, "auv_velocity")
+        yaw_rate = float(observation_field(obs, "auv_angular_velocity")[2])
+        roll, pitch = observation_field(obs, "auv_roll_pitch").tolist()
+        if not valid and not np.any(position):  # never seen
+            return np.zeros(4, dtype=np.float32)
+
+        self._turn_with_auv(yaw_rate)
+        if valid:
+            self._update_heading(obs, roll, pitch)
+        else:
+            position += relative_velocity * min(age, g.coast_s)
+        line_of_sight = position - self.camera_offset
+        bearing = math.atan2(line_of_sight[1], line_of_sight[0])
+        yaw = g.bearing_gain * bearing - g.yaw_rate_damping * yaw_rate
+        if self._heading is None or (not valid and age > g.coast_s):
+            return self._loop.command(self._loop.force(np.zeros(3), v_auv), yaw)
+
+        R_level_body = rot_y(pitch) @ rot_x(roll)
+        spine = R_level_body @ position
+        camera = R_level_body @ self.camera_offset
+        heading = math.atan2(self._heading[1], self._heading[0]) + self.bearing_rad
+        radial = self._horizontal_leg * np.array([math.cos(heading), math.sin(heading), 0.0])
+        goal = spine + radial + np.array([0.0, 0.0, self.vertical_offset_m])
+        diver_velocity = R_level_body @ (relative_velocity + v_auv)
+        swing = self._turn_rate * np.array([-radial[1], radial[0], 0.0])  # the goal circles with the heading
+        wanted = diver_velocity + swing + g.position_gain * (goal - camera)
+        speed = float(np.linalg.norm(wanted))
+        if speed > g.max_speed_mps:
+            wanted *= g.max_speed_mps / speed
+        return self._loop.command(self._loop.force(R_level_body.T @ wanted, v_auv), yaw)
+
+    def _turn_with_auv(self, yaw_rate: float) -> None:
+        """Keep the filtered heading fixed over ground while the AUV's level frame yaws under it."""
+        if self._heading is None:
+            return
+        angle = -yaw_rate * self.control_period_s
+        c, s = math.cos(angle), math.sin(angle)
+        x, y = self._heading.tolist()
+        self._heading = np.array([c * x - s * y, s * x + c * y])
+
+    def _update_heading(self, obs: np.ndarray, roll: float, pitch: float) -> None:
+        """Low-pass the heading measured from this estimate's torso axes, and its rate of turn."""
+        g, dt = self.gains, self.control_period_s
+        R_level_body = rot_y(pitch) @ rot_x(roll)
+        orientation = observation_field(obs, "diver_orientation")
+        long_axis = R_level_body @ orientation[0:3]
+        chest = R_level_body @ np.cross(orientation[0:3], orientation[3:6])
+        direction = abs(math.hypot(long_axis[0], long_axis[1])) * long_axis[:2] + long_axis[2] * chest[:2]
+        norm = float(np.linalg.norm(direction))
+        if norm < _MIN_HEADING_NORM:
+            return
+        measured = direction / norm
+        if self._heading is None:
+            self._heading = measured
+            return
+        before = math.atan2(self._heading[1], self._heading[0])
+        change = float(wrap_angle(math.atan2(measured[1], measured[0]) - before))
+        step = change * (1.0 - math.exp(-dt / g.heading_time_constant_s))
+        after = before + step
+        self._heading = np.array([math.cos(after), math.sin(after)])
+        # The AUV's own yaw is already taken out (_turn_with_auv): the step is the heading's turn over ground.
+        self._turn_rate += (step / dt - self._turn_rate) * (1.0 - math.exp(-dt / g.turn_rate_time_constant_s))
