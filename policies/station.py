@@ -36,7 +36,7 @@ from diverfollow.world.auv_params import AUVParams
 
 @dataclass(frozen=True)
 class StationGains:
-    position_gain: float = 0.7       # 1/s: the camera's offset from the goal → speed
+    position_gain: float = 1.2       # 1/s: the camera's offset from the goal → speed
     max_speed_mps: float = 0.9
     bearing_gain: float = 1.6        # normalised yaw per rad
     yaw_rate_damping: float = 0.5    # normalised yaw per rad/s
@@ -44,7 +44,7 @@ class StationGains:
     heading_time_constant_s: float = 0.8  # low-pass of the diver's estimated heading
     turn_rate_time_constant_s: float = 1.5  # low-pass of its rate of turn
     velocity_time_constant_s: float = 0.6
-    velocity_integral_gain: float = 0.8   # 1/s²
+    velocity_integral_gain: float = 1.5   # 1/s² (the follower's 0.8 leaves a current's push for longer)
     velocity_integral_limit: float = 0.6  # m/s·s (anti-windup)
 
 

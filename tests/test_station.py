@@ -120,7 +120,7 @@ def test_a_swim_away_is_followed_by_a_swim_back_to_the_station():
         assert farthest > 1.0 and distance < 0.35, (seed, farthest, distance)  # back within the station radius
 
 
-@pytest.mark.parametrize(("scenario", "bound_m"), [("station", 0.45), ("current", 0.6)])
+@pytest.mark.parametrize(("scenario", "bound_m"), [("station", 0.35), ("current", 0.4)])
 def test_scripted_station_keeper_holds_the_pose_in_oracle_mode(scenario, bound_m):
     env = make(scenario=scenario, episode__duration_s=40.0)
     policy = ScriptedStationKeeper.from_scenario(env.unwrapped.scenario)
