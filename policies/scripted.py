@@ -93,7 +93,9 @@ class ScriptedFollower:
         age = float(observation_field(obs, "estimate_age")[0])
         v_auv = observation_field(obs, "auv_velocity")
         yaw_rate = float(observation_field(obs, "auv_angular_velocity")[2])
-        never_seen = not valid and not np.any(position)
+        # The env's "no estimate yet" is the camera-frame origin, which the observation puts at
+        # the camera mount in the body frame (float32): aiming at it would turn at full rate.
+        never_seen = not valid and bool(np.allclose(position, self.camera_offset, rtol=0.0, atol=1e-6))
 
         if never_seen:
             return np.zeros(4)

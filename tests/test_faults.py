@@ -330,3 +330,16 @@ def test_full_mode_is_given_the_dark_frame_and_finds_nothing_in_it():
         if terminated or truncated:
             break
     assert dark_frames >= 10
+
+
+def test_the_scripted_follower_holds_still_until_the_first_delayed_estimate_arrives():
+    env = _make(latency_s=0.3)
+    obs, info = env.reset(seed=0)
+    policy = ScriptedFollower.from_scenario(env.unwrapped.scenario)
+    policy.reset()
+    for _ in range(3):  # no estimate yet: the camera-frame origin, at the camera mount in the body frame
+        assert not info["estimate_valid"] and not np.any(info["estimate_position_camera"])
+        action = policy(obs)
+        assert np.array_equal(action, np.zeros(4))
+        obs, _, _, _, info = env.step(action)
+    assert info["estimate_valid"] and abs(policy(obs)[3]) < 0.5  # then it follows, not spinning away
