@@ -13,6 +13,7 @@ from diverfollow.config import make_scenario
 from diverfollow.policies.station import ScriptedStationKeeper
 from diverfollow.rollout import run_episode
 from diverfollow.scoring import summarise
+from diverfollow.skeleton import SPINE
 from diverfollow.world.diver import DiverBody, DiverKinematics
 from diverfollow.world.motion import BEHAVIOURS, STATION_BEHAVIOURS, DiverMotion, MotionConfig
 
@@ -86,7 +87,7 @@ def test_the_episode_starts_at_the_station_goal_in_front_of_the_diver_facing_it(
     assert info["position_error_m"] < 1e-9
     assert info["range_m"] == pytest.approx(2.5, abs=1e-9) and abs(info["bearing_rad"]) < 1e-9
     # in front: the camera sits along the diver's heading from the Spine joint
-    offset = world.camera_pose_world().translation - world.diver_joints_world()[7]
+    offset = world.camera_pose_world().translation - world.diver_joints_world()[SPINE]
     heading = world.motion.heading_rad
     assert math.atan2(offset[1], offset[0]) == pytest.approx(heading, abs=1e-9)
     assert world.motion.behaviour in STATION_BEHAVIOURS
