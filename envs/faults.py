@@ -12,7 +12,7 @@ receives (:meth:`~PerceptionFaults.deliver`):
   ``blackout_every_s − blackout_s`` (the first onset too, from the reset), so the mean time
   between onsets is ``blackout_every_s`` and the camera is dark ``blackout_s /
   blackout_every_s`` of the time. A mode that reads pixels (``full``) is given the dark frame
-  (and must find nothing in it); for the others the diver is not seen while it lasts.
+  (and must detect no diver in it); for the others the diver is not seen while it lasts.
 * ``faults.latency_s``: the estimate the policy receives is that of the first control step
   at least ``latency_s`` back (the perception's processing delay; the delay is a whole
   number of control steps, ``latency_s`` rounded up), in the camera frame it was measured

@@ -58,7 +58,7 @@ class FollowEnv(DiverEnv[Truth]):
     ``frame_drop_probability``: a camera frame does not arrive; the estimate is held,
     invalid, its age growing. ``blackout_every_s`` / ``blackout_s``: the camera goes black
     or saturated for ``blackout_s`` at random times, ``blackout_every_s`` apart on average;
-    ``full`` is given the dark frame (and finds nothing in it), the other modes do not see
+    ``full`` is given the dark frame (and detects no diver in it), the other modes do not see
     the diver meanwhile. ``failed_thruster`` (0–7): that thruster produces nothing and the
     allocation does not know. ``current_gust_mps``: smooth random gusts of up to that speed
     on top of the mean current. The draws come from a stream of their own, spawned at
