@@ -18,7 +18,7 @@ in the sweep's order, so it is the same for any number of workers and however of
 sweep was interrupted.
 
 Output: ``OUT/episodes.parquet`` and ``OUT/episodes.csv`` (one row per episode: a column
-per factor named by its key, ``perception``, ``policy``, ``scenario``, ``seed``,
+per factor named by its key, ``task``, ``perception``, ``policy``, ``scenario``, ``seed``,
 ``episode``, every figure of :func:`~diverfollow.scoring.episode_row`, ``cell``,
 ``status``, ``error``), ``OUT/manifest.json`` (the command, the sweep's definition, the
 cells' state and one record per run); ``--plots`` adds degradation curves and one static
@@ -51,12 +51,12 @@ from diverfollow.cli import error_exit, option, parse_options
 from diverfollow.config import PRESET_NAMES, describe_keys, make_scenario, parse_scenario_names, parse_set_args
 from diverfollow.envs.perception_modes import PERCEPTION_MODES
 from diverfollow.io import check_output_dir, read_json, write_atomic, write_json
-from diverfollow.sweep_cell import Cell, FactorValue, check_policy, run_cell
+from diverfollow.sweep_cell import Cell, FactorValue, check_task_and_policy, run_cell
 
 MANIFEST_FORMAT = "diverfollow.sweep/1"
 CELL_FORMAT = "diverfollow.sweep_cell/1"
 #: The label columns of the table, after the factors' (the figures and the status follow).
-LABEL_COLUMNS: tuple[str, ...] = ("perception", "policy", "scenario", "seed", "episode")
+LABEL_COLUMNS: tuple[str, ...] = ("task", "perception", "policy", "scenario", "seed", "episode")
 STATUS_COLUMNS: tuple[str, ...] = ("cell", "status", "error")
 #: Python packages of the ``sweep`` extra (import names).
 SWEEP_PACKAGES: tuple[str, ...] = ("ray", "pandas", "pyarrow")
@@ -73,6 +73,7 @@ class SweepOptions:
         None, "a factor drawn uniformly, key=lo:hi (repeatable; numeric keys; --samples draws)", repeat=True
     )
     samples: int = option(0, "number of draws of the --random factors (seeded by --seed)")
+    task: str = option("follow", "task the cells score (as python -m diverfollow.eval --task takes it)")
     perception: str = option("noise", f"perception modes, comma-separated, from {{{', '.join(PERCEPTION_MODES)}}}")
     policy: str = option("scripted", "policies, comma-separated (any that python -m diverfollow.eval --policy takes)")
     scenario: str = option("medium", f"scenario presets, comma-separated, from {{{', '.join(PRESET_NAMES)}}}")
@@ -101,6 +102,7 @@ class Factor:
 class SweepDefinition:
     """What a sweep computes (and so what a rerun into its folder must repeat exactly)."""
 
+    task: str
     factors: tuple[Factor, ...]
     samples: int
     perceptions: tuple[str, ...]
@@ -112,7 +114,7 @@ class SweepDefinition:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "grid": {f.key: list(f.values) for f in self.factors if f.kind == "grid"},
+            "task": self.task, "grid": {f.key: list(f.values) for f in self.factors if f.kind == "grid"},
             "random": {f.key: list(f.bounds or ()) for f in self.factors if f.kind == "random"},
             "samples": self.samples, "perception": list(self.perceptions), "policy": list(self.policies),
             "scenario": list(self.scenarios), "episodes": self.episodes, "seed": self.seed,
@@ -135,7 +137,7 @@ class SweepDefinition:
     def cells(self) -> list[Cell]:
         """Every cell, in the table's order: perception, policy, scenario, then the factor points."""
         return [
-            Cell(scenario, perception, policy, point, self.overrides, self.episodes, self.seed)
+            Cell(self.task, scenario, perception, policy, point, self.overrides, self.episodes, self.seed)
             for perception in self.perceptions for policy in self.policies for scenario in self.scenarios
             for point in self.points()
         ]  # fmt: skip
@@ -227,7 +229,7 @@ def build_definition(options: SweepOptions) -> SweepDefinition:
         if key in overrides:
             raise ValueError(f"{key} is both swept and fixed by --set: give it one way")
     definition = SweepDefinition(
-        tuple(factors), options.samples, perceptions, policies, scenarios, options.episodes, options.seed,
+        options.task, tuple(factors), options.samples, perceptions, policies, scenarios, options.episodes, options.seed,
         tuple(overrides.items()),
     )  # fmt: skip
     for cell in definition.cells():  # values valid one by one can still clash (e.g. depth range and seafloor)
@@ -339,15 +341,15 @@ def _run_cells(
 ) -> None:  # fmt: skip
     """Run ``pending`` as Ray tasks, at most ``window`` at once, retrying failures; write each result.
 
-    Each policy is first built once in a worker, beside the first cells (a worker imports the
-    policy stack for its cells anyway): a policy that cannot be built stops the sweep with
-    ValueError naming it, before a cell is retried over it.
+    The task is checked and each policy built once in a worker first, beside the first cells (a
+    worker imports the policy stack for its cells anyway): one that cannot be built stops the
+    sweep with ValueError naming it, before the cells' retries could repeat the error.
     """
     import ray
 
     task = ray.remote(num_cpus=1, max_retries=0)(runner)  # retried here, so that every attempt is counted
-    probe = ray.remote(num_cpus=1, max_retries=0)(check_policy)
-    probes = {probe.remote(policy, pending[0].spec()): policy for policy in definition.policies}
+    probe = ray.remote(num_cpus=1, max_retries=0)(check_task_and_policy)
+    probes = {probe.remote(pending[0].spec(), policy): policy for policy in definition.policies}
     queue: deque[Cell] = deque(pending)
     in_flight: dict[Any, Cell] = {}
     attempts: dict[str, int] = {}
@@ -361,11 +363,13 @@ def _run_cells(
             done, _ = ray.wait([*probes, *in_flight], num_returns=1)
             for ref in done:
                 if ref in probes:
-                    policy = probes.pop(ref)
+                    probes.pop(ref)
                     try:
                         ray.get(ref)
                     except ray.exceptions.RayError as error:
-                        raise ValueError(f"--policy {policy!r}: {_error_text(error)[0]}") from None
+                        cause = getattr(error, "cause", None)
+                        told = cause.args[0] if isinstance(cause, ValueError) else _error_text(error)[0]
+                        raise ValueError(told) from None
                     continue
                 cell = in_flight.pop(ref)
                 try:
@@ -420,7 +424,7 @@ def assemble_table(definition: SweepDefinition, results: Mapping[str, dict[str, 
     figures: list[str] = []
     for cell in definition.cells():
         result = results.get(cell.id)
-        labels = {**dict(cell.factors), "perception": cell.perception, "policy": cell.policy,
+        labels = {**dict(cell.factors), "task": cell.task, "perception": cell.perception, "policy": cell.policy,
                   "scenario": cell.scenario}  # fmt: skip
         if result is not None and result["status"] == "ok":
             for row in result["rows"]:

@@ -14,6 +14,7 @@ so a sweep takes exactly the names ``python -m diverfollow.eval`` takes.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -35,10 +36,12 @@ FactorValue = float | int | str
 
 @dataclass(frozen=True)
 class Cell:
-    """One cell: ``episodes`` episodes from ``seed`` of ``policy`` with ``perception`` on the preset
-    ``scenario`` with ``overrides`` (the sweep's fixed ``--set`` keys) and ``factors`` (this cell's
-    values of the swept keys, in the sweep's factor order) applied."""
+    """One cell: ``episodes`` episodes from ``seed`` of the ``task`` (as ``python -m diverfollow.eval
+    --task`` names it) by ``policy`` with ``perception`` on the preset ``scenario`` with ``overrides``
+    (the sweep's fixed ``--set`` keys) and ``factors`` (this cell's values of the swept keys, in the
+    sweep's factor order) applied."""
 
+    task: str
     scenario: str
     perception: str
     policy: str
@@ -50,7 +53,7 @@ class Cell:
     def spec(self) -> dict[str, Any]:
         """The cell as a JSON-able dict (:meth:`from_spec` reads it back)."""
         return {
-            "scenario": self.scenario, "perception": self.perception, "policy": self.policy,
+            "task": self.task, "scenario": self.scenario, "perception": self.perception, "policy": self.policy,
             "factors": dict(self.factors), "overrides": dict(self.overrides),
             "episodes": self.episodes, "seed": self.seed,
         }  # fmt: skip
@@ -58,7 +61,7 @@ class Cell:
     @classmethod
     def from_spec(cls, spec: Mapping[str, Any]) -> Cell:
         return cls(
-            scenario=spec["scenario"], perception=spec["perception"], policy=spec["policy"],
+            task=spec["task"], scenario=spec["scenario"], perception=spec["perception"], policy=spec["policy"],
             factors=tuple(spec["factors"].items()), overrides=tuple(spec["overrides"].items()),
             episodes=int(spec["episodes"]), seed=int(spec["seed"]),
         )  # fmt: skip
@@ -82,6 +85,12 @@ class Cell:
         factors = " ".join(f"{key}={value}" for key, value in self.factors)
         return f"{self.perception}/{self.policy}/{self.scenario}" + (f" {factors}" if factors else "")
 
+    def eval_options(self) -> Any:
+        """The :class:`~diverfollow.eval.EvalOptions` that build this cell's policy and perception mode."""
+        from diverfollow.eval import EvalOptions
+
+        return EvalOptions(task=self.task, policy=self.policy, perception=self.perception, scenario=self.scenario)
+
 
 def _run_on_one_thread() -> None:
     # A learned perception's torch ops may sum in another order on more threads: one thread
@@ -99,13 +108,20 @@ def _non_finite_figure(rows: list[dict[str, Any]]) -> str | None:
     return None
 
 
-def check_policy(policy: str, spec: Mapping[str, Any]) -> None:
-    """Build ``policy`` for the scenario of the cell ``spec`` (whatever :func:`~diverfollow.eval.make_policy`
-    raises for a name it does not take, or a file it cannot read): a sweep checks each policy so once."""
-    from diverfollow.eval import EvalOptions, make_policy
+def check_task_and_policy(spec: Mapping[str, Any], policy: str) -> None:
+    """Check the task of the cell ``spec`` and build ``policy`` for it; ValueError naming the option.
 
-    cell = Cell.from_spec(spec)
-    make_policy(EvalOptions(policy=policy, perception=cell.perception, scenario=cell.scenario), cell.make_scenario())
+    A sweep checks each of its policies so once, before its cells' retries could repeat the error.
+    """
+    from diverfollow.eval import TASKS, make_policy
+
+    cell = dataclasses.replace(Cell.from_spec(spec), policy=policy)
+    if cell.task not in TASKS:
+        raise ValueError(f"--task must be one of {{{', '.join(TASKS)}}}, got {cell.task!r}")
+    try:
+        make_policy(cell.eval_options(), cell.make_scenario())
+    except Exception as error:  # whatever the policy's loader raises: told in one line, with its type
+        raise ValueError(f"--policy {policy!r}: {type(error).__name__}: {error}") from None
 
 
 def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
@@ -115,19 +131,19 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
     Raises whatever building or running it raises, and ValueError for a non-finite figure
     (a sweep retries and then reports a failed cell; it never stores NaN as a result).
     """
-    from diverfollow.eval import EvalOptions, make_perception_mode, make_policy
+    from diverfollow.eval import TASK_ENV_IDS, make_perception_mode, make_policy
     from diverfollow.rollout import run_episode
     from diverfollow.scoring import episode_row
 
     started = time.perf_counter()
     cell = Cell.from_spec(spec)
     scenario = cell.make_scenario()
-    options = EvalOptions(policy=cell.policy, perception=cell.perception, scenario=cell.scenario)
+    options = cell.eval_options()
     perception = make_perception_mode(options)
     policy = make_policy(options, scenario)
     _run_on_one_thread()
     env = gym.make(
-        "diverfollow/Follow-v0", perception=perception, scenario=scenario, max_episode_steps=scenario.max_episode_steps
+        TASK_ENV_IDS[cell.task], perception=perception, scenario=scenario, max_episode_steps=scenario.max_episode_steps
     )
     try:
         rows = [

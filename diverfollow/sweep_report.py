@@ -23,7 +23,9 @@ import numpy as np
 from diverfollow.io import write_atomic
 
 #: Columns of the table that label an episode rather than measure it.
-_NOT_FIGURES = frozenset({"perception", "policy", "scenario", "seed", "episode", "cell", "status", "error", "ending"})
+_NOT_FIGURES = frozenset(
+    {"task", "perception", "policy", "scenario", "seed", "episode", "cell", "status", "error", "ending"}
+)
 #: A numeric factor with more distinct values than this is binned at its quantiles.
 MAX_DISTINCT_VALUES = 12
 QUANTILE_BINS = 8
@@ -102,7 +104,7 @@ def plot_factor(table: Any, factor: str, figures: list[str], path: Path) -> None
 
 def cell_summary(table: Any, factor_keys: list[str]) -> Any:
     """One row per cell: its labels, the episodes, collisions and lost episodes, and each figure's mean."""
-    keys = [*factor_keys, "perception", "policy", "scenario"]
+    keys = [*factor_keys, "task", "perception", "policy", "scenario"]
     figures = figure_columns(table, factor_keys)
     ok = table[table["status"] == "ok"]
     grouped = ok.groupby(keys, sort=False, dropna=False)

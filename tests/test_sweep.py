@@ -49,7 +49,8 @@ def _options(out: Path, *extra: str) -> sweep.SweepOptions:
         (["--grid", "water.turbidity=0.1", "--random", "water.turbidity=0:1", "--samples", "2"],
          "water.turbidity is swept twice"),
         (["--grid", "water.turbidity=0.1,0.2", "--set", "water.turbidity=0.3"], "both swept and fixed by --set"),
-        (["--random", "water.turbidity=0.5", "--samples", "2"], "--random expects key=lo:hi, got 'water.turbidity=0.5'"),
+        (["--random", "water.turbidity=0.5", "--samples", "2"],
+         "--random expects key=lo:hi, got 'water.turbidity=0.5'"),
         (["--random", "water.turbidity=0.5:0.1", "--samples", "2"], "lo must be below hi"),
         (["--random", "water.jerlov_type=I:3C", "--samples", "2"], "draws need a numeric key"),
         (["--random", "water.turbidity=0:1"], "--random needs --samples N"),
@@ -110,7 +111,7 @@ def test_a_sweep_gives_one_table_for_any_worker_count_and_resumes(local_ray, tmp
     table = _table(one)
     assert first["runs"][-1]["cells_run"] == 2 and first["runs"][-1]["workers"] == 1
     assert list(table["perception"]) == ["oracle", "noise"] and set(table["status"]) == {"ok"}
-    assert list(table.columns[:5]) == ["perception", "policy", "scenario", "seed", "episode"]
+    assert list(table.columns[:6]) == ["task", "perception", "policy", "scenario", "seed", "episode"]
     assert (table["steps"] == 20).all() and table["range_error_rms_m"].notna().all()
     assert (two / "episodes.csv").read_bytes() == (one / "episodes.csv").read_bytes()
     pd.testing.assert_frame_equal(_table(two), table)
@@ -171,9 +172,9 @@ def test_a_failing_cell_is_retried_then_reported_and_a_killed_worker_is_retried(
 
 @pytest.mark.slow
 def test_the_report_plots_each_factor_and_is_one_html_page(tmp_path):
-    rows = [{"water.turbidity": t, "perception": p, "policy": "scripted", "scenario": "close", "seed": s,
-             "episode": s, "steps": 20, "ending": "time_limit", "range_error_rms_m": t + s / 10 + (p == "noise"),
-             "cell": f"{p}{t}", "status": "ok", "error": ""}
+    rows = [{"water.turbidity": t, "task": "follow", "perception": p, "policy": "scripted", "scenario": "close",
+             "seed": s, "episode": s, "steps": 20, "ending": "time_limit",
+             "range_error_rms_m": t + s / 10 + (p == "noise"), "cell": f"{p}{t}", "status": "ok", "error": ""}
             for t in (0.1, 0.6) for p in ("oracle", "noise") for s in range(3)]  # fmt: skip
     manifest = {"command": "python -m diverfollow.sweep <test>", "definition": {
         "grid": {"water.turbidity": [0.1, 0.6]}, "random": {}, "scenario": ["close"]},
@@ -190,3 +191,17 @@ def sweep_report_write(folder: Path, table: pd.DataFrame, manifest: dict) -> Pat
     from diverfollow.sweep_report import write_report
 
     return write_report(folder, table, manifest)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--policy", "scripted,nosuch"], "error: --policy 'nosuch': ValueError: "),
+        (["--task", "swim"], "error: --task must be one of {follow, station}, got 'swim'"),
+    ],
+)
+def test_a_task_or_policy_that_cannot_be_built_stops_the_sweep_naming_it(args, message, local_ray, tmp_path):
+    with pytest.raises(SystemExit) as excinfo:
+        sweep.main([*TINY, "--out", str(tmp_path / "sweep"), *args])
+    assert str(excinfo.value).startswith(message)
