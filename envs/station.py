@@ -58,6 +58,12 @@ class StationKeepEnv(DiverEnv[StationTruth]):
     only. An estimate with a non-finite entry is treated as no estimate (``estimate_valid``
     0, the last finite estimate held with its age, ``info["estimate_nonfinite"]`` set).
 
+    ## Faults
+    The ``faults.*`` scenario keys (latency, dropped frames, camera blackouts, a failed
+    thruster, current gusts; all off by default) act exactly as in Follow-v0, whose manual
+    (:class:`~diverfollow.envs.follow.FollowEnv`) describes them; ``info["faults"]`` reports
+    them each step.
+
     ## Action space
     ``Box(-1, 1, (4,), float32)``: normalised body command (surge, sway, heave, yaw),
     allocated to the eight thrusters with saturation (50 N forward / 40 N reverse each).
