@@ -130,10 +130,10 @@ def mat_from_rotvec(phi: ArrayLike) -> FloatArray:
     xx, yy, zz, ww = qx * qx, qy * qy, qz * qz, qw * qw
     xy, zw, xz, yw, yz, xw = qx * qy, qz * qw, qx * qz, qy * qw, qy * qz, qx * qw
     return np.array([
-        [xx - yy - zz + ww, 2 * (xy - zw), 2 * (xz + yw)],
-        [2 * (xy + zw), -xx + yy - zz + ww, 2 * (yz - xw)],
-        [2 * (xz - yw), 2 * (yz + xw), -xx - yy + zz + ww],
-    ])  # fmt: skip
+        xx - yy - zz + ww, 2 * (xy - zw), 2 * (xz + yw),
+        2 * (xy + zw), -xx + yy - zz + ww, 2 * (yz - xw),
+        2 * (xz - yw), 2 * (yz + xw), -xx - yy + zz + ww,
+    ]).reshape(3, 3)  # fmt: skip
 
 
 def rotvec_from_mat(R: ArrayLike) -> FloatArray:
