@@ -21,12 +21,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from diverfollow.io import write_atomic, write_json
+from diverfollow.scoring import PRIMARY_METRIC  # the figure the paired comparison ranks policies by (lower is better)
 
 if TYPE_CHECKING:
     from diverfollow.eval import EvalOptions
 
-#: The figure the paired comparison ranks policies by, per task (lower is better).
-PRIMARY_METRIC: dict[str, str] = {"follow": "range_error_rms_m", "station": "position_error_rms_m"}
 #: Per-episode report keys that are labels or counts of steps, not figures to compare.
 _NOT_FIGURES = ("scenario", "episode", "seed", "steps", "ending")
 

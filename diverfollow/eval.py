@@ -52,12 +52,11 @@ from diverfollow.perception.metrics import BANDS, format_table
 from diverfollow.perception.pipeline import POINTS_2D, SHAPES_3D
 from diverfollow.policies.trained import SHIPPED_POLICIES
 from diverfollow.rollout import Episode, run_episode
-from diverfollow.scoring import episode_row, summarise
+from diverfollow.scoring import PRIMARY_METRIC, episode_row, summarise
 
 TASKS = ("follow", "station")
-#: The env each task scores, and the summary figure its progress bar shows.
+#: The env each task scores.
 TASK_ENV_IDS = {"follow": "diverfollow/Follow-v0", "station": "diverfollow/StationKeep-v0"}
-_PROGRESS_KEY = {"follow": "range_error_rms_m", "station": "position_error_rms_m"}
 POLICIES = ("scripted",)
 
 
@@ -289,7 +288,7 @@ def evaluate(options: EvalOptions, command: str) -> dict[str, Any]:
                         video.close()
                     episodes[name].append(episode)
                     rows.append(episode_row(episode, scenario=name, episode=index, seed=seed))
-                    progress.set_postfix(rms=f"{rows[-1][_PROGRESS_KEY[options.task]]:.3f}")
+                    progress.set_postfix(rms=f"{rows[-1][PRIMARY_METRIC[options.task]]:.3f}")
             finally:
                 env.close()
     finally:

@@ -20,6 +20,9 @@ import numpy as np
 from diverfollow.perception.metrics import pose_error_table
 from diverfollow.rollout import Episode, EpisodeLog
 
+#: Each task's headline figure (a key of its summary): what a progress bar shows and comparisons rank by.
+PRIMARY_METRIC: dict[str, str] = {"follow": "range_error_rms_m", "station": "position_error_rms_m"}
+
 #: A held track counts as lost once no fresh estimate has come for longer than this (s):
 #: a single gated or missed camera frame, which the filter bridges, is not a loss.
 LOST_TRACK_AFTER_S = 0.5
