@@ -68,6 +68,18 @@ def observation_field(observation: np.ndarray, name: str) -> np.ndarray:
     return observation[..., OBSERVATION_FIELDS[name]]
 
 
+def never_seen(observation: np.ndarray, camera_offset: FloatArray) -> bool:
+    """Whether ``observation`` carries no estimate yet: not valid, and the diver at the camera-frame origin.
+
+    Before the first estimate the env holds the camera frame's origin, which this observation's
+    body frame puts at the camera mount (``camera_offset``, m; float32 in the observation): a
+    controller aiming at it would turn at full rate, so it should wait instead.
+    """
+    valid = observation_field(observation, "estimate_valid")[0] > 0.5
+    position = observation_field(observation, "diver_position")
+    return not valid and bool(np.allclose(position, camera_offset, rtol=0.0, atol=1e-6))
+
+
 def build_observation(
     out: np.ndarray,
     R_body_cam: FloatArray,

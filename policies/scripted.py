@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diverfollow.config import Scenario
-from diverfollow.envs.observation import observation_field
+from diverfollow.envs.observation import never_seen, observation_field
 from diverfollow.geometry import FloatArray
 from diverfollow.policies.velocity_loop import BodyVelocityLoop
 from diverfollow.world.auv_params import AUVParams
@@ -93,11 +93,7 @@ class ScriptedFollower:
         age = float(observation_field(obs, "estimate_age")[0])
         v_auv = observation_field(obs, "auv_velocity")
         yaw_rate = float(observation_field(obs, "auv_angular_velocity")[2])
-        # The env's "no estimate yet" is the camera-frame origin, which the observation puts at
-        # the camera mount in the body frame (float32): aiming at it would turn at full rate.
-        never_seen = not valid and bool(np.allclose(position, self.camera_offset, rtol=0.0, atol=1e-6))
-
-        if never_seen:
+        if never_seen(obs, self.camera_offset):
             return np.zeros(4)
         if not valid:
             position += relative_velocity * min(age, g.coast_s)

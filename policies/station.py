@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diverfollow.config import Scenario
-from diverfollow.envs.observation import observation_field
+from diverfollow.envs.observation import never_seen, observation_field
 from diverfollow.geometry import FloatArray, rot_x, rot_y, wrap_angle
 from diverfollow.policies.velocity_loop import BodyVelocityLoop
 from diverfollow.world.auv_params import AUVParams
@@ -114,7 +114,7 @@ class ScriptedStationKeeper:
         v_auv = observation_field(obs, "auv_velocity")
         yaw_rate = float(observation_field(obs, "auv_angular_velocity")[2])
         roll, pitch = observation_field(obs, "auv_roll_pitch").tolist()
-        if not valid and not np.any(position):  # never seen
+        if never_seen(obs, self.camera_offset):
             return np.zeros(4, dtype=np.float32)
 
         self._turn_with_auv(yaw_rate)
