@@ -34,6 +34,7 @@ import importlib.util
 import io
 import itertools
 import os
+import socket
 import sys
 import time
 import zlib
@@ -294,6 +295,23 @@ def _error_text(error: BaseException) -> tuple[str, str]:
     return f"{type(error).__name__}: {text.splitlines()[0]}", text
 
 
+def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
+    """ValueError naming ``--address`` if nothing listens at a ``host:port`` address (Ray itself waits minutes).
+
+    Other forms Ray takes (``auto``, ``ray://host:port``) are left to Ray.
+    """
+    host, sep, port = address.rpartition(":")
+    if not sep or "://" in address or not port.isdigit():
+        return
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise ValueError(f"--address {address!r}: no Ray cluster answers there ({reason}); start one with "
+                         "'ray start --head' or leave --address out for a local one") from None  # fmt: skip
+
+
 def _available_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
@@ -310,12 +328,17 @@ def _ray_session(options: SweepOptions) -> Iterator[tuple[int, bool]]:
 
     started_here = not ray.is_initialized()
     if started_here:
-        if options.address:
-            ray.init(address=options.address, include_dashboard=False, log_to_driver=False,
-                     logging_level=logging.WARNING)  # fmt: skip
-        else:
-            ray.init(num_cpus=options.workers or _available_cores(), include_dashboard=False, log_to_driver=False,
-                     logging_level=logging.WARNING)  # fmt: skip
+        settings: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                                    "logging_level": logging.WARNING}  # fmt: skip
+        try:
+            if options.address:
+                ray.init(address=options.address, **settings)
+            else:
+                # "local": a new Ray for this sweep, never one that `ray start` left running here.
+                ray.init(address="local", num_cpus=options.workers or _available_cores(), **settings)
+        except (ConnectionError, RuntimeError, ValueError) as error:
+            where = f"--address {options.address!r}" if options.address else "a local Ray"
+            raise ValueError(f"{where}: Ray did not start ({str(error).splitlines()[0]})") from None
     try:
         yield options.workers or max(1, int(ray.cluster_resources().get("CPU", 1))), started_here
     finally:
@@ -478,6 +501,8 @@ def run_sweep(options: SweepOptions, command: str, runner: CellRunner | None = N
     try:
         _check_sweep_packages()
         definition = build_definition(options)
+        if options.address:
+            check_ray_address(options.address)
         folder = SweepFolder(check_output_dir(options.out, "--out"))
         manifest = folder.claim(definition, command)
     except (KeyError, ValueError, ImportError) as error:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import sys
 from pathlib import Path
 
@@ -29,7 +30,7 @@ TINY = ["--perception", "oracle,noise", "--episodes", "1", "--set", "episode.dur
 @pytest.fixture(scope="module")
 def local_ray():
     """One local Ray for the module's sweeps (a sweep uses the Ray its process already has)."""
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the test runners travel to the workers
     yield
     ray.shutdown()
@@ -72,6 +73,15 @@ def test_a_bad_sweep_is_refused_in_one_line_before_ray_starts(args, message, tmp
         sweep.main([*args, "--out", str(out), "--quiet"])
     assert str(excinfo.value).startswith("error: ") and message in str(excinfo.value)
     assert not out.exists()
+
+
+def test_an_address_where_no_ray_cluster_answers_is_refused_at_once(tmp_path):
+    with socket.socket() as probe:  # a loopback port that nothing listens on
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    with pytest.raises(SystemExit, match=f"error: --address '127.0.0.1:{port}': no Ray cluster answers there"):
+        sweep.main([*TINY, "--out", str(tmp_path / "sweep"), "--address", f"127.0.0.1:{port}"])
+    assert not (tmp_path / "sweep").exists()
 
 
 def test_cells_are_the_product_of_the_factors_and_random_draws_follow_the_seed():
