@@ -398,6 +398,8 @@ def _run_cells(
                 try:
                     outcome = ray.get(ref)
                 except ray.exceptions.RayError as error:
+                    if isinstance(getattr(error, "cause", None), KeyboardInterrupt):
+                        raise KeyboardInterrupt from None  # Ctrl-C reached the worker first: not the cell's failure
                     if attempts[cell.id] <= retries:
                         counters.retried += 1
                         queue.append(cell)
@@ -567,9 +569,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         manifest = run_sweep(options, command)
     except KeyboardInterrupt:
-        cells = read_json(Path(options.out) / "manifest.json", "sweep manifest", MANIFEST_FORMAT)["cells"]
-        print(f"\ninterrupted: {cells['ok']} of {cells['total']} cells are done and kept in {options.out}; rerun "
-              "the same command to run the rest", file=sys.stderr)  # fmt: skip
+        try:
+            cells = read_json(Path(options.out) / "manifest.json", "sweep manifest", MANIFEST_FORMAT)["cells"]
+            done = f"{cells['ok']} of {cells['total']} cells are done and kept in {options.out}"
+        except (ValueError, KeyError):  # interrupted before the sweep had a folder
+            done = "no cell had run"
+        print(f"\ninterrupted: {done}; rerun the same command to run the rest", file=sys.stderr)
         return 130
     run, cells = manifest["runs"][-1], manifest["cells"]
     print(f"\n{cells['ok']} of {cells['total']} cells done ({run['cells_run']} run now, {run['cells_reused']} from "
