@@ -1,7 +1,7 @@
 """``python -m diverfollow.bench``: speed figures of the environment and the onboard camera.
 
 Prints a table and writes ``--out FILE`` (JSON): ``env_steps_per_s`` maps each perception
-mode (oracle, synthetic, noise) to env steps per second without rendering, ``oracle_render``
+mode (oracle, noise, synthetic) to env steps per second without rendering, ``oracle_render``
 to the same with the onboard camera rendered every step, and ``full`` to the ``full`` mode's
 (which renders the onboard frame itself, once per camera frame); ``stage_ms`` gives the
 ``full`` mode's time per stage of a camera frame (``{stage: {"p50", "p95"}}`` in ms for
@@ -13,8 +13,28 @@ still measured. ``render_fps`` is the onboard frame
 rate (MuJoCo render + water model) at the scenario's resolution; ``reset_ms`` the time of
 one reset (a new diver model is compiled); ``lifter_ms_per_frame`` the VideoPose5CH
 lifter at the paper's size on one thread, streaming vs recomputing the window. Step
-figures time ``step`` alone, resets are outside the clock. Every figure is the median of
-``--repeats`` runs. By default the process is pinned to one CPU core.
+figures time ``step`` alone, resets are outside the clock. By default the process is pinned
+to one CPU core.
+
+How the modes without rendering are compared. On a shared machine the load swings two- to
+threefold from one minute to the next, so modes timed one after another in long blocks give
+ratios that scatter as widely (noise / oracle measured from 0.45 to 1.3 that way). The bench
+therefore keeps one rollout per mode open and times them in ``--rounds`` interleaved rounds:
+each round advances every mode's rollout by ``--steps`` steps, in the order oracle, noise,
+synthetic on even rounds and the reverse on odd ones (oracle and noise, the pair the
+throughput target compares, always run back to back). Each round's time is read on two
+clocks around every ``step``: the wall clock (``time.perf_counter``) and the process's CPU
+time (``time.process_time``: every thread's, so work a library hands to its own threads is
+counted; the time the process waits for the core while other processes run is not).
+``env_steps_per_s`` holds the median over rounds of the wall-clock steps/s and
+``env_steps_per_s_cpu`` that of the CPU-time steps/s; ``ratio_to_oracle`` gives, for each
+other mode, ``{"wall": ..., "cpu": ...}``: its steps/s divided by the oracle's *in the same
+round*, then the median over rounds, so that a load swing, which slows both modes of a round
+alike, cancels before the median. ``round_steps_per_s`` keeps every round's figures
+(``{mode: {"wall": [...], "cpu": [...]}}``). CPU time is the steadier figure on a loaded
+machine; the wall clock is what a training run sees. The oracle with rendering, the ``full``
+mode, ``render_fps`` and ``reset_ms`` are timed apart, each the median of ``--repeats`` runs.
+``machine.load_average`` is the 1/5/15-minute load at the start and the end of the run.
 """
 
 from __future__ import annotations
@@ -44,48 +64,127 @@ class BenchOptions:
     """Options of ``python -m diverfollow.bench``."""
 
     scenario: str = option("medium", "scenario preset", choices=PRESET_NAMES)
-    steps: int = option(2000, "env steps per timed run without rendering")
+    steps: int = option(250, "env steps per mode and round, modes without rendering (oracle, noise, synthetic)")
+    rounds: int = option(40, "interleaved rounds of the modes without rendering; medians over rounds are reported")
     render_steps: int = option(150, "env steps (frames) per timed run with rendering")
-    repeats: int = option(5, "timed runs per figure; the median is reported")
+    repeats: int = option(5, "timed runs of the rendered, full-mode and reset figures; the median is reported")
     cores: int = option(1, "CPU cores to pin the process to (0: leave as is)")
     out: str = option("", "write the figures to this JSON file")
     seed: int = option(0, "seed of the rollouts")
     lifter_frames: int = option(50, "frames per timing of the streaming lifter at the paper's size (243, 1024)")
 
 
-#: The modes timed without rendering; ``full`` (which renders for itself) is timed apart.
-FRAME_FREE_MODES = ("oracle", "synthetic", "noise")
+#: The modes timed without rendering, in interleaved rounds (reversed on odd rounds): the oracle
+#: first and noise beside it, so the pair compared by the throughput target runs back to back.
+#: ``full`` (which renders for itself) is timed apart.
+FRAME_FREE_MODES = ("oracle", "noise", "synthetic")
+
+#: Untimed steps each rollout takes before its first timed round (JIT, caches).
+WARMUP_STEPS = 200
+
+#: The clocks of the interleaved rounds: wall clock and the process's CPU time.
+CLOCKS = ("wall", "cpu")
+
+
+class _Rollout:
+    """One env driven by the scripted follower, advanced in timed stretches of steps.
+
+    The follower keeps the diver in view, so the perception modes do their whole work
+    every camera frame. Only ``step`` (and ``render``) calls are timed: the policy and
+    the resets of episodes that end (seeded ``seed`` + steps so far) are outside the clock.
+    """
+
+    def __init__(self, env: gym.Env, seed: int, render: bool) -> None:
+        self.env = env
+        self.seed = seed
+        self.render = render
+        self.policy = ScriptedFollower.from_scenario(env.unwrapped.scenario)  # type: ignore[attr-defined]
+        self.steps_done = 0
+        self.observation, _ = env.reset(seed=seed)
+        self.policy.reset()
+        if render:
+            env.render()  # builds the GL context outside the timed part
+
+    def advance(self, steps: int, stage_ms: list[dict[str, float]] | None = None) -> tuple[float, float]:
+        """Wall-clock and CPU seconds that ``steps`` more steps took.
+
+        ``stage_ms``, if given, receives ``info["perception"]["stage_ms"]`` of every camera
+        frame (the ``full`` mode's).
+        """
+        wall = cpu = 0.0
+        for _ in range(steps):
+            action = self.policy(self.observation)
+            wall_started = time.perf_counter()
+            cpu_started = time.process_time()
+            self.observation, _, terminated, truncated, info = self.env.step(action)
+            if self.render:
+                self.env.render()
+            cpu += time.process_time() - cpu_started
+            wall += time.perf_counter() - wall_started
+            if stage_ms is not None and info["camera_frame"] and "perception" in info:
+                stage_ms.append(info["perception"]["stage_ms"])
+            self.steps_done += 1
+            if terminated or truncated:
+                self.observation, _ = self.env.reset(seed=self.seed + self.steps_done)
+                self.policy.reset()
+        return wall, cpu
 
 
 def _timed_rollout(
     env: gym.Env, steps: int, seed: int, render: bool, stage_ms: list[dict[str, float]] | None = None
 ) -> float:
-    """Env steps per second of a rollout under the scripted follower.
+    """Wall-clock env steps per second of a new rollout of ``steps`` steps (see :class:`_Rollout`)."""
+    wall, _ = _Rollout(env, seed, render).advance(steps, stage_ms)
+    return steps / wall
 
-    The follower keeps the diver in view, so the perception modes do their whole work
-    every camera frame. Only ``step`` (and ``render``) calls are timed: the policy and
-    the resets of episodes that end are outside the clock. ``stage_ms``, if given,
-    receives ``info["perception"]["stage_ms"]`` of every camera frame (the ``full`` mode's).
+
+def interleaved_steps_per_s(
+    scenario: str, modes: tuple[str, ...] = FRAME_FREE_MODES, rounds: int = 40, steps: int = 250, seed: int = 0
+) -> dict[str, Any]:
+    """Env steps/s of perception ``modes`` (without rendering) timed in interleaved rounds.
+
+    Every mode gets a ``Follow-v0`` env on ``scenario`` and one rollout under the scripted
+    follower (seeded ``seed``), warmed up by ``min(WARMUP_STEPS, steps)`` untimed steps;
+    then each of ``rounds`` rounds advances every rollout by ``steps`` steps, in the order of
+    ``modes`` on even rounds and the reverse on odd ones. Returns ``env_steps_per_s`` and
+    ``env_steps_per_s_cpu`` (``{mode: median over rounds}`` on the wall clock and in the
+    process's CPU time), ``ratio_to_oracle`` (``{mode: {"wall", "cpu"}}`` for every mode but
+    the oracle: the median over rounds of the round's ratio of steps/s) and
+    ``round_steps_per_s`` (``{mode: {"wall": [...], "cpu": [...]}}``, one figure per round).
     """
-    policy = ScriptedFollower.from_scenario(env.unwrapped.scenario)  # type: ignore[attr-defined]
-    observation, _ = env.reset(seed=seed)
-    policy.reset()
-    if render:
-        env.render()  # builds the GL context outside the timed part
-    elapsed = 0.0
-    for i in range(steps):
-        action = policy(observation)
-        started = time.perf_counter()
-        observation, _, terminated, truncated, info = env.step(action)
-        if render:
-            env.render()
-        elapsed += time.perf_counter() - started
-        if stage_ms is not None and info["camera_frame"] and "perception" in info:
-            stage_ms.append(info["perception"]["stage_ms"])
-        if terminated or truncated:
-            observation, _ = env.reset(seed=seed + i + 1)
-            policy.reset()
-    return steps / elapsed
+    if "oracle" not in modes or len(set(modes)) != len(modes):
+        raise ValueError(f"modes must be distinct perception modes including 'oracle', got {modes!r}")
+    for name, value in (("rounds", rounds), ("steps", steps)):
+        if value < 1:
+            raise ValueError(f"{name} must be at least 1, got {value}")
+    envs = {mode: gym.make("diverfollow/Follow-v0", perception=mode, scenario=scenario) for mode in modes}
+    per_round: dict[str, dict[str, list[float]]] = {mode: {clock: [] for clock in CLOCKS} for mode in modes}
+    try:
+        rollouts = {mode: _Rollout(env, seed, render=False) for mode, env in envs.items()}
+        for rollout in rollouts.values():
+            rollout.advance(min(WARMUP_STEPS, steps))
+        for r in range(rounds):
+            for mode in modes if r % 2 == 0 else modes[::-1]:
+                wall, cpu = rollouts[mode].advance(steps)
+                per_round[mode]["wall"].append(steps / wall)
+                per_round[mode]["cpu"].append(steps / cpu)
+    finally:
+        for env in envs.values():
+            env.close()
+    oracle = per_round["oracle"]
+    return {
+        "env_steps_per_s": {mode: statistics.median(per_round[mode]["wall"]) for mode in modes},
+        "env_steps_per_s_cpu": {mode: statistics.median(per_round[mode]["cpu"]) for mode in modes},
+        "ratio_to_oracle": {
+            mode: {
+                clock: statistics.median(m / o for m, o in zip(per_round[mode][clock], oracle[clock], strict=True))
+                for clock in CLOCKS
+            }
+            for mode in modes
+            if mode != "oracle"
+        },
+        "round_steps_per_s": per_round,
+    }
 
 
 def _reset_ms(env: gym.Env, seed: int, repeats: int) -> float:
@@ -142,25 +241,33 @@ def _full_figures(options: BenchOptions) -> dict[str, Any]:
 
 
 def run(options: BenchOptions) -> dict[str, Any]:
-    if options.cores > 0 and hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, set(sorted(os.sched_getaffinity(0))[: options.cores]))
-    figures: dict[str, Any] = {"env_steps_per_s": {}}
-    for mode in FRAME_FREE_MODES:
-        env = gym.make("diverfollow/Follow-v0", perception=mode, scenario=options.scenario, render_mode="rgb_array")
-        env.unwrapped.reset(seed=options.seed)
-        _timed_rollout(env, min(200, options.steps), options.seed, render=False)  # warm-up (JIT, caches)
-        runs = [_timed_rollout(env, options.steps, options.seed + r, render=False) for r in range(options.repeats)]
-        figures["env_steps_per_s"][mode] = statistics.median(runs)
-        if mode == "oracle":
-            runs = [
-                _timed_rollout(env, options.render_steps, options.seed + r, render=True) for r in range(options.repeats)
-            ]
-            figures["env_steps_per_s"]["oracle_render"] = statistics.median(runs)
-            figures["reset_ms"] = _reset_ms(env, options.seed, 5 * options.repeats)
-            scenario = env.unwrapped.scenario  # type: ignore[attr-defined]
-            fps = [_render_fps(env, options.render_steps, options.seed) for _ in range(options.repeats)]
-            figures["render_fps"] = statistics.median(fps)
-            figures["render_size"] = [scenario.camera.width, scenario.camera.height]
+    """All the figures as one dict (what ``--out`` holds); the process's core pinning is restored after."""
+    pinnable = options.cores > 0 and hasattr(os, "sched_setaffinity")
+    previous_cores = os.sched_getaffinity(0) if pinnable else set()
+    if pinnable:
+        os.sched_setaffinity(0, set(sorted(previous_cores)[: options.cores]))
+    try:
+        return _figures(options)
+    finally:
+        if pinnable:
+            os.sched_setaffinity(0, previous_cores)
+
+
+def _figures(options: BenchOptions) -> dict[str, Any]:
+    load_at_start = os.getloadavg()
+    figures = interleaved_steps_per_s(options.scenario, FRAME_FREE_MODES, options.rounds, options.steps, options.seed)
+    env = gym.make("diverfollow/Follow-v0", perception="oracle", scenario=options.scenario, render_mode="rgb_array")
+    try:
+        runs = [
+            _timed_rollout(env, options.render_steps, options.seed + r, render=True) for r in range(options.repeats)
+        ]
+        figures["env_steps_per_s"]["oracle_render"] = statistics.median(runs)
+        figures["reset_ms"] = _reset_ms(env, options.seed, 5 * options.repeats)
+        scenario = env.unwrapped.scenario  # type: ignore[attr-defined]
+        fps = [_render_fps(env, options.render_steps, options.seed) for _ in range(options.repeats)]
+        figures["render_fps"] = statistics.median(fps)
+        figures["render_size"] = [scenario.camera.width, scenario.camera.height]
+    finally:
         env.close()
     full = _full_figures(options)
     if "env_steps_per_s_full" in full:
@@ -172,6 +279,8 @@ def run(options: BenchOptions) -> dict[str, Any]:
     figures["lifter_ms_per_frame"] = {"stream": timing.streaming_ms, "window": timing.window_ms}
     figures["machine"] = {
         "cpu_cores_used": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "cpu_cores": os.cpu_count(),
+        "load_average": {"start": list(load_at_start), "end": list(os.getloadavg())},
         "platform": platform.platform(),
         "python": platform.python_version(),
         "mujoco_gl": os.environ.get("MUJOCO_GL", ""),
@@ -182,7 +291,7 @@ def run(options: BenchOptions) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     options = parse_options(BenchOptions, argv, __doc__.splitlines()[0])
-    for name in ("steps", "render_steps", "repeats", "lifter_frames"):
+    for name in ("steps", "rounds", "render_steps", "repeats", "lifter_frames"):
         if getattr(options, name) < 1:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be at least 1, got {getattr(options, name)}")
     try:
@@ -191,9 +300,13 @@ def main(argv: list[str] | None = None) -> int:
         figures = run(options)
     except (ValueError, OSError) as error:  # an unwritable --out, damaged shipped weights or error model
         raise error_exit(error) from None
-    print(f"\n{'figure':<28}{'median':>12}")
+    cpu = figures["env_steps_per_s_cpu"]
+    print(f"\n{'figure':<28}{'wall':>12}{'cpu':>12}  (medians; cpu: process CPU time, interleaved modes)")
     for key, value in figures["env_steps_per_s"].items():
-        print(f"{'env_steps_per_s.' + key:<28}{value:>12.1f}")
+        cpu_text = f"{cpu[key]:>12.1f}" if key in cpu else ""
+        print(f"{'env_steps_per_s.' + key:<28}{value:>12.1f}{cpu_text}")
+    for key, ratio in figures["ratio_to_oracle"].items():
+        print(f"{'ratio_to_oracle.' + key:<28}{ratio['wall']:>12.3f}{ratio['cpu']:>12.3f}  (per round, then median)")
     print(
         f"{'render_fps':<28}{figures['render_fps']:>12.1f}  ({figures['render_size'][0]}x{figures['render_size'][1]})"
     )
@@ -206,6 +319,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{'stage_ms.' + stage:<28}{quantiles['p50']:>12.2f}  (p95 {quantiles['p95']:.2f})")
     for key, value in figures["lifter_ms_per_frame"].items():
         print(f"{'lifter_ms_per_frame.' + key:<28}{value:>12.2f}  (243 frames, 1024 channels, 1 thread)")
+    load = figures["machine"]["load_average"]
+    print(f"{'load_average (1 min)':<28}{load['start'][0]:>12.2f}  (start; {load['end'][0]:.2f} at the end)")
     if options.out:
         write_json(Path(options.out), figures)
         print(f"\nwritten: {options.out}")

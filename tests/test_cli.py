@@ -81,13 +81,20 @@ def test_eval_help_as_a_user_runs_it_lists_scenario_keys():
 @pytest.mark.slow
 def test_bench_prints_and_writes_figures(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    argv = ["--steps", "50", "--render-steps", "3", "--repeats", "1", "--cores", "0", "--lifter-frames", "3"]
-    assert bench.main([*argv, "--out", str(out)]) == 0
+    argv = ["--steps", "25", "--rounds", "2", "--render-steps", "3", "--repeats", "1", "--cores", "0"]
+    assert bench.main([*argv, "--lifter-frames", "3", "--out", str(out)]) == 0
     figures = json.loads(out.read_text())
     full = set() if "full_unavailable" in figures else {"full"}  # the full mode needs shipped detector weights
     assert set(figures["env_steps_per_s"]) == {"oracle", "oracle_render", "synthetic", "noise"} | full
     assert figures["render_fps"] > 0
     assert figures["env_steps_per_s"]["oracle"] > 0
+    assert set(figures["env_steps_per_s_cpu"]) == {"oracle", "noise", "synthetic"}  # the interleaved modes
+    assert set(figures["ratio_to_oracle"]) == {"noise", "synthetic"}
+    for ratio in figures["ratio_to_oracle"].values():
+        assert set(ratio) == {"wall", "cpu"}
+        assert all(0 < value < float("inf") for value in ratio.values())
+    assert all(len(clocks["cpu"]) == 2 for clocks in figures["round_steps_per_s"].values())
+    assert len(figures["machine"]["load_average"]["start"]) == 3
     assert set(figures["lifter_ms_per_frame"]) == {"stream", "window"}
     assert "render_fps" in capsys.readouterr().out
 
