@@ -525,7 +525,7 @@ def run_sweep(options: SweepOptions, command: str, runner: CellRunner | None = N
                     definition, pending, window, options.retries, runner or run_cell, folder, counters, progress,
                     ray_ends_with_sweep=started_here and not options.address,
                 )  # fmt: skip
-    except ValueError as error:  # a policy that cannot be built
+    except ValueError as error:  # a Ray that did not start, a task or policy that cannot be built
         raise error_exit(error) from None
     finally:
         progress.close()
