@@ -6,8 +6,8 @@ value, one line per perception mode and policy (and scenario), the median over t
 episodes (and the other factors' values) at each value, with the interquartile band.
 A factor drawn at random (many distinct values) is binned at its quantiles first.
 ``OUT/report.html`` embeds those PNGs (base64) beside the sweep's definition, its failed
-cells and a table of each cell's mean figures: one file that opens in a browser without a
-server.
+cells, a table of each cell's mean figures and (folded) the episodes: one file that opens in
+a browser without a server.
 """
 
 from __future__ import annotations
@@ -29,6 +29,8 @@ _NOT_FIGURES = frozenset(
 #: A numeric factor with more distinct values than this is binned at its quantiles.
 MAX_DISTINCT_VALUES = 12
 QUANTILE_BINS = 8
+#: The page lists at most this many episodes (the table files hold them all).
+MAX_EPISODE_ROWS = 2000
 
 
 def figure_columns(table: Any, factor_keys: list[str]) -> list[str]:
@@ -157,6 +159,10 @@ def write_report(folder: Path, table: Any, manifest: dict[str, Any]) -> Path:
         summary = cell_summary(table, factor_keys)
         parts += ["<h2>Cells (mean of each figure over the episodes)</h2><div class='scroll'>",
                   summary.to_html(index=False, float_format=lambda v: f"{v:.4g}", na_rep=""), "</div>"]  # fmt: skip
+    shown = table.head(MAX_EPISODE_ROWS)
+    parts += [f"<h2>Episodes</h2><details><summary>{len(shown)} of {len(table)} rows (all in the CSV and Parquet "
+              "files)</summary><div class='scroll'>",
+              shown.to_html(index=False, float_format=lambda v: f"{v:.4g}", na_rep=""), "</div></details>"]  # fmt: skip
     parts.append("</body></html>\n")
     path = folder / "report.html"
     write_atomic(path, "\n".join(parts).encode())

@@ -195,6 +195,7 @@ def test_the_report_plots_each_factor_and_is_one_html_page(tmp_path):
     assert (tmp_path / "plots" / "water.turbidity.png").read_bytes()[:4] == b"\x89PNG"
     assert text.count("data:image/png;base64,") == 1 and "http" not in text.replace("http-equiv", "")
     assert "<table" in text and "range_error_rms_m" in text and "&lt;test&gt;" in text
+    assert "<h2>Episodes</h2><details><summary>12 of 12 rows" in text
 
 
 def sweep_report_write(folder: Path, table: pd.DataFrame, manifest: dict) -> Path:
