@@ -4,8 +4,10 @@ A sweep crosses its factors, ``--grid key=v1,v2,...`` (every value) and ``--rand
 key=lo:hi`` (``--samples`` uniform draws seeded by ``--seed``, the same draws for every
 grid point), with the ``--perception``, ``--policy`` and ``--scenario`` lists; each
 combination is a cell of ``--episodes`` episodes (:mod:`diverfollow.sweep_cell`; episode
-``i`` of every cell is seeded ``--seed + i``). Any scenario key can be a factor, the
-``faults.*`` keys included; keys and values are checked before Ray starts.
+``i`` of every cell is seeded ``--seed + i``) of the ``--task`` (``follow`` or ``station``,
+as ``python -m diverfollow.eval`` scores them, with its policy and perception names). Any
+scenario key can be a factor, the ``faults.*`` keys included; keys and values are checked
+before Ray starts, the task and each policy by a worker before the first cells finish.
 
 The cells run as Ray tasks: on a local Ray started for the sweep by default (``--workers``
 at once, default the cores), or on an existing cluster with ``--address``. Each finished
