@@ -7,7 +7,7 @@ combination is a cell of ``--episodes`` episodes (:mod:`diverfollow.sweep_cell`;
 ``i`` of every cell is seeded ``--seed + i``) of the ``--task`` (``follow`` or ``station``,
 as ``python -m diverfollow.eval`` scores them, with its policy and perception names). Any
 scenario key can be a factor, the ``faults.*`` keys included; keys and values are checked
-before Ray starts, the task and each policy by a worker before the first cells finish.
+before Ray starts, the task and each policy in a worker beside the first cells.
 
 The cells run as Ray tasks: on a local Ray started for the sweep by default (``--workers``
 at once, default the cores), or on an existing cluster with ``--address``. Each finished
