@@ -174,6 +174,14 @@ def _callbacks(options: TrainOptions, out: Path, metadata: dict[str, Any], evalu
                          out / "best_policy.zip")  # fmt: skip
             return True
 
+    class SeededEval(EvalCallback):
+        """EvalCallback that reseeds its envs before every evaluation: each one scores the same episodes."""
+
+        def _on_step(self) -> bool:
+            if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+                self.eval_env.seed(options.seed + 10_000)
+            return super()._on_step()
+
     class Record(BaseCallback):
         """Appends every evaluation (steps, mean and std of the episode reward, minutes) to the history."""
 
@@ -198,7 +206,7 @@ def _callbacks(options: TrainOptions, out: Path, metadata: dict[str, Any], evalu
         names = options.scenarios
         eval_venv = VecNormalize(_vec_env(options, len(names), options.seed + 10_000, subprocess=False),
                                  training=False, norm_reward=False)  # fmt: skip
-        callbacks.append(EvalCallback(
+        callbacks.append(SeededEval(
             eval_venv, callback_on_new_best=SaveBest(), callback_after_eval=Record(),
             n_eval_episodes=options.eval_episodes * len(names), eval_freq=max(options.eval_freq // n_envs, 1),
             log_path=str(out / "eval"), deterministic=True, verbose=0,
@@ -416,7 +424,8 @@ Written by `python -m diverfollow.train`.
 
 ## Evaluations during training
 
-{options.eval_episodes} deterministic episode(s) per scenario, seeds from {options.seed + 10_000}; the
+{options.eval_episodes} deterministic episode(s) per scenario, the same ones at every evaluation (env i of
+the evaluation's vector env seeded {options.seed + 10_000} + i before each); the
 episode reward (600 steps of at most 1.0 each on the presets). `best_policy.zip` holds the best.
 
 | timesteps | minutes | mean reward | std |

@@ -214,3 +214,30 @@ def test_eval_refuses_bad_policy_and_compare_options(tmp_path, argv, message):
     with pytest.raises(SystemExit, match=message) as raised:
         evaluate.main([*argv, "--episodes", "1", "--quiet", "--out", str(tmp_path / "e")])
     assert str(raised.value).startswith("error: ") and "\n" not in str(raised.value)
+
+
+def test_a_shipped_name_without_its_file_is_one_clear_error(tmp_path, monkeypatch):
+    from diverfollow.policies import trained
+
+    monkeypatch.setattr(trained, "TRAINED_DIR", tmp_path)
+    with pytest.raises(ValueError, match=r"policy 'rl-follow' is not shipped in this installation \(.*rl-follow.zip is "
+                                         r"missing\)"):  # fmt: skip
+        load_policy("rl-follow", "follow", make_scenario("medium"))
+
+
+@pytest.mark.parametrize("name", ["rl-follow"])
+def test_the_shipped_policy_loads_by_name_and_acts_within_bounds(name):
+    from diverfollow.policies.trained import SHIPPED_POLICIES, TRAINED_DIR
+
+    assert (TRAINED_DIR / SHIPPED_POLICIES[name]).with_suffix(".md").is_file()  # every shipped policy has its card
+    scenario = make_scenario("long", {"episode.duration_s": 2})
+    policy = load_policy(name, "follow", scenario)
+    assert policy.record["format"] == "diverfollow.policy/1" and policy.base is not None
+    env = gym.make("diverfollow/Follow-v0", perception="noise", scenario=scenario)
+    observation, _ = env.reset(seed=0)
+    policy.reset()
+    for _ in range(20):
+        action = policy(observation)
+        assert action.shape == (4,) and np.all(np.abs(action) <= 1.0)
+        observation, _, terminated, _, _ = env.step(action)
+        assert not terminated
