@@ -32,11 +32,11 @@ from diverfollow.envs.observation import (
     build_observation,
 )
 from diverfollow.envs.perception_modes import (
-    MIN_VISIBLE_JOINTS,
     DiverEstimate,
     PerceptionMode,
     make_perception,
     relative_velocity_camera,
+    sees_diver,
 )
 from diverfollow.geometry import FloatArray, rotation_angle
 from diverfollow.world.world import CHASE_CAMERA, CHASE_SIZE, ONBOARD_CAMERA, World
@@ -355,7 +355,7 @@ class DiverEnv(gym.Env[np.ndarray, np.ndarray], Generic[TruthT]):
             "time_s": self.world.time,
             "reward_terms": terms,
             **self._task_info(truth),
-            "in_view": truth.joints_in_image >= MIN_VISIBLE_JOINTS,
+            "in_view": sees_diver(self.world),
             "true_diver_position_camera": truth.diver_position_camera,
             "true_diver_rotation_camera": truth.diver_rotation_camera,
             "true_diver_velocity_camera": relative_velocity_camera(self.world),

@@ -36,9 +36,11 @@ class FollowEnv(DiverEnv[Truth]):
     ``follow.standoff_m`` from a procedurally animated scuba diver, keep it centred in the
     forward camera and hold ``follow.vertical_offset_m`` above it. What the agent knows of
     the diver comes from the perception mode: ``oracle`` is the true relative pose of what
-    the camera can see (≥ 8 joints in the image); ``synthetic`` runs the VideoPose5CH stack
+    the camera can see (≥ 8 joints in the image and the diver within the water's visibility
+    range, ``info["in_view"]``); ``synthetic`` runs the VideoPose5CH stack
     (streaming lifter, scale correction, torso frame, RANSAC PnP, Kalman filter) on the
-    true 2D joints through a detector-noise model; ``noise`` draws the stack's errors from
+    true 2D joints through a detector-noise model, which finds nothing beyond the visibility
+    range; ``noise`` draws the stack's errors from
     a model fitted to measured ``synthetic`` errors; ``full`` renders the onboard frame and
     runs it through the crop tracker (the full-frame localiser when there is no track), the
     heatmap keypoint detector and the same stack (:mod:`diverfollow.envs.perception_modes`).

@@ -2,9 +2,11 @@
 
 Modes (DESIGN.md, "The observation an agent sees"):
 
-* ``oracle`` — the true relative pose of what the camera can see;
+* ``oracle`` — the true relative pose of what the camera can see (:func:`sees_diver`:
+  enough joints in the image, the diver within the water's visibility range);
 * ``synthetic`` — the true 2D joints through a detector-noise model, then the whole
   VideoPose5CH stack (streaming lifter → scale → torso frame → RANSAC PnP → Kalman);
+  beyond the visibility range the detector finds nothing;
 * ``noise`` — the true pose corrupted by an error model fitted to measured ``synthetic``
   errors (:mod:`diverfollow.perception.error_model`): the stack's statistics at the cost
   of the oracle;
@@ -37,7 +39,7 @@ if TYPE_CHECKING:  # the learned stack (torch) loads only when a mode that needs
     from diverfollow.perception.pipeline import PerceptionPipeline, PipelineStep
 
 PERCEPTION_MODES: tuple[str, ...] = ("oracle", "noise", "synthetic", "full")
-#: The oracle sees the diver when at least this many joints project inside the image.
+#: The oracle sees the diver when at least this many joints project inside the image (and it is within visibility).
 MIN_VISIBLE_JOINTS = 8
 
 
@@ -81,8 +83,17 @@ def relative_velocity_camera(world: World) -> FloatArray:
 
 
 def sees_diver(world: World) -> bool:
-    """Whether the camera sees enough of the diver for an estimate (≥ MIN_VISIBLE_JOINTS joints in the image)."""
-    return int(np.count_nonzero(world.diver_projection().in_image)) >= MIN_VISIBLE_JOINTS
+    """Whether the camera could see the diver: ≥ MIN_VISIBLE_JOINTS joints in the image, within the water's visibility.
+
+    Visibility is :attr:`World.visibility_range_m <diverfollow.world.world.World.visibility_range_m>`,
+    the 2 % contrast range of a black target that the detector's training data also uses
+    as the limit of a usable frame. The oracle and noise modes measure only then, and the
+    env's ``info["in_view"]`` is this.
+    """
+    return (
+        int(np.count_nonzero(world.diver_projection().in_image)) >= MIN_VISIBLE_JOINTS
+        and world.diver_within_visibility()
+    )
 
 
 class _HeldEstimate:
@@ -182,7 +193,10 @@ class SyntheticPerception:
     ray-cast occlusion flags) go through a :class:`~diverfollow.perception.detector_noise.DetectorNoiseStream`
     (jitter, swaps, outliers, dropouts; joints outside the image or occluded are missing),
     then through :class:`~diverfollow.perception.pipeline.PerceptionPipeline` with the
-    diver's known limb lengths. The estimate is the Kalman filter's: ``valid`` when this
+    diver's known limb lengths. Beyond the water's visibility range
+    (:meth:`~diverfollow.world.world.World.diver_within_visibility`) the detector finds
+    nothing: the frame goes through :meth:`no_frame`, with no draw from the noise stream.
+    The estimate is the Kalman filter's: ``valid`` when this
     frame's PnP solution was accepted, otherwise the filter's prediction with ``age_s``
     since the last accepted one (the last pose is held once the filter gives up).
 
@@ -260,6 +274,8 @@ class SyntheticPerception:
     def update(self, world: World, frame: np.ndarray | None) -> DiverEstimate:
         if self.pipeline is None or self._noise is None:
             raise RuntimeError("SyntheticPerception.update() before reset(): call reset(world, rng) first")
+        if not world.diver_within_visibility():  # the water hides the diver: nothing to detect
+            return _world_filter_estimate(world, self._push_no_detection(world).filtered, self._hold)
         truth = world.diver_keypoints_2d()
         intrinsics = world.intrinsics
         detected = self._noise(truth.pixels, (intrinsics.width, intrinsics.height), truth.occluded)
@@ -275,14 +291,20 @@ class SyntheticPerception:
         """A camera frame that gave nothing (dropped, or dark): lifter and filter move on without a detection."""
         if self.pipeline is None:
             raise RuntimeError("SyntheticPerception.no_frame() before reset(): call reset(world, rng) first")
+        self._push_no_detection(world)
+
+    def _push_no_detection(self, world: World) -> PipelineStep:
+        """One camera period through the pipeline without a detection (no draw from the noise stream)."""
+        assert self.pipeline is not None  # the callers check reset() came first
         camera = world.camera_pose_world()
         self.last_step = self.pipeline.push(None, self._period, camera_pose=(camera.rotation, camera.translation))
+        return self.last_step
 
 
 class NoisePerception:
     """The true pose corrupted by a :class:`~diverfollow.perception.error_model.PerceptionErrorModel`.
 
-    Sees the diver when the oracle does (≥ 8 joints in the image); then the fitted model
+    Sees the diver when the oracle does (:func:`sees_diver`); then the fitted model
     decides whether this frame has an estimate and how wrong it is (position and
     velocity errors growing with depth, a body-frame orientation error, each drifting as
     an AR(1) process, and Markov-chained missed frames). Without an estimate the last

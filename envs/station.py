@@ -52,7 +52,8 @@ class StationKeepEnv(DiverEnv[StationTruth]):
     short swims away and back to its station (:data:`~diverfollow.world.motion.STATION_BEHAVIOURS`).
     What the agent knows of the diver comes from the perception mode, exactly as in
     Follow-v0 (``oracle``, ``synthetic``, ``noise``, ``full``:
-    :mod:`diverfollow.envs.perception_modes`); the estimate is refreshed once per camera
+    :mod:`diverfollow.envs.perception_modes`; the first three see nothing beyond the water's
+    visibility range, the last sees what its murky pixels show); the estimate is refreshed once per camera
     frame (``info["camera_frame"]``), ``info["perception"]`` holds the mode's report of its
     latest frame where it keeps one, and ground truth and estimation errors go to ``info``
     only. An estimate with a non-finite entry is treated as no estimate (``estimate_valid``

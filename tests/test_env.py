@@ -317,6 +317,7 @@ for mode in ("oracle", "noise"):
     for _ in range(3):
         env.step(np.zeros(4, dtype=np.float32))
     loaded[mode] = "torch" in sys.modules
+loaded["cv2"] = "cv2" in sys.modules  # the water's optics come without the image model
 stack = ("diverfollow.perception.pipeline", "diverfollow.perception.lifter")
 loaded["stack"] = sorted(m for m in sys.modules if m.startswith(stack))
 gym.make("diverfollow/Follow-v0", perception="synthetic", scenario="medium")
@@ -333,4 +334,4 @@ def test_the_oracle_and_noise_envs_load_no_torch():
     result = subprocess.run([sys.executable, "-c", _TORCH_FREE_SCRIPT], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     loaded = json.loads(result.stdout.strip().splitlines()[-1])
-    assert loaded == {"import": False, "oracle": False, "noise": False, "stack": [], "synthetic": True}
+    assert loaded == {"import": False, "oracle": False, "noise": False, "cv2": False, "stack": [], "synthetic": True}

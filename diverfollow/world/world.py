@@ -32,6 +32,7 @@ from diverfollow.world.auv_params import AUVParams
 from diverfollow.world.diver import DiverAppearance, DiverBody, DiverKinematics
 from diverfollow.world.faults import CurrentGusts
 from diverfollow.world.motion import DiverMotion, MotionConfig
+from diverfollow.world.optics import visibility_range_m
 
 ONBOARD_CAMERA = "onboard"
 CHASE_CAMERA = "chase"
@@ -126,6 +127,9 @@ class World:
         self.dt = 1.0 / scenario.episode.control_hz
         self.substeps = scenario.substeps
         self.intrinsics = CameraIntrinsics(scenario.camera.width, scenario.camera.height, scenario.camera.fovy_deg)
+        #: How far the water lets the camera see the diver (m): the 2 % contrast range of a black
+        #: target in the scenario's ``water.*`` (:func:`~diverfollow.world.optics.visibility_range_m`).
+        self.visibility_range_m = visibility_range_m(scenario.water)
         self._diver = DiverKinematics(DiverBody.from_height(scenario.diver.height_m), self._appearance())
         self.model = mujoco.MjModel.from_xml_string(self._scene_xml())
         self.data = mujoco.MjData(self.model)
@@ -460,6 +464,10 @@ class World:
     def diver_projection(self) -> Projection:
         """Pixels of the 16 joints in the onboard image with in-front and in-image flags."""
         return self._state().projection
+
+    def diver_within_visibility(self) -> bool:
+        """Whether the diver's Spine joint lies within :attr:`visibility_range_m` of the onboard camera."""
+        return math.hypot(*self._state().diver_pose_camera.translation.tolist()) <= self.visibility_range_m
 
     def diver_keypoints_2d(self) -> Keypoints2D:
         """Projections of the 16 joints with in-image and occlusion flags (ray cast to each joint)."""
