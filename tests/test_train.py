@@ -225,15 +225,19 @@ def test_a_shipped_name_without_its_file_is_one_clear_error(tmp_path, monkeypatc
         load_policy("rl-follow", "follow", make_scenario("medium"))
 
 
-@pytest.mark.parametrize("name", ["rl-follow"])
-def test_the_shipped_policy_loads_by_name_and_acts_within_bounds(name):
+@pytest.mark.parametrize(
+    ("name", "task", "env_id", "preset"),
+    [("rl-follow", "follow", "diverfollow/Follow-v0", "long"),
+     ("rl-station", "station", "diverfollow/StationKeep-v0", "current")],
+)  # fmt: skip
+def test_the_shipped_policy_loads_by_name_and_acts_within_bounds(name, task, env_id, preset):
     from diverfollow.policies.trained import SHIPPED_POLICIES, TRAINED_DIR
 
     assert (TRAINED_DIR / SHIPPED_POLICIES[name]).with_suffix(".md").is_file()  # every shipped policy has its card
-    scenario = make_scenario("long", {"episode.duration_s": 2})
-    policy = load_policy(name, "follow", scenario)
+    scenario = make_scenario(preset, {"episode.duration_s": 2})
+    policy = load_policy(name, task, scenario)
     assert policy.record["format"] == "diverfollow.policy/1" and policy.base is not None
-    env = gym.make("diverfollow/Follow-v0", perception="noise", scenario=scenario)
+    env = gym.make(env_id, perception="noise", scenario=scenario)
     observation, _ = env.reset(seed=0)
     policy.reset()
     for _ in range(20):
