@@ -285,13 +285,24 @@ def _coerce(key: str, f: dataclasses.Field, value: Any) -> Any:
     return coerced
 
 
+def check_value(key: str, value: Any) -> Any:
+    """``value`` for the scenario key ``key`` in the key's own type, checked against its bounds or choices.
+
+    The key alone: whether it is consistent with the other keys (e.g. a blackout length with
+    its spacing) is checked when a whole scenario is made. KeyError for an unknown key,
+    ValueError naming the key, the value and what is allowed.
+    """
+    section, leaf = _split_key(key)
+    f = next(f for f in dataclasses.fields(_SECTIONS[section]) if f.name == leaf)
+    return _coerce(key, f, value)
+
+
 def with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario:
     """A copy of ``scenario`` with dotted-key overrides applied and validated."""
     sections = {name: getattr(scenario, name) for name in _SECTIONS}
     for key, value in overrides.items():
         section, leaf = _split_key(key)
-        f = next(f for f in dataclasses.fields(_SECTIONS[section]) if f.name == leaf)
-        sections[section] = dataclasses.replace(sections[section], **{leaf: _coerce(key, f, value)})
+        sections[section] = dataclasses.replace(sections[section], **{leaf: check_value(key, value)})
     return dataclasses.replace(scenario, **sections)
 
 

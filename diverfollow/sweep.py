@@ -51,7 +51,13 @@ import numpy as np
 from tqdm import tqdm
 
 from diverfollow.cli import error_exit, option, parse_options
-from diverfollow.config import PRESET_NAMES, describe_keys, make_scenario, parse_scenario_names, parse_set_args
+from diverfollow.config import (
+    PRESET_NAMES,
+    check_value,
+    describe_keys,
+    parse_scenario_names,
+    parse_set_args,
+)
 from diverfollow.envs.perception_modes import PERCEPTION_MODES
 from diverfollow.io import check_output_dir, read_json, write_atomic, write_json
 from diverfollow.sweep_cell import Cell, FactorValue, check_task_and_policy, run_cell
@@ -146,10 +152,14 @@ class SweepDefinition:
         ]  # fmt: skip
 
 
-def _canonical_value(key: str, raw: Any, scenario: str, overrides: Mapping[str, Any], flag: str) -> FactorValue:
-    """``raw`` checked by the scenario's validator and in the key's own type (a tuple key: comma-joined)."""
+def _canonical_value(key: str, raw: Any, flag: str) -> FactorValue:
+    """``raw`` checked by the key's own validator, in the key's type (a tuple key: comma-joined).
+
+    Only the key alone: two factors may be consistent only together (faults.blackout_s and
+    faults.blackout_every_s), so each cell's whole scenario is checked once the cells exist.
+    """
     try:
-        value = make_scenario(scenario, {**overrides, key: raw}).get(key)
+        value = check_value(key, raw)
     except (KeyError, ValueError) as error:
         raise ValueError(f"{flag} {key}: {error.args[0]}") from None
     return ",".join(value) if isinstance(value, tuple) else value
@@ -175,20 +185,20 @@ def _split_factor(text: str, flag: str, form: str) -> tuple[str, str]:
     return key.strip(), values.strip()
 
 
-def _grid_factor(text: str, scenario: str, overrides: Mapping[str, Any]) -> Factor:
+def _grid_factor(text: str) -> Factor:
     key, values = _split_factor(text, "--grid", "key=v1,v2,...")
-    parsed = tuple(_canonical_value(key, raw.strip(), scenario, overrides, "--grid") for raw in values.split(","))
+    parsed = tuple(_canonical_value(key, raw.strip(), "--grid") for raw in values.split(","))
     if len(set(parsed)) != len(parsed):
         raise ValueError(f"--grid {key} names a value twice: {values!r}")
     return Factor(key, "grid", parsed)
 
 
-def _random_factor(text: str, scenario: str, overrides: Mapping[str, Any], samples: int, seed: int) -> Factor:
+def _random_factor(text: str, samples: int, seed: int) -> Factor:
     key, bounds = _split_factor(text, "--random", "key=lo:hi")
     lo_text, sep, hi_text = bounds.partition(":")
     if not sep:
         raise ValueError(f"--random expects key=lo:hi, got {text!r}")
-    lo, hi = (_canonical_value(key, raw.strip(), scenario, overrides, "--random") for raw in (lo_text, hi_text))
+    lo, hi = (_canonical_value(key, raw.strip(), "--random") for raw in (lo_text, hi_text))
     if isinstance(lo, str) or isinstance(hi, str):
         raise ValueError(f"--random {key}: draws need a numeric key, {key} takes names (sweep it with --grid)")
     if not lo < hi:
@@ -220,11 +230,9 @@ def build_definition(options: SweepOptions) -> SweepDefinition:
     perceptions = _names(options.perception, "--perception", PERCEPTION_MODES)
     policies = _names(options.policy, "--policy")
     raw_overrides = parse_set_args(options.set)
-    overrides = {
-        key: _canonical_value(key, value, scenarios[0], raw_overrides, "--set") for key, value in raw_overrides.items()
-    }
-    factors = [_grid_factor(text, scenarios[0], overrides) for text in options.grid]
-    factors += [_random_factor(t, scenarios[0], overrides, options.samples, options.seed) for t in options.random]
+    overrides = {key: _canonical_value(key, value, "--set") for key, value in raw_overrides.items()}
+    factors = [_grid_factor(text) for text in options.grid]
+    factors += [_random_factor(text, options.samples, options.seed) for text in options.random]
     keys = [f.key for f in factors]
     for key in keys:
         if keys.count(key) > 1:

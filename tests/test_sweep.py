@@ -64,6 +64,8 @@ def _options(out: Path, *extra: str) -> sweep.SweepOptions:
         (["--grid", "diver.depth_min_m=4,15", "--grid", "diver.depth_max_m=10,20"],
          "cell noise/scripted/medium diver.depth_min_m=15.0 diver.depth_max_m=10.0: diver.depth_max_m (10) must be"),
         (["--set", "water.turbidity"], "--set expects key=value"),
+        (["--grid", "faults.blackout_s=1,2"],
+         "cell noise/scripted/medium faults.blackout_s=1.0: faults.blackout_s (1) and faults.blackout_every_s (0) must"),
     ],
 )
 def test_a_bad_sweep_is_refused_in_one_line_before_ray_starts(args, message, tmp_path, monkeypatch):
@@ -101,6 +103,17 @@ def test_cells_are_the_product_of_the_factors_and_random_draws_follow_the_seed()
     assert [dict(c.factors)["follow.standoff_m"] for c in other_seed.cells()[:3]] != draws
     # A cell's identity is its content: the same cell from a spec read back hashes the same.
     assert Cell.from_spec(json.loads(json.dumps(cells[5].spec()))).id == cells[5].id
+
+
+def test_keys_consistent_only_together_can_be_swept_together():
+    # Each value alone is checked by its key; the blackout length and spacing only make sense as a pair.
+    options = sweep.parse_sweep_options(["--grid", "faults.blackout_every_s=15", "--grid", "faults.blackout_s=0.5,3"])
+    cells = sweep.build_definition(options).cells()
+    assert [dict(c.factors) for c in cells] == [
+        {"faults.blackout_every_s": 15.0, "faults.blackout_s": 0.5},
+        {"faults.blackout_every_s": 15.0, "faults.blackout_s": 3.0},
+    ]
+    assert cells[1].make_scenario().faults.blackout_s == 3.0
 
 
 def _argv_of(options: sweep.SweepOptions) -> list[str]:
