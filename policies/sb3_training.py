@@ -1,11 +1,11 @@
 """Training follow and station-keeping policies with stable-baselines3 (``python -m diverfollow.train``).
 
-:func:`train` builds the vector env (one env per ``--workers``: ``SubprocVecEnv`` started
+:func:`train` builds the vector env (``--workers`` envs: ``SubprocVecEnv`` started
 with ``forkserver`` — a forked child would inherit the parent's GL and torch thread
-state — or ``DummyVecEnv`` for one worker), normalises observations (and for PPO the
-reward) with ``VecNormalize``, wraps every env in :class:`~diverfollow.policies.trained.GoalObservation`
-so that one policy can serve several scenarios (env ``i`` runs scenario ``i mod k`` of the
-``k`` given), and runs PPO or SAC with the hyperparameters of
+state — or ``DummyVecEnv`` in this process, as ``--vec-env`` and :func:`steps_in_subprocesses`
+say), normalises observations (and for PPO the reward) with ``VecNormalize``, wraps every env
+in :class:`~diverfollow.policies.trained.GoalObservation` so that one policy can serve several
+scenarios (env ``i`` runs scenario ``i mod k`` of the ``k`` given), and runs PPO or SAC with the hyperparameters of
 :mod:`diverfollow.policies.hyperparams`. Callbacks: a tqdm progress bar; ``EvalCallback``
 every ``--eval-freq`` steps on one env per scenario (deterministic actions, fixed seeds),
 whose new bests are written as ``OUT/best_policy.zip``; ``CheckpointCallback`` every
@@ -46,7 +46,9 @@ TASK_ENV_IDS: dict[str, str] = {"follow": "diverfollow/Follow-v0", "station": "d
 TASKS = tuple(TASK_ENV_IDS)
 TRAIN_PERCEPTION_MODES = ("noise", "synthetic", "oracle")
 #: Options that may change between a run and its ``--resume`` (the rest must match).
-RESUMABLE_CHANGES = ("timesteps", "resume", "quiet", "minutes", "workers", "out")
+RESUMABLE_CHANGES = ("timesteps", "resume", "quiet", "minutes", "workers", "vec_env", "out")
+#: ``--vec-env`` choices (see :func:`steps_in_subprocesses`).
+VEC_ENVS = ("auto", "subprocess", "in-process")
 _CHECKPOINT = re.compile(r"rl_model_(\d+)_steps\.zip$")
 
 
@@ -69,8 +71,14 @@ class TrainOptions:
                               repeat=True)  # fmt: skip
     residual: float = option(0.0, "act on top of the scripted controller: command = scripted + RESIDUAL x action, "
                              "clipped (0: a plain policy)")  # fmt: skip
-    workers: int = option(0, "envs, one process each (1: in this process); a multiple of the scenarios (0: the "
-                             "CPU cores, rounded down to one, at least one env per scenario)")  # fmt: skip
+    workers: int = option(0, "envs; a multiple of the scenarios (0: the CPU cores, rounded down to one, at least "
+                             "one env per scenario)")  # fmt: skip
+    vec_env: str = option(
+        "auto", "where the envs step: subprocess (one process each, forkserver), in-process (one after another, "
+        "DummyVecEnv), or auto: in-process on a machine of 2 cores or fewer, where the learner needs a core and a "
+        "subprocess step costs as much in pickling and waking as the step itself; subprocess otherwise",
+        choices=VEC_ENVS,
+    )  # fmt: skip
     eval_freq: int = option(50_000, "env steps between two evaluations (0: none)")
     eval_episodes: int = option(2, "evaluation episodes per scenario")
     checkpoint_freq: int = option(100_000, "env steps between two checkpoints (0: none)")
@@ -268,6 +276,19 @@ def check_options(options: TrainOptions) -> tuple[Hyperparams, dict[str, str]]:
     return hyper, overrides
 
 
+def steps_in_subprocesses(options: TrainOptions, n_envs: int) -> bool:
+    """Whether the ``n_envs`` training envs step in subprocesses (``--vec-env``; one env always steps in-process).
+
+    ``auto`` keeps them in this process on 2 cores or fewer: measured here (noise mode, PPO,
+    2 envs, a loaded 2-core machine), 886 steps/s in-process against 522 in subprocesses; each
+    subprocess step pays ~60 µs of pickling its observation and info plus a pipe round trip and
+    a wake-up, as much as the step itself, on the cores the learner needs.
+    """
+    if n_envs == 1 or options.vec_env == "in-process":
+        return False
+    return options.vec_env == "subprocess" or (os.cpu_count() or 1) > 2
+
+
 def worker_count(options: TrainOptions) -> int:
     """``--workers``, or for 0 the CPU cores rounded down to a multiple of the scenarios (at least one each)."""
     if options.workers:
@@ -326,7 +347,7 @@ def train(options: TrainOptions, command: str) -> TrainResult:
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "train_options.json", dataclasses.asdict(options))
     n_envs = worker_count(options)
-    raw = _vec_env(options, n_envs, options.seed, subprocess=n_envs > 1)
+    raw = _vec_env(options, n_envs, options.seed, subprocess=steps_in_subprocesses(options, n_envs))
     algo_class: Any = PPO if options.algo == "ppo" else SAC
     policy_kwargs: dict[str, Any] = {"net_arch": net_arch(hyper)}
     if options.algo == "ppo":

@@ -245,3 +245,21 @@ def test_the_shipped_policy_loads_by_name_and_acts_within_bounds(name, task, env
         assert action.shape == (4,) and np.all(np.abs(action) <= 1.0)
         observation, _, terminated, _, _ = env.step(action)
         assert not terminated
+
+
+@pytest.mark.parametrize(
+    ("vec_env", "cores", "n_envs", "expected"),
+    [("auto", 2, 2, False), ("auto", 8, 4, True), ("auto", 8, 1, False), ("subprocess", 2, 2, True),
+     ("subprocess", 8, 1, False), ("in-process", 8, 4, False)],
+)  # fmt: skip
+def test_vec_env_auto_keeps_the_envs_in_process_on_two_cores(vec_env, cores, n_envs, expected, monkeypatch):
+    from diverfollow.policies import sb3_training
+
+    monkeypatch.setattr(sb3_training.os, "cpu_count", lambda: cores)
+    options = sb3_training.TrainOptions(vec_env=vec_env)
+    assert sb3_training.steps_in_subprocesses(options, n_envs) is expected
+
+
+def test_a_vec_env_that_is_not_a_choice_is_refused():
+    with pytest.raises(SystemExit):
+        train.main([*TINY, "--vec-env", "threads", "--out", "unused"])
