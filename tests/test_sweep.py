@@ -65,7 +65,7 @@ def _options(out: Path, *extra: str) -> sweep.SweepOptions:
          "cell noise/scripted/medium diver.depth_min_m=15.0 diver.depth_max_m=10.0: diver.depth_max_m (10) must be"),
         (["--set", "water.turbidity"], "--set expects key=value"),
         (["--grid", "faults.blackout_s=1,2"],
-         "cell noise/scripted/medium faults.blackout_s=1.0: faults.blackout_s (1) and faults.blackout_every_s (0) must"),
+         "cell noise/scripted/medium faults.blackout_s=1.0: faults.blackout_s (1) and faults.blackout_every_s (0)"),
     ],
 )
 def test_a_bad_sweep_is_refused_in_one_line_before_ray_starts(args, message, tmp_path, monkeypatch):
