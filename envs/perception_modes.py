@@ -219,7 +219,13 @@ class SyntheticPerception:
         points_2d: "refined" (the lifter's refined 2D, the paper's) or "detector" for PnP.
         shape_3d: "lifter" (the paper's) or "true": the pose solver gets the diver's true
             3D joints instead of the lifter's, everything else unchanged — the error floor
-            that the detector noise, PnP and the filter set, for error-budget studies.
+            that the detector noise, PnP and the filter set, for error-budget studies;
+            "true_scale": the lifter's 3D with every bone given its true length (a perfect
+            scale correction, :func:`~diverfollow.perception.pose_solver.with_bone_lengths`).
+
+    After each :meth:`update`, :attr:`last_step` is the pipeline's step (its per-frame PnP
+    ``solution`` as well as the ``filtered`` pose) and :attr:`last_detection` the noisy 2D
+    joints (px, NaN: missing) the pipeline was given (None on a frame without one).
     """
 
     name = "synthetic"
@@ -248,6 +254,7 @@ class SyntheticPerception:
         self.points_2d = points_2d
         self.pipeline: PerceptionPipeline | None = None
         self.last_step: PipelineStep | None = None
+        self.last_detection: np.ndarray | None = None
         self._noise: DetectorNoiseStream | None = None
         self._hold = _HeldEstimate()
         self._period = 0.0
@@ -269,7 +276,7 @@ class SyntheticPerception:
         )  # fmt: skip
         self._noise = detector.stream(rng)
         self._hold.reset(world.time)
-        self.last_step = None
+        self.last_step, self.last_detection = None, None
 
     def update(self, world: World, frame: np.ndarray | None) -> DiverEstimate:
         if self.pipeline is None or self._noise is None:
@@ -280,11 +287,13 @@ class SyntheticPerception:
         intrinsics = world.intrinsics
         detected = self._noise(truth.pixels, (intrinsics.width, intrinsics.height), truth.occluded)
         camera = world.camera_pose_world()
-        truth_3d = world.diver_joints_camera() if self.shape_3d == "true" else None
+        truth_3d = world.diver_joints_camera() if self.shape_3d != "lifter" else None
         step = self.pipeline.push(
-            detected, self._period, camera_pose=(camera.rotation, camera.translation), true_joints_3d=truth_3d
-        )
-        self.last_step = step
+            detected, self._period, camera_pose=(camera.rotation, camera.translation),
+            true_joints_3d=truth_3d if self.shape_3d == "true" else None,
+            true_bones_3d=truth_3d if self.shape_3d == "true_scale" else None,
+        )  # fmt: skip
+        self.last_detection, self.last_step = detected, step
         return _world_filter_estimate(world, step.filtered, self._hold)
 
     def no_frame(self, world: World) -> None:
@@ -298,6 +307,7 @@ class SyntheticPerception:
         assert self.pipeline is not None  # the callers check reset() came first
         camera = world.camera_pose_world()
         self.last_step = self.pipeline.push(None, self._period, camera_pose=(camera.rotation, camera.translation))
+        self.last_detection = None
         return self.last_step
 
 

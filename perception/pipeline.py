@@ -45,6 +45,7 @@ from diverfollow.perception.pose_solver import (
     PnPResult,
     PoseSolver,
     solve_diver_pose,
+    with_bone_lengths,
 )
 from diverfollow.perception.streaming import StreamingLifter, StreamingOutput
 from diverfollow.skeleton import LIMBS, NUM_JOINTS
@@ -57,9 +58,10 @@ DEFAULT_LIFTER_WEIGHTS = Path(__file__).resolve().parent / "weights" / "videopos
 MAX_MISSES_WITH_PREVIOUS = 3
 #: Which 2D joints PnP takes: the lifter's refined 2D (the paper's) or the detector's.
 POINTS_2D = ("refined", "detector")
-#: 3D joints the pose solver takes: the lifter's, or the true ones given by the caller (an
-#: error-budget study: what the rest of the stack achieves with a perfect lifter).
-SHAPES_3D = ("lifter", "true")
+#: 3D joints the pose solver takes: the lifter's, the true ones given by the caller (an
+#: error-budget study: what the rest of the stack achieves with a perfect lifter), or the
+#: lifter's with the true bone lengths (a perfect scale correction: ``true_bones_3d`` of push).
+SHAPES_3D = ("lifter", "true", "true_scale")
 
 
 class FrameLifter(Protocol):
@@ -177,6 +179,7 @@ class PerceptionPipeline:
         dt: float,
         camera_pose: tuple[FloatArray, FloatArray] | None = None,
         true_joints_3d: ArrayLike | None = None,
+        true_bones_3d: ArrayLike | None = None,
     ) -> PipelineStep:
         """Process one camera frame.
 
@@ -190,7 +193,13 @@ class PerceptionPipeline:
             true_joints_3d: (16, 3) true joints (m, camera frame) to give the pose solver
                 instead of the lifter's 3D (``shape_3d="true"`` of the caller); the lifter
                 still runs (its state, its refined 2D).
+            true_bones_3d: (16, 3) true joints (m) whose bone lengths the lifter's 3D takes,
+                its bone directions kept (:func:`~diverfollow.perception.pose_solver.with_bone_lengths`;
+                ``shape_3d="true_scale"``: the scale correction made perfect); excludes
+                ``true_joints_3d``.
         """
+        if true_joints_3d is not None and true_bones_3d is not None:
+            raise ValueError("true_joints_3d and true_bones_3d exclude each other (pass at most one)")
         started = time.perf_counter()
         detected = self._detected(keypoints_px)
         if detected is None:
@@ -208,12 +217,14 @@ class PerceptionPipeline:
         filled[unseen] = filled[~unseen].mean(axis=0)
         lifted = self.lifter.push(normalise_pixels(filled, self.intrinsics)).pose
         lifted_at = time.perf_counter()
-        joints_3d = lifted[:, 0:3]
+        joints_3d: np.ndarray = lifted[:, 0:3]
         if true_joints_3d is not None:
             truth = np.asarray(true_joints_3d, dtype=np.float64)
             if truth.shape != (NUM_JOINTS, 3) or not np.all(np.isfinite(truth)):
                 raise ValueError(f"true_joints_3d must be ({NUM_JOINTS}, 3) finite joints (m), got shape {truth.shape}")
             joints_3d = truth - truth[0]
+        elif true_bones_3d is not None:
+            joints_3d = with_bone_lengths(joints_3d, true_bones_3d)
         # "detected": NaN rows (missed joints) are left out of PnP.
         points_px = pixels_from_normalised(lifted[:, 3:5], self.intrinsics) if self.points_2d == "refined" else detected
         solution = solve_diver_pose(

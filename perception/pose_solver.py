@@ -76,7 +76,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from diverfollow.camera import CameraIntrinsics, project_to_pixels
 from diverfollow.geometry import FloatArray, world_to_frame
-from diverfollow.skeleton import LIMBS, NUM_JOINTS, BodyFrame, body_frame, limb_lengths
+from diverfollow.skeleton import LIMBS, NUM_JOINTS, PARENTS, BodyFrame, body_frame, limb_lengths
 
 #: Estimated limb lengths below this (m) are degenerate and left out of the scale mean.
 MIN_LIMB_LENGTH_M = 1e-3
@@ -204,6 +204,35 @@ def scale_correction(
         )
     scale = float(np.mean(true_lengths[usable] / estimated[usable]))
     return ScaledPose(joints=joints * scale, scale=scale)
+
+
+def with_bone_lengths(joints_root: ArrayLike, reference_joints: ArrayLike) -> FloatArray:
+    """The pose ``joints_root`` with every bone as long as in ``reference_joints``: a perfect scale correction.
+
+    Walking the skeleton's tree (:data:`~diverfollow.skeleton.PARENTS`) from the root, each
+    bone keeps its direction in ``joints_root`` and takes its length from
+    ``reference_joints``; the root stays where it is. With the diver's true joints as the
+    reference, the result has the true skeleton's size and proportions (all 15 bones, the
+    8 limbs of eqs 4–5 among them) and the estimate's joint angles: what the lifted shape is
+    worth once its size is exactly right (the error budget's ``true_scale`` variant). A
+    bone of zero length in ``joints_root`` (no direction) stays at zero length.
+
+    Raises:
+        ValueError: on a wrong shape or non-finite values in either pose.
+    """
+    joints = _as_joint_array(joints_root, "joints_root", 3)
+    reference = _as_joint_array(reference_joints, "reference_joints", 3)
+    if not (np.all(np.isfinite(joints)) and np.all(np.isfinite(reference))):
+        raise ValueError("joints_root and reference_joints must be finite (no NaN or inf)")
+    out = joints.copy()
+    for child, parent in enumerate(PARENTS):
+        if parent < 0:
+            continue
+        bone = joints[child] - joints[parent]
+        norm = float(np.linalg.norm(bone))
+        length = float(np.linalg.norm(reference[child] - reference[parent]))
+        out[child] = out[parent] + (bone * (length / norm) if norm > 0.0 else 0.0)
+    return out
 
 
 def to_body_frame(joints: ArrayLike) -> BodyPose:
