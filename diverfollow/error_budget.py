@@ -282,7 +282,11 @@ def _readme(options: ErrorBudgetOptions, command: str, result: dict[str, Any], w
         "trajectory: the follower acts on the `paper` variant; every other variant runs beside it on the same "
         "frames with the same detector noise. Figures per band on the camera frames on which every variant has a "
         f"fresh estimate ({common['paper']['measured_frames']} of {common['paper']['frames']} in-view frames); "
-        "Δ = paper's translation error − the variant's: the part of the error that the replaced stage accounts for.",
+        "Δ = paper's translation error − the variant's: the part of the error that the replaced stage accounts for "
+        "(negative: the stage reduces the error). The Δs do not add up: `true_3d`'s includes `true_scale`'s (the "
+        "true shape has the true bone lengths too; the rest, `true_scale` − `true_3d`, is the lifted joint angles'), "
+        "and the stages interact. No variant makes PnP itself perfect: `true_3d` leaves detector noise, PnP and the "
+        "filter, the floor the rest of the stack sets.",
         "",
     ]
     header = "| variant | stage made perfect | " + " | ".join(COLUMNS.values()) + " | Δ translation (cm) | share (%) |"
