@@ -18,6 +18,7 @@ All quantities are in the AUV body frame (x forward, y left, z up) unless noted.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -66,6 +67,34 @@ OBSERVATION_HIGH = _bounds_array(1)
 def observation_field(observation: np.ndarray, name: str) -> np.ndarray:
     """The named part of an observation (or of a batch of them, last axis)."""
     return observation[..., OBSERVATION_FIELDS[name]]
+
+
+class ControllerView(NamedTuple):
+    """The fields of one observation a controller reads, as float64 (layout in this module's table)."""
+
+    diver_position: FloatArray  # a copy (m): controllers extrapolate it in place
+    diver_velocity: FloatArray  # m/s
+    valid: bool
+    age_s: float
+    auv_velocity: FloatArray  # m/s
+    yaw_rate: float  # rad/s
+    roll: float  # rad
+    pitch: float  # rad
+
+
+def controller_view(observation: np.ndarray) -> ControllerView:
+    """The :class:`ControllerView` of one float64 observation."""
+    roll, pitch = observation_field(observation, "auv_roll_pitch").tolist()
+    return ControllerView(
+        observation_field(observation, "diver_position").copy(),
+        observation_field(observation, "diver_velocity"),
+        bool(observation_field(observation, "estimate_valid")[0] > 0.5),
+        float(observation_field(observation, "estimate_age")[0]),
+        observation_field(observation, "auv_velocity"),
+        float(observation_field(observation, "auv_angular_velocity")[2]),
+        roll,
+        pitch,
+    )
 
 
 def never_seen(observation: np.ndarray, camera_offset: FloatArray) -> bool:

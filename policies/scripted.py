@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diverfollow.config import Scenario
-from diverfollow.envs.observation import never_seen, observation_field
+from diverfollow.envs.observation import controller_view, never_seen, observation_field
 from diverfollow.geometry import FloatArray
 from diverfollow.policies.velocity_loop import BodyVelocityLoop
 from diverfollow.world.auv_params import AUVParams
@@ -87,12 +87,7 @@ class ScriptedFollower:
         """Normalised body command (surge, sway, heave, yaw) in [−1, 1] for one observation."""
         obs = np.asarray(observation, dtype=np.float64)
         g = self.gains
-        position = observation_field(obs, "diver_position").copy()
-        relative_velocity = observation_field(obs, "diver_velocity")
-        valid = observation_field(obs, "estimate_valid")[0] > 0.5
-        age = float(observation_field(obs, "estimate_age")[0])
-        v_auv = observation_field(obs, "auv_velocity")
-        yaw_rate = float(observation_field(obs, "auv_angular_velocity")[2])
+        position, relative_velocity, valid, age, v_auv, yaw_rate, _, _ = controller_view(obs)
         if never_seen(obs, self.camera_offset):
             return np.zeros(4)
         if not valid:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diverfollow.config import Scenario
-from diverfollow.envs.observation import never_seen, observation_field
+from diverfollow.envs.observation import controller_view, never_seen, observation_field
 from diverfollow.geometry import FloatArray, rot_x, rot_y, wrap_angle
 from diverfollow.policies.velocity_loop import BodyVelocityLoop
 from diverfollow.world.auv_params import AUVParams
@@ -107,13 +107,7 @@ class ScriptedStationKeeper:
         """Normalised body command (surge, sway, heave, yaw) in [−1, 1] for one observation."""
         obs = np.asarray(observation, dtype=np.float64)
         g = self.gains
-        position = observation_field(obs, "diver_position").copy()
-        relative_velocity = observation_field(obs, "diver_velocity")
-        valid = observation_field(obs, "estimate_valid")[0] > 0.5
-        age = float(observation_field(obs, "estimate_age")[0])
-        v_auv = observation_field(obs, "auv_velocity")
-        yaw_rate = float(observation_field(obs, "auv_angular_velocity")[2])
-        roll, pitch = observation_field(obs, "auv_roll_pitch").tolist()
+        position, relative_velocity, valid, age, v_auv, yaw_rate, roll, pitch = controller_view(obs)
         if never_seen(obs, self.camera_offset):
             return np.zeros(4, dtype=np.float32)
 
