@@ -132,6 +132,9 @@ class EpisodeConfig:
 #: How the lifted pose is scaled before PnP: by the diver's limb lengths (eqs 4–5, the
 #: paper's) or not at all (the lifter's own metric scale, learnt from divers of 1.55–1.95 m).
 SCALE_CORRECTIONS: tuple[str, ...] = ("limbs", "none")
+#: Whether the placed lifted shape is fitted to the diver's bone lengths and the detected 2D
+#: before a second PnP (beyond the paper: :mod:`diverfollow.perception.shape_refinement`).
+SHAPE_REFINEMENTS: tuple[str, ...] = ("none", "bones")
 
 
 @dataclass(frozen=True)
@@ -149,6 +152,10 @@ class PerceptionConfig:
     scale_correction: str = _field(
         "limbs", "scale of the lifted pose: limbs (the diver's limb lengths, paper eqs 4–5) or none (the lifter's)",
         choices=SCALE_CORRECTIONS,
+    )
+    shape_refinement: str = _field(
+        "none", "fit the placed lifted shape to the diver's bone lengths and the detected 2D, then PnP again: "
+        "bones, or none (the paper's stack)", choices=SHAPE_REFINEMENTS,
     )
     filter_accel_psd: float = _field(
         0.1, "Kalman filter: spectral density of the diver's acceleration (m²/s³)", (1e-4, 100.0)

@@ -10,7 +10,13 @@ the truth:
   correction made perfect; :func:`~diverfollow.perception.pose_solver.with_bone_lengths`);
 * ``true_2d`` — no detector noise: zero jitter, swaps, outliers and dropouts (joints out of
   the image or occluded and dropped by ``perception.detector_occluded_dropout`` stay missing);
-* ``no_filter`` — the paper stack's per-frame PnP solution scored instead of the Kalman output.
+* ``no_filter`` — the paper stack's per-frame PnP solution scored instead of the Kalman output;
+* ``refined`` — not a stage made perfect but one added beyond the paper: the shape fitted to
+  the diver's bone lengths and the detected 2D before a second PnP
+  (``perception.shape_refinement=bones``, :mod:`~diverfollow.perception.shape_refinement`).
+
+Every variant runs with the shape refinement as named here (``refined`` on, the others off),
+whatever the scenario's ``perception.shape_refinement`` says.
 
 The variants are scored open-loop on one recorded trajectory: the scripted follower acts
 on the ``paper`` variant's estimate (so ``paper`` is exactly ``python -m diverfollow.eval
@@ -62,6 +68,7 @@ VARIANTS: dict[str, str] = {
     "true_scale": "scale correction",
     "true_2d": "detector noise",
     "no_filter": "Kalman filter (removed)",
+    "refined": "none: shape fitted to bones + 2D",
 }
 #: The variants that run a pipeline of their own, with its ``shape_3d`` (``no_filter`` reads the paper one's PnP).
 PIPELINE_VARIANTS: dict[str, str] = {
@@ -69,6 +76,7 @@ PIPELINE_VARIANTS: dict[str, str] = {
     "true_3d": "true",
     "true_scale": "true_scale",
     "true_2d": "lifter",
+    "refined": "lifter",
 }
 #: The figures of the tables (keys of the Table-2 rows), with their headings.
 COLUMNS: dict[str, str] = {
@@ -144,7 +152,8 @@ class BudgetPerception:
     def __init__(self, variants: list[str], lifter_weights: str | None = None) -> None:
         self.variants = variants
         self.stacks: dict[str, SyntheticPerception] = {
-            name: SyntheticPerception(weights=lifter_weights, shape_3d=PIPELINE_VARIANTS[name])
+            name: SyntheticPerception(weights=lifter_weights, shape_3d=PIPELINE_VARIANTS[name],
+                                      shape_refinement="bones" if name == "refined" else "none")  # fmt: skip
             for name in variants
             if name in PIPELINE_VARIANTS
         }
@@ -286,7 +295,8 @@ def _readme(options: ErrorBudgetOptions, command: str, result: dict[str, Any], w
         "(negative: the stage reduces the error). The Δs do not add up: `true_3d`'s includes `true_scale`'s (the "
         "true shape has the true bone lengths too; the rest, `true_scale` − `true_3d`, is the lifted joint angles'), "
         "and the stages interact. No variant makes PnP itself perfect: `true_3d` leaves detector noise, PnP and the "
-        "filter, the floor the rest of the stack sets.",
+        "filter, the floor the rest of the stack sets. `refined` adds a stage instead of perfecting one (the shape "
+        "fitted to the diver's bone lengths and the detected 2D, beyond the paper): its Δ is what that stage gains.",
         "",
     ]
     header = "| variant | stage made perfect | " + " | ".join(COLUMNS.values()) + " | Δ translation (cm) | share (%) |"

@@ -117,3 +117,13 @@ def limb_lengths(joints: ArrayLike) -> FloatArray:
     a = np.array([i for i, _ in LIMBS])
     b = np.array([j for _, j in LIMBS])
     return np.linalg.norm(J[..., a, :] - J[..., b, :], axis=-1)
+
+
+#: The skeleton's bones: bone j joins joint j + 1 to its parent PARENTS[j + 1].
+NUM_BONES = NUM_JOINTS - 1
+
+
+def bone_lengths(joints: ArrayLike) -> FloatArray:
+    """Lengths (m) of the 15 bones (joint ``j + 1`` to its parent, for j = 0…14) of a (…, 16, 3) joint array."""
+    J = np.asarray(joints, dtype=np.float64)
+    return np.linalg.norm(J[..., 1:, :] - J[..., list(PARENTS[1:]), :], axis=-1)

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
+from diverfollow.config import SHAPE_REFINEMENTS
 from diverfollow.geometry import FloatArray, world_to_frame
 from diverfollow.world.world import World
 
@@ -144,11 +145,12 @@ def _world_filter_estimate(world: World, f: FilteredPose, hold: _HeldEstimate) -
 
 def _episode_pipeline(
     world: World, current: PerceptionPipeline | None, weights: Any, filter_config: FilterConfig | None,
-    **options: Any,
+    shape_refinement: str | None = None, **options: Any,
 ) -> tuple[PerceptionPipeline, FilterConfig]:
     """The learned stack for this episode's world, and the filter settings to reset it with.
 
-    ``current`` is kept when it suits the world's camera and ``perception.scale_correction``;
+    ``current`` is kept when it suits the world's camera, ``perception.scale_correction`` and
+    the shape refinement (``shape_refinement``, None: the scenario's ``perception.shape_refinement``);
     otherwise a pipeline is built from the lifter ``weights`` with ``options``. The filter
     settings are ``filter_config`` or the scenario's ``perception.filter_*`` keys.
     """
@@ -159,10 +161,12 @@ def _episode_pipeline(
     config = filter_config or FilterConfig(
         position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s
     )
-    if current is None or current.intrinsics != world.intrinsics or current.scale_correction != keys.scale_correction:
+    refinement = shape_refinement or keys.shape_refinement
+    if (current is None or current.intrinsics != world.intrinsics or current.scale_correction != keys.scale_correction
+            or current.shape_refinement != refinement):  # fmt: skip
         current = PerceptionPipeline.from_weights(
             world.intrinsics, world.diver_limb_lengths(), world.scenario.camera.rate_hz, weights,
-            filter_config=config, scale_correction=keys.scale_correction, **options,
+            filter_config=config, scale_correction=keys.scale_correction, shape_refinement=refinement, **options,
         )  # fmt: skip
     return current, config
 
@@ -222,6 +226,8 @@ class SyntheticPerception:
             that the detector noise, PnP and the filter set, for error-budget studies;
             "true_scale": the lifter's 3D with every bone given its true length (a perfect
             scale correction, :func:`~diverfollow.perception.pose_solver.with_bone_lengths`).
+        shape_refinement: "none" or "bones" (:mod:`~diverfollow.perception.shape_refinement`);
+            default: the scenario's ``perception.shape_refinement``.
 
     After each :meth:`update`, :attr:`last_step` is the pipeline's step (its per-frame PnP
     ``solution`` as well as the ``filtered`` pose) and :attr:`last_detection` the noisy 2D
@@ -238,12 +244,16 @@ class SyntheticPerception:
         filter_config: FilterConfig | None = None,
         points_2d: str = "refined",
         shape_3d: str = "lifter",
+        shape_refinement: str | None = None,
     ) -> None:
         from diverfollow.perception.pipeline import DEFAULT_LIFTER_WEIGHTS, SHAPES_3D
 
         if shape_3d not in SHAPES_3D:
             raise ValueError(f"shape_3d must be one of {SHAPES_3D}, got {shape_3d!r}")
         self.shape_3d = shape_3d
+        if shape_refinement is not None and shape_refinement not in SHAPE_REFINEMENTS:
+            raise ValueError(f"shape_refinement must be one of {SHAPE_REFINEMENTS} or None, got {shape_refinement!r}")
+        self.shape_refinement = shape_refinement
         self.weights = Path(weights) if weights is not None else DEFAULT_LIFTER_WEIGHTS
         if isinstance(detector_noise, (str, Path)):
             from diverfollow.perception.detector_noise import DetectorNoiseModel
@@ -265,9 +275,9 @@ class SyntheticPerception:
         keys = world.scenario.perception
         self._period = 1.0 / world.scenario.camera.rate_hz
         self.pipeline, filter_config = _episode_pipeline(
-            world, self.pipeline, self.weights, self.filter_config, points_2d=self.points_2d
+            world, self.pipeline, self.weights, self.filter_config, self.shape_refinement, points_2d=self.points_2d
         )
-        self.pipeline.reset(world.diver_limb_lengths(), filter_config)
+        self.pipeline.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths())
         detector = self.detector_noise or DetectorNoiseModel(
             sigma0_px=keys.detector_jitter_px, sigma_limb_fraction=keys.detector_jitter_size_fraction,
             swap_probability=keys.detector_swap_probability, outlier_probability=keys.detector_outlier_probability,
@@ -454,7 +464,7 @@ class FullPerception:
         )  # fmt: skip
         if self.full is None or self.full.pipeline is not pipeline:
             self.full = FullPipeline(self.detector, self.localiser, pipeline)
-        self.full.reset(world.diver_limb_lengths(), filter_config)
+        self.full.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths())
         self._hold.reset(world.time)
         self.last_step = None
         self.frame_info = {}

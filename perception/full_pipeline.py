@@ -205,6 +205,8 @@ class FullPipeline:
         filter_config: FilterConfig | None = None,
         scale_correction: str = "limbs",
         num_threads: int | None = None,
+        shape_refinement: str = "none",
+        bone_lengths_m: ArrayLike | None = None,
     ) -> FullPipeline:
         """The pixel path built from weights files.
 
@@ -221,6 +223,8 @@ class FullPipeline:
             filter_config: Kalman parameters.
             scale_correction: "limbs" (paper eqs 4–5) or "none".
             num_threads: CPU threads for the networks (None: the libraries' settings; ONNX: 2).
+            shape_refinement: "none" (the paper's) or "bones", which needs ``bone_lengths_m``,
+                the diver's 15 bone lengths (:class:`~diverfollow.perception.pipeline.PerceptionPipeline`).
 
         Raises:
             ValueError: a bad backend choice or an unusable weights or ONNX file (one line;
@@ -233,13 +237,17 @@ class FullPipeline:
         pipeline = PerceptionPipeline.from_weights(
             intrinsics, limb_lengths_m, camera_rate_hz, lifter_weights, filter_config=filter_config,
             scale_correction=scale_correction, max_detection_residual=DETECTION_RESIDUAL, scale_range=SCALE_RANGE,
+            shape_refinement=shape_refinement, bone_lengths_m=bone_lengths_m,
         )  # fmt: skip
         return cls(detector, localiser, pipeline)
 
-    def reset(self, limb_lengths_m: ArrayLike | None = None, filter_config: FilterConfig | None = None) -> None:
+    def reset(
+        self, limb_lengths_m: ArrayLike | None = None, filter_config: FilterConfig | None = None,
+        bone_lengths_m: ArrayLike | None = None,
+    ) -> None:  # fmt: skip
         """Start a new track: the tracker forgets its box, the pipeline its history (optionally new diver, filter)."""
         self.tracker.reset()
-        self.pipeline.reset(limb_lengths_m, filter_config)
+        self.pipeline.reset(limb_lengths_m, filter_config, bone_lengths_m)
         self._frames_without_detection = 0
 
     def push(

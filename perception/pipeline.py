@@ -10,7 +10,10 @@ Per camera frame (paper steps 2–5, then the smoother):
 3. RANSAC PnP on (refined 2D, body-frame 3D) gives the torso pose in the camera frame,
    seeded with the previous valid solution (``points_2d="detector"`` uses the detector's
    own 2D instead, joints it missed left out: the VideoPose3D arm of the paper's Table 7,
-   and the only choice for a 3D-only lifter);
+   and the only choice for a 3D-only lifter); with ``shape_refinement="bones"`` (beyond
+   the paper) the placed shape is then fitted to the diver's bone lengths and the detected
+   2D (:mod:`~diverfollow.perception.shape_refinement`) and PnP runs again on the fitted
+   shape, unscaled;
 4. the Kalman smoother turns valid solutions into a filtered pose and predicts through
    frames without one — in the camera frame, or, given the camera's pose in a navigation
    frame (the vehicle's own INS/DVL estimate), in that frame, where the diver's motion is
@@ -31,7 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised, project_to_pixels
-from diverfollow.config import SCALE_CORRECTIONS
+from diverfollow.config import SCALE_CORRECTIONS, SHAPE_REFINEMENTS
 from diverfollow.geometry import FloatArray
 from diverfollow.perception.kalman import (
     DiverPoseFilter,
@@ -47,8 +50,9 @@ from diverfollow.perception.pose_solver import (
     solve_diver_pose,
     with_bone_lengths,
 )
+from diverfollow.perception.shape_refinement import refine_shape
 from diverfollow.perception.streaming import StreamingLifter, StreamingOutput
-from diverfollow.skeleton import LIMBS, NUM_JOINTS
+from diverfollow.skeleton import LIMBS, NUM_BONES, NUM_JOINTS
 
 #: Fewer detected joints than this and the frame is treated as having no detection.
 MIN_DETECTED_JOINTS = 8
@@ -103,7 +107,13 @@ class PerceptionPipeline:
         scale_correction: str = "limbs",
         max_detection_residual: float | None = None,
         scale_range: tuple[float, float] | None = None,
+        shape_refinement: str = "none",
+        bone_lengths_m: ArrayLike | None = None,
     ) -> None:
+        if shape_refinement not in SHAPE_REFINEMENTS:
+            raise ValueError(f"shape_refinement must be one of {SHAPE_REFINEMENTS}, got {shape_refinement!r}")
+        self.shape_refinement = shape_refinement
+        self.bone_lengths_m = None if bone_lengths_m is None else self._check_bones(bone_lengths_m)
         if scale_range is not None and not (0.0 < scale_range[0] <= 1.0 <= scale_range[1]):
             raise ValueError(f"scale_range must be (low, high) with 0 < low <= 1 <= high, or None, got {scale_range!r}")
         self.scale_range = scale_range
@@ -141,6 +151,8 @@ class PerceptionPipeline:
         scale_correction: str = "limbs",
         max_detection_residual: float | None = None,
         scale_range: tuple[float, float] | None = None,
+        shape_refinement: str = "none",
+        bone_lengths_m: ArrayLike | None = None,
     ) -> PerceptionPipeline:
         """A pipeline around the streaming form of a trained lifter weights file.
 
@@ -152,7 +164,16 @@ class PerceptionPipeline:
         return cls(
             lifter, intrinsics, limb_lengths_m, filter_config=filter_config, points_2d=points_2d,
             scale_correction=scale_correction, max_detection_residual=max_detection_residual, scale_range=scale_range,
+            shape_refinement=shape_refinement, bone_lengths_m=bone_lengths_m,
         )  # fmt: skip
+
+    @staticmethod
+    def _check_bones(bone_lengths_m: ArrayLike) -> FloatArray:
+        bones = np.asarray(bone_lengths_m, dtype=np.float64)
+        if bones.shape != (NUM_BONES,) or not np.all(np.isfinite(bones)) or np.any(bones <= 0):
+            raise ValueError(f"bone_lengths_m must be {NUM_BONES} positive lengths (m, skeleton.bone_lengths order), "
+                             f"got {bone_lengths_m!r}")  # fmt: skip
+        return bones
 
     @staticmethod
     def _check_limbs(limb_lengths_m: ArrayLike) -> FloatArray:
@@ -161,10 +182,15 @@ class PerceptionPipeline:
             raise ValueError(f"limb_lengths_m must be {len(LIMBS)} positive lengths (m), got {limb_lengths_m!r}")
         return limbs
 
-    def reset(self, limb_lengths_m: ArrayLike | None = None, filter_config: FilterConfig | None = None) -> None:
-        """Start a new track (optionally for a diver with other limb lengths, or with other filter parameters)."""
+    def reset(
+        self, limb_lengths_m: ArrayLike | None = None, filter_config: FilterConfig | None = None,
+        bone_lengths_m: ArrayLike | None = None,
+    ) -> None:  # fmt: skip
+        """Start a new track (optionally for a diver with other limb or bone lengths, or other filter parameters)."""
         if limb_lengths_m is not None:
             self.limb_lengths_m = self._check_limbs(limb_lengths_m)
+        if bone_lengths_m is not None:
+            self.bone_lengths_m = self._check_bones(bone_lengths_m)
         if filter_config is not None:
             self.filter = DiverPoseFilter(filter_config)
         self.lifter.reset()
@@ -231,6 +257,8 @@ class PerceptionPipeline:
             self.solver, joints_3d, points_px, self.limb_lengths_m, previous=self._previous,
             correct_scale=self.scale_correction == "limbs",
         )  # fmt: skip
+        if self.shape_refinement == "bones" and true_joints_3d is None and true_bones_3d is None:
+            solution = self._refined(solution, np.asarray(lifted[:, 0:3], np.float64), detected, points_px)
         solved_at = time.perf_counter()
         measurement = None
         if solution.pnp.valid:
@@ -246,6 +274,30 @@ class PerceptionPipeline:
         filtered = self.filter.update(measurement, dt)
         self._track_previous(solution.pnp, filtered.accepted)
         return PipelineStep(filtered, solution, lifted, _stage_ms(started, lifted_at, solved_at, time.perf_counter()))
+
+    def _refined(
+        self, solution: DiverPoseSolution, lifted_3d: FloatArray, detected: FloatArray, points_px: FloatArray
+    ) -> DiverPoseSolution:
+        """``solution`` with its shape fitted to the bone lengths and the detected 2D, PnP run again on it.
+
+        The paper's solution stays where the fit or the second PnP is not valid. The
+        returned ``scale`` is the paper's scale correction of the lifted shape (the fitted
+        one needs none): the check of ``scale_range`` judges the lifter, as without the fit.
+        """
+        if not solution.pnp.valid:
+            return solution
+        if self.bone_lengths_m is None:
+            raise ValueError("shape_refinement 'bones' needs the diver's bone lengths: pass bone_lengths_m to the "
+                             "pipeline or to reset()")  # fmt: skip
+        pnp = solution.pnp
+        placed = solution.joints_body @ pnp.rotation.T + pnp.translation
+        fitted = refine_shape(placed, detected, self.bone_lengths_m, lifted_3d, self.intrinsics)
+        if not fitted.valid:
+            return solution
+        joints = fitted.joints_camera
+        again = solve_diver_pose(self.solver, joints - joints[0], points_px, self.limb_lengths_m,
+                                 previous=self._previous, correct_scale=False)  # fmt: skip
+        return again._replace(scale=solution.scale) if again.pnp.valid else solution
 
     def _explains_detection(self, solution: DiverPoseSolution, detected: FloatArray) -> bool:
         """Whether a valid PnP pose is plausible for the detection (always, without the two checks' settings).

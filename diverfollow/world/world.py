@@ -25,7 +25,7 @@ from numba import njit
 from diverfollow.camera import CameraIntrinsics, Projection, _project
 from diverfollow.config import SUIT_COLOURS, Scenario
 from diverfollow.geometry import FloatArray, cross3, mat_to_quat, opencv_camera_rotation, quat_to_mat, rot_z
-from diverfollow.skeleton import NUM_JOINTS, SPINE, BodyFrame, _body_axes, body_frame
+from diverfollow.skeleton import NUM_JOINTS, SPINE, BodyFrame, _body_axes, body_frame, bone_lengths
 from diverfollow.world.auv import Hydrodynamics
 from diverfollow.world.auv_model import auv_body_xml, auv_default_classes_xml
 from diverfollow.world.auv_params import AUVParams
@@ -438,6 +438,14 @@ class World:
     def diver_limb_lengths(self) -> FloatArray:
         """True lengths of the 8 scale-correction limbs (the prior measured on land)."""
         return self._diver.body.limb_lengths()
+
+    def diver_bone_lengths(self) -> FloatArray:
+        """True lengths of the diver's 15 bones (:func:`~diverfollow.skeleton.bone_lengths` order; measured on land).
+
+        The segments are rigid: every bone keeps its length in every pose but Hip–Spine,
+        which the torso's bend changes by about a millimetre.
+        """
+        return bone_lengths(self._state().joints_camera)
 
     @property
     def diver_height_m(self) -> float:

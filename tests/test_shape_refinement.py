@@ -1,0 +1,148 @@
+"""The model-based shape refinement: the diver's bone lengths and the detected 2D fix the lifted shape's depth."""
+
+import numpy as np
+import pytest
+from test_pose_solver import CAMERA, diver_skeleton, random_pose
+
+from diverfollow.camera import project_to_pixels
+from diverfollow.perception.pipeline import PerceptionPipeline
+from diverfollow.perception.pose_solver import PoseSolver, solve_diver_pose
+from diverfollow.perception.shape_refinement import RefinementConfig, refine_shape
+from diverfollow.skeleton import NUM_BONES, NUM_JOINTS, PARENTS, SPINE, bone_lengths, limb_lengths
+
+
+def flattened(joints: np.ndarray, factor: float) -> np.ndarray:
+    """``joints`` (camera frame) with every joint's depth offset from the Spine shrunk by ``factor``."""
+    out = joints.copy()
+    out[:, 2] = joints[SPINE, 2] + factor * (joints[:, 2] - joints[SPINE, 2])
+    return out
+
+
+def scene(seed: int, range_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """A diver's true joints (camera frame) and their exact pixels."""
+    R, t = random_pose(np.random.default_rng(seed), range_m)
+    joints = diver_skeleton() @ R.T
+    joints = joints - joints[SPINE] + t
+    return joints, project_to_pixels(joints, CAMERA)
+
+
+def test_bone_lengths_are_the_skeletons_bones():
+    joints = diver_skeleton()
+    lengths = bone_lengths(joints)
+    assert lengths.shape == (NUM_BONES,)
+    for j in range(1, NUM_JOINTS):
+        assert lengths[j - 1] == pytest.approx(np.linalg.norm(joints[j] - joints[PARENTS[j]]))
+    assert bone_lengths(np.stack([joints, 2 * joints])).shape == (2, NUM_BONES)
+
+
+def paper_and_refined(seed: int, range_m: float, factor: float, missing: list[int] | None = None):
+    """Spine errors (m) of PnP on a shape flattened by ``factor``, and of the refinement started from it."""
+    truth, pixels = scene(seed, range_m)
+    if missing:
+        pixels[missing] = np.nan
+    lifted = flattened(truth, factor) - truth[0]  # the lifter's root-relative shape, flattened
+    paper = solve_diver_pose(PoseSolver(CAMERA), lifted, pixels, limb_lengths(truth))
+    assert paper.pnp.valid
+    placed = paper.joints_body @ paper.pnp.rotation.T + paper.pnp.translation
+    fitted = refine_shape(placed, pixels, bone_lengths(truth), lifted, CAMERA)
+    assert fitted.valid and fitted.reason == ""
+    assert fitted.bone_error_max_m < 0.01
+    assert fitted.reprojection_rms_px < RefinementConfig().pixel_sigma_px  # the 2D and the flat prior compromise
+    return (np.linalg.norm(paper.pnp.translation - truth[SPINE]),
+            np.linalg.norm(fitted.joints_camera[SPINE] - truth[SPINE]))  # fmt: skip
+
+
+@pytest.mark.parametrize(("range_m", "at_most"), [(3.0, 0.65), (6.0, 0.85)])
+def test_refinement_undoes_part_of_a_flattened_shapes_depth_bias(range_m, at_most):
+    """A shape flattened in depth puts PnP too far; fitted to the bones and the 2D, the diver comes nearer the truth.
+
+    Mean over 8 random attitudes (the lifter's direction prior keeps part of the
+    flattening: measured 0.55 of PnP's error at 3 m, 0.75 at 6 m).
+    """
+    errors = np.array([paper_and_refined(seed, range_m, 0.7) for seed in range(8)])
+    paper, fitted = errors.mean(axis=0)
+    assert fitted < at_most * paper, (fitted, paper)
+
+
+def test_refinement_leaves_missing_joints_to_the_bones_and_the_shape():
+    errors = np.array([paper_and_refined(seed, 4.0, 0.7, missing=[3, 6, 12, 15]) for seed in range(8)])
+    paper, fitted = errors.mean(axis=0)  # ankles and wrists not found
+    assert fitted < 0.85 * paper, (fitted, paper)
+
+
+def test_refinement_keeps_an_exact_shape_exact():
+    truth, pixels = scene(11, 5.0)
+    fitted = refine_shape(truth, pixels, bone_lengths(truth), truth - truth[0], CAMERA)
+    assert fitted.valid
+    np.testing.assert_allclose(fitted.joints_camera, truth, atol=1e-6)
+
+
+def test_refinement_flags_a_fit_that_misses_the_bones():
+    truth, pixels = scene(5, 5.0)
+    strict = RefinementConfig(max_evaluations=1, max_bone_error_m=1e-6)
+    fitted = refine_shape(flattened(truth, 0.3) + [0.0, 0.0, 1.0], pixels, bone_lengths(truth), truth - truth[0],
+                          CAMERA, strict)  # fmt: skip
+    assert not fitted.valid and fitted.reason.startswith("bones")
+
+
+def test_refinement_rejects_bad_input():
+    truth, pixels = scene(2, 5.0)
+    bones, lifted = bone_lengths(truth), truth - truth[0]
+    with pytest.raises(ValueError, match="initial_camera must have shape"):
+        refine_shape(truth[:10], pixels, bones, lifted, CAMERA)
+    with pytest.raises(ValueError, match="initial_camera must be finite"):
+        refine_shape(np.full((16, 3), np.nan), pixels, bones, lifted, CAMERA)
+    with pytest.raises(ValueError, match="diver_bone_lengths_m must have shape"):
+        refine_shape(truth, pixels, bones[:8], lifted, CAMERA)
+    with pytest.raises(ValueError, match="diver_bone_lengths_m must be positive"):
+        refine_shape(truth, pixels, -bones, lifted, CAMERA)
+    few = np.full((16, 2), np.nan)
+    few[:2] = pixels[:2]
+    with pytest.raises(ValueError, match="at least 3 detected joints, got 2"):
+        refine_shape(truth, few, bones, lifted, CAMERA)
+    with pytest.raises(ValueError, match="pixel_sigma_px must be a positive number"):
+        RefinementConfig(pixel_sigma_px=0.0)
+    with pytest.raises(ValueError, match="max_evaluations must be an integer"):
+        RefinementConfig(max_evaluations=2.5)  # type: ignore[arg-type]
+
+
+class _Lifter:
+    """A stand-in lifter that returns a fixed flattened shape and the detections as its refined 2D."""
+
+    out_features = 5
+
+    def __init__(self, shape: np.ndarray) -> None:
+        self.shape = shape
+
+    def reset(self) -> None:
+        pass
+
+    def push(self, keypoints_2d_normalised):
+        from diverfollow.perception.streaming import StreamingOutput
+
+        pose = np.concatenate([self.shape, np.asarray(keypoints_2d_normalised)], axis=1)
+        return StreamingOutput(pose, False, 0, 0)
+
+
+def test_pipeline_refines_only_when_asked_and_needs_the_bones():
+    truth, pixels = scene(7, 3.0)
+    lifted = flattened(truth, 0.7) - truth[0]
+    with pytest.raises(ValueError, match="shape_refinement must be one of"):
+        PerceptionPipeline(_Lifter(lifted), CAMERA, limb_lengths(truth), shape_refinement="magic")
+    paper = PerceptionPipeline(_Lifter(lifted), CAMERA, limb_lengths(truth))
+    refined = PerceptionPipeline(_Lifter(lifted), CAMERA, limb_lengths(truth), shape_refinement="bones",
+                                 bone_lengths_m=bone_lengths(truth))  # fmt: skip
+    paper_step, refined_step = paper.push(pixels, 0.1), refined.push(pixels, 0.1)
+    paper_error = np.linalg.norm(paper_step.solution.pnp.translation - truth[SPINE])
+    refined_error = np.linalg.norm(refined_step.solution.pnp.translation - truth[SPINE])
+    assert refined_error < 0.5 * paper_error
+    assert refined_step.solution.scale == pytest.approx(paper_step.solution.scale)  # the lifter's scale, judged as ever
+    unmeasured = PerceptionPipeline(_Lifter(lifted), CAMERA, limb_lengths(truth), shape_refinement="bones")
+    with pytest.raises(ValueError, match="needs the diver's bone lengths"):
+        unmeasured.push(pixels, 0.1)
+    unmeasured.reset(bone_lengths_m=bone_lengths(truth))
+    assert np.linalg.norm(unmeasured.push(pixels, 0.1).solution.pnp.translation - truth[SPINE]) == pytest.approx(
+        refined_error, abs=1e-9
+    )
+    with pytest.raises(ValueError, match="bone_lengths_m must be 15 positive lengths"):
+        unmeasured.reset(bone_lengths_m=np.ones(8))
