@@ -162,6 +162,12 @@ class PerceptionConfig:
     )
     filter_max_coast_s: float = _field(2.0, "Kalman filter: prediction without measurements before invalid (s)",
                                        (0.1, 30.0))  # fmt: skip
+    filter_depth_noise_per_m: float = _field(
+        0.06, "Kalman filter: depth (z) measurement noise std per metre of depth (m/m)", (0.005, 0.5)
+    )
+    filter_gate_probability: float = _field(
+        0.999, "Kalman filter: chi-square probability of the measurement gate (1 disables it)", (0.9, 1.0)
+    )
 
 
 @dataclass(frozen=True)

@@ -158,9 +158,12 @@ def _episode_pipeline(
     from diverfollow.perception.pipeline import PerceptionPipeline
 
     keys = world.scenario.perception
+    defaults = FilterConfig()
     config = filter_config or FilterConfig(
-        position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s
-    )
+        position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s,
+        translation_noise_per_m=(*defaults.translation_noise_per_m[:2], keys.filter_depth_noise_per_m),
+        gate_probability=keys.filter_gate_probability,
+    )  # fmt: skip
     refinement = shape_refinement or keys.shape_refinement
     if (current is None or current.intrinsics != world.intrinsics or current.scale_correction != keys.scale_correction
             or current.shape_refinement != refinement):  # fmt: skip

@@ -12,7 +12,9 @@ from gymnasium.utils.env_checker import check_env
 import diverfollow  # noqa: F401
 from diverfollow.envs.perception_modes import NoisePerception, SyntheticPerception
 from diverfollow.perception.error_model import PerceptionErrorModel
+from diverfollow.perception.kalman import FilterConfig
 from diverfollow.policies.scripted import ScriptedFollower
+from diverfollow.skeleton import bone_lengths
 
 
 def make(perception, **kwargs):
@@ -132,11 +134,26 @@ def test_noise_errors_follow_the_fitted_model():
     assert np.sqrt(np.mean(innovation**2)) == pytest.approx(np.sqrt(np.mean(std**2 * (1.0 - rho**2))), rel=0.3)
 
 
+def test_scenario_filter_keys_default_to_the_filters_own_defaults():
+    """The scenario's filter keys at their defaults build exactly FilterConfig() (the figures measured with it)."""
+    env = make("synthetic")
+    env.reset(seed=0)
+    assert env.unwrapped.perception.pipeline.filter.config == FilterConfig()
+    assert env.unwrapped.perception.pipeline.shape_refinement == "none"
+
+
 def test_scenario_perception_keys_reach_the_detector_and_filter():
     env = make("synthetic", overrides={"perception.detector_dropout_probability": 1.0, "follow.lost_timeout_s": 1.0,
-                                       "perception.filter_accel_psd": 0.02})  # fmt: skip
+                                       "perception.filter_accel_psd": 0.02, "perception.filter_gate_probability": 0.99,
+                                       "perception.filter_depth_noise_per_m": 0.1,
+                                       "perception.shape_refinement": "bones"})  # fmt: skip
     env.reset(seed=0)
-    assert env.unwrapped.perception.pipeline.filter.config.position_accel_psd == 0.02
+    pipeline = env.unwrapped.perception.pipeline
+    assert pipeline.filter.config.position_accel_psd == 0.02
+    assert pipeline.filter.config.gate_probability == 0.99
+    assert pipeline.filter.config.translation_noise_per_m == (0.015, 0.010, 0.1)
+    assert pipeline.shape_refinement == "bones"
+    np.testing.assert_allclose(pipeline.bone_lengths_m, bone_lengths(env.unwrapped.world.diver_joints_camera()))
     for _ in range(30):
         _, _, terminated, _, info = env.step(np.zeros(4, dtype=np.float32))
         assert not info["estimate_valid"]  # the detector finds no joint: a flagged, not a fatal, state
