@@ -19,8 +19,9 @@ the detector is not run and the filter coasts; fewer than
 :data:`~diverfollow.perception.pipeline.MIN_DETECTED_JOINTS` confident joints → no
 detection; PnP's inlier, RMS, depth and jump checks → no measurement; the Kalman gate →
 no update. In each case the frame's estimate is flagged invalid, and the tracker goes back
-to the localiser. After :data:`RESTART_AFTER_FRAMES` frames without a detection the next one
-starts a new track, so that the lifter does not mix the diver before and after the gap.
+to the localiser. After :data:`~diverfollow.perception.pipeline.RESTART_AFTER_FRAMES` frames
+without a detection the pipeline starts a new track with the next one, so that the lifter
+does not mix the diver before and after the gap.
 
 Everything here is deterministic: the networks run in eval mode, and the same frames give
 the same estimates. ``stage_ms`` times each stage of the frame (ms) for reports and
@@ -61,7 +62,6 @@ from diverfollow.perception.pipeline import (
 __all__ = [
     "DETECTION_RESIDUAL",
     "DETECTOR_BACKENDS",
-    "RESTART_AFTER_FRAMES",
     "SCALE_RANGE",
     "STAGES",
     "WEIGHTS_DIR",
@@ -83,10 +83,6 @@ DETECTION_RESIDUAL = 0.1
 #: The scale correction s a fresh pose may need (PerceptionPipeline's ``scale_range``): the
 #: lifter learnt metric divers, so a skeleton it made 25 % too small or large is not trusted.
 SCALE_RANGE = (0.8, 1.25)
-#: Frames in a row without a usable detection after which the next one starts a new track
-#: (the lifter's window and the filter restart): the lifter's 243-frame window would
-#: otherwise mix the held pose from before the gap with the diver after it for seconds.
-RESTART_AFTER_FRAMES = 3
 #: The stages :attr:`FullStep.stage_ms` times, in the order they run (``render`` is the env's).
 STAGES: tuple[str, ...] = ("tracker", "localiser", "detector", "lifter", "pnp", "kalman")
 _TRAIN_COMMANDS = {
@@ -181,7 +177,6 @@ class FullPipeline:
         self.pipeline = pipeline
         self._localiser = _TimedLocaliser(localiser)
         self.tracker = CropTracker(self._localiser, tracker_config)
-        self._frames_without_detection = 0
 
     @property
     def localiser(self) -> FrameLocaliser:
@@ -248,7 +243,6 @@ class FullPipeline:
         """Start a new track: the tracker forgets its box, the pipeline its history (optionally new diver, filter)."""
         self.tracker.reset()
         self.pipeline.reset(limb_lengths_m, filter_config, bone_lengths_m)
-        self._frames_without_detection = 0
 
     def push(
         self, frame_rgb: NDArray[np.uint8], dt: float, camera_pose: tuple[FloatArray, FloatArray] | None = None
@@ -283,11 +277,6 @@ class FullPipeline:
         tracked = time.perf_counter()
         if found < MIN_DETECTED_JOINTS:
             keypoints = None
-            self._frames_without_detection += 1
-        else:
-            if self._frames_without_detection >= RESTART_AFTER_FRAMES:
-                self.pipeline.reset()
-            self._frames_without_detection = 0
         step = self.pipeline.push(keypoints, dt, camera_pose=camera_pose)
         localiser_ms = self._localiser.elapsed_ms
         stage_ms = {
@@ -301,10 +290,9 @@ class FullPipeline:
     def no_frame(self, dt: float, camera_pose: tuple[FloatArray, FloatArray] | None = None) -> PipelineStep:
         """A camera frame that did not arrive: the tracker keeps its state; lifter and filter see no detection.
 
-        It counts as a frame without a detection (towards the new track after
-        :data:`RESTART_AFTER_FRAMES`). Arguments as :meth:`push`.
+        It counts as a frame without a detection (towards the pipeline's new track after
+        :data:`~diverfollow.perception.pipeline.RESTART_AFTER_FRAMES`). Arguments as :meth:`push`.
         """
-        self._frames_without_detection += 1
         return self.pipeline.push(None, dt, camera_pose=camera_pose)
 
 

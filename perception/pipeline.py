@@ -20,8 +20,11 @@ Per camera frame (paper steps 2–5, then the smoother):
    that of a swimmer and not also the vehicle's turns.
 
 A frame with fewer than :data:`MIN_DETECTED_JOINTS` joints counts as no detection: the
-lifter holds its last input and the filter coasts. Everything is in the OpenCV camera
-frame of ``intrinsics``; the torso pose is R_cam_diver with its origin at the Spine joint.
+lifter holds its last input and the filter coasts. After :data:`RESTART_AFTER_FRAMES` such
+frames in a row the next detection starts a new track (lifter, PnP seed and filter
+restart), so that the lifter does not mix the diver before the gap with the diver after it.
+Everything is in the OpenCV camera frame of ``intrinsics``; the torso pose is R_cam_diver
+with its origin at the Spine joint.
 """
 
 from __future__ import annotations
@@ -60,6 +63,11 @@ MIN_DETECTED_JOINTS = 8
 DEFAULT_LIFTER_WEIGHTS = Path(__file__).resolve().parent / "weights" / "videopose5ch_c256_w33333_10hz.pt"
 #: Frames in a row without an accepted solution after which PnP's previous pose is dropped.
 MAX_MISSES_WITH_PREVIOUS = 3
+#: Frames in a row without a detection after which the next one starts a new track: the
+#: lifter's 243-frame window would otherwise mix the held pose from before the gap with the
+#: diver after it for seconds (measured: after a 4-s look-away in ``synthetic``, the scale
+#: correction swung 1.3–4.7 and PnP jumped metres for 2.4 s before settling).
+RESTART_AFTER_FRAMES = 3
 #: Which 2D joints PnP takes: the lifter's refined 2D (the paper's) or the detector's.
 POINTS_2D = ("refined", "detector")
 #: 3D joints the pose solver takes: the lifter's, the true ones given by the caller (an
@@ -138,6 +146,7 @@ class PerceptionPipeline:
         self._last_seen = np.full((NUM_JOINTS, 2), np.nan)
         self._previous: PnPResult | None = None
         self._misses = 0
+        self._frames_without_detection = 0
 
     @classmethod
     def from_weights(
@@ -193,11 +202,15 @@ class PerceptionPipeline:
             self.bone_lengths_m = self._check_bones(bone_lengths_m)
         if filter_config is not None:
             self.filter = DiverPoseFilter(filter_config)
+        self._new_track()
+
+    def _new_track(self) -> None:
         self.lifter.reset()
         self.filter.reset()
         self._last_seen[:] = np.nan
         self._previous = None
         self._misses = 0
+        self._frames_without_detection = 0
 
     def push(
         self,
@@ -228,6 +241,9 @@ class PerceptionPipeline:
             raise ValueError("true_joints_3d and true_bones_3d exclude each other (pass at most one)")
         started = time.perf_counter()
         detected = self._detected(keypoints_px)
+        if detected is not None and self._frames_without_detection >= RESTART_AFTER_FRAMES:
+            self._new_track()
+        self._frames_without_detection = 0 if detected is not None else self._frames_without_detection + 1
         if detected is None:
             self.lifter.push(None)
             lifted_at = time.perf_counter()

@@ -6,7 +6,7 @@ import pytest
 from diverfollow.config import make_scenario
 from diverfollow.geometry import rotation_angle
 from diverfollow.perception.lifter import TemporalLifter
-from diverfollow.perception.pipeline import PerceptionPipeline
+from diverfollow.perception.pipeline import RESTART_AFTER_FRAMES, PerceptionPipeline
 from diverfollow.perception.streaming import StreamingLifter, StreamingOutput
 from diverfollow.skeleton import HIP
 from diverfollow.world.world import World
@@ -65,6 +65,39 @@ def test_missed_frames_coast_and_sparse_frames_count_as_missed():
     sparse[:10] = np.nan  # 6 joints left: not a detection
     step = pipeline.push(sparse, dt=0.1)
     assert step.solution is None and step.filtered.age_s == pytest.approx(0.2)
+
+
+class CountingLifter(TruthLifter):
+    """A TruthLifter that counts its resets (the starts of new tracks)."""
+
+    def __init__(self, frames, scale):
+        super().__init__(frames, scale)
+        self.resets = 0
+
+    def reset(self):
+        super().reset()
+        self.resets += 1
+
+
+def test_a_gap_of_restart_after_frames_starts_a_new_track():
+    """Shorter gaps keep the track (the lifter holds, the filter coasts); a longer one restarts both."""
+    world, frames = true_frames(steps=30)
+    lifter = CountingLifter(frames, scale=1.0)
+    pipeline = PerceptionPipeline(lifter, world.intrinsics, world.diver_limb_lengths())
+    for _, pixels, _ in frames[:10]:
+        pipeline.push(pixels, dt=0.1)
+    for _ in range(RESTART_AFTER_FRAMES - 1):
+        pipeline.push(None, dt=0.1)
+    step = pipeline.push(frames[12][1], dt=0.1)
+    assert lifter.resets == 0 and step.filtered.accepted  # the same track, measured again
+    for _ in range(RESTART_AFTER_FRAMES):
+        pipeline.push(None, dt=0.1)
+    step = pipeline.push(frames[16][1], dt=0.1)
+    assert lifter.resets == 1  # a new track: lifter and filter start again on this detection
+    assert step.filtered.valid and step.filtered.accepted
+    # The stand-in lifter starts its frames again from the first, and the restarted filter
+    # takes that pose as it is (no prediction from the old track blended in).
+    assert np.linalg.norm(step.filtered.translation - frames[0][2].translation) < 1e-6
 
 
 def test_runs_with_a_real_streaming_lifter_and_rejects_bad_input():

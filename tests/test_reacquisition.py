@@ -1,0 +1,50 @@
+"""``python -m diverfollow.reacquisition``: the look-away cycles and the re-acquisition latency."""
+
+import json
+
+import pytest
+
+from diverfollow.reacquisition import main, summarise
+
+
+def test_oracle_reacquires_at_once_and_the_report_has_every_cycle(tmp_path, capsys):
+    out = tmp_path / "reacq"
+    assert main(["--perception", "oracle", "--episodes", "1", "--settle-s", "2", "--away-s", "1.5",
+                 "--set", "episode.duration_s=16", "--out", str(out), "--quiet"]) == 0  # fmt: skip
+    report = json.loads((out / "report.json").read_text())
+    cycles = report["modes"]["oracle"]["cycles"]
+    assert len(cycles) >= 2  # 16 s holds two follow / look-away / turn-back cycles at least
+    for cycle in cycles:
+        assert cycle["latency_s"] == pytest.approx(0.0, abs=1e-9)  # the oracle measures the frame it sees the diver
+        assert cycle["accurate_latency_s"] == pytest.approx(0.0, abs=1e-9)
+    summary = report["modes"]["oracle"]["summary"]
+    assert summary["valid"]["within_target"] == 1.0 and summary["valid"]["misses"] == 0
+    assert "| oracle | valid estimate |" in capsys.readouterr().out
+
+
+def test_summary_counts_misses_and_latencies():
+    cycles = [{"latency_s": 0.2, "accurate_latency_s": 1.5}, {"latency_s": None, "accurate_latency_s": None},
+              {"latency_s": 0.6, "accurate_latency_s": 0.6}]  # fmt: skip
+    summary = summarise(cycles)
+    assert summary["cycles"] == 3
+    assert summary["valid"]["reacquired"] == 2 and summary["valid"]["misses"] == 1
+    assert summary["valid"]["median_s"] == pytest.approx(0.4) and summary["valid"]["max_s"] == pytest.approx(0.6)
+    assert summary["valid"]["within_target"] == pytest.approx(2 / 3)
+    assert summary["accurate"]["within_target"] == pytest.approx(1 / 3)
+    assert summarise([])["valid"]["within_target"] is None
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--perception", "psychic"], "error: --perception must name modes from"),
+        (["--away-s", "0"], "error: --away-s must be a positive number of seconds"),
+        (["--episodes", "0"], "error: --episodes must be at least 1"),
+        (["--set", "water.turbidity=9"], "error: water.turbidity"),
+    ],
+)
+def test_bad_options_are_refused_with_one_line(tmp_path, args, message):
+    with pytest.raises(SystemExit) as exit_info:
+        main([*args, "--out", str(tmp_path / "x")])
+    text = str(exit_info.value.code)
+    assert text.startswith(message) and "\n" not in text, text
