@@ -204,7 +204,13 @@ def card(
     parameters = []
     for f in dataclasses.fields(DetectorNoiseModel):
         if f.name != "joint_sigma_factors":
-            parameters.append(f"| `{f.name}` | {getattr(model, f.name):.4g} | {getattr(defaults, f.name):.4g} |")
+            fitted, default = getattr(model, f.name), getattr(defaults, f.name)
+            if isinstance(fitted, tuple):  # the left/right pairs': hips, knees, ankles, shoulders, elbows, wrists
+                fitted, default = (", ".join(f"{v:.3g}" for v in value) for value in (fitted, default))
+                parameters.append(f"| `{f.name}` (hips, knees, ankles, shoulders, elbows, wrists) | {fitted} | "
+                                  f"{default} |")  # fmt: skip
+            else:
+                parameters.append(f"| `{f.name}` | {fitted:.4g} | {default:.4g} |")
     bias = joint_bias(frames)
     found = frames.in_image & ~frames.occluded & np.isfinite(frames.detected_px).all(axis=-1)
     joints = [
@@ -246,9 +252,9 @@ hand. The model is described in `diverfollow.perception.detector_noise`, the fit
 * scripted follower, `full` perception, scenarios {", ".join(options.scenarios)}, {options.episodes} episodes each
   from seed {options.seed} (scenario overrides: {", ".join(options.set) or "none"})
 * {counts["frames"]} camera frames, {counts["detected_frames"]} with a detection; {counts["visible_detections"]}
-  visible and {counts["occluded_detections"]} occluded joints found; {counts["decidable_frames"]} frames where a
-  left/right swap is decidable, {counts["swapped_frames"]} of them swapped; {counts["outliers"]} gross outliers;
-  {counts["ar_pairs"]} lag-1 pairs
+  visible and {counts["occluded_detections"]} occluded joints found; {counts["decidable_pairs"]} frame-and-pair
+  cases where a left/right swap is decidable, {counts["swapped_pairs"]} of them swapped;
+  {counts["outliers"]} gross outliers; {counts["ar_pairs"]} lag-1 pairs
 * wall time {wall_s / 60:.1f} min
 
 ```

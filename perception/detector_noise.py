@@ -34,9 +34,17 @@ from diverfollow.io import read_json, write_json
 from diverfollow.perception.sequences import check_joint_array
 from diverfollow.skeleton import FLIP_PERMUTATION, LIMBS, NUM_JOINTS
 
-__all__ = ["DETECTOR_NOISE_FORMAT", "DetectorNoiseModel", "DetectorNoiseStream"]
+__all__ = ["DETECTOR_NOISE_FORMAT", "LR_PAIRS", "DetectorNoiseModel", "DetectorNoiseStream"]
 
-DETECTOR_NOISE_FORMAT = "diverfollow.detector_noise_model/1"
+DETECTOR_NOISE_FORMAT = "diverfollow.detector_noise_model/2"
+#: The 6 left/right joint pairs (hips, knees, ankles, shoulders, elbows, wrists), each (a, b) with a < b.
+LR_PAIRS: tuple[tuple[int, int], ...] = tuple(
+    (j, FLIP_PERMUTATION[j]) for j in range(NUM_JOINTS) if FLIP_PERMUTATION[j] > j
+)
+_NUM_PAIRS = len(LR_PAIRS)
+_PAIR_CHAINS = ("pair_swap", "pair_collapse")
+_TUPLE_FIELDS = {"joint_sigma_factors": NUM_JOINTS, **{f"{chain}_{kind}": _NUM_PAIRS for chain in _PAIR_CHAINS
+                                                       for kind in ("probability", "persistence")}}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -55,7 +63,22 @@ class DetectorNoiseModel:
        ρ = ``ar_coefficient``: per-frame std σ, lag-1 autocorrelation ρ (jitter that drifts
        over a few frames, as a per-frame detector's does on video).
     3. **Left/right swaps.** With probability ``swap_probability`` per frame the whole
-       frame's left and right joints trade places (:data:`FLIP_PERMUTATION`).
+       frame's left and right joints trade places (:data:`FLIP_PERMUTATION`). Beside
+       that, each left/right pair p of :data:`LR_PAIRS` (a knee with the other knee, …)
+       is swapped on its own, as a two-state Markov chain over the frames: swapped in a
+       share ``pair_swap_probability[p]`` of the frames (its stationary law) and staying
+       swapped from one frame to the next with probability ``pair_swap_persistence[p]``
+       (it enters the swapped state with π(1 − a)/(1 − π)). A learned detector that
+       cannot tell a diver's back from its front labels each limb's pair this way, for
+       runs of frames.
+       **Collapsed pairs**, the same kind of chain (``pair_collapse_probability``,
+       ``pair_collapse_persistence``): both joints of the pair land on the same limb —
+       on one joint's true position (chosen with even odds when the collapse starts, kept
+       while it lasts), each with its own jitter. A heatmap detector does this when both
+       the left and the right heatmap peak on the more salient limb (measured on the
+       stage-3 detector in follow episodes, the diver seen from behind: ankles collapsed
+       in 92 % of the frames, knees 75 %, wrists 61 %, elbows 50 %). A collapsed pair
+       overrides its swap.
     4. **Gross outliers.** With probability ``outlier_probability`` per joint and frame the
        joint lands uniformly in a disc of radius ``outlier_radius_limbs`` · L_t around its
        true position.
@@ -84,6 +107,10 @@ class DetectorNoiseModel:
     dropout_probability: float = 0.01
     occluded_sigma_factor: float = 2.0
     occluded_dropout_probability: float = 0.25
+    pair_swap_probability: tuple[float, ...] = (0.0,) * _NUM_PAIRS
+    pair_swap_persistence: tuple[float, ...] = (0.0,) * _NUM_PAIRS
+    pair_collapse_probability: tuple[float, ...] = (0.0,) * _NUM_PAIRS
+    pair_collapse_persistence: tuple[float, ...] = (0.0,) * _NUM_PAIRS
 
     def __post_init__(self) -> None:
         for name in ("sigma0_px", "sigma_limb_fraction", "outlier_radius_limbs", "occluded_sigma_factor"):
@@ -99,6 +126,18 @@ class DetectorNoiseModel:
         f = self.joint_sigma_factors
         if len(f) != NUM_JOINTS or not all(math.isfinite(x) and x >= 0.0 for x in f):
             raise ValueError(f"DetectorNoiseModel.joint_sigma_factors must be {NUM_JOINTS} values >= 0, got {f!r}")
+        for chain in _PAIR_CHAINS:
+            for kind in ("probability", "persistence"):
+                values = getattr(self, f"{chain}_{kind}")
+                if len(values) != _NUM_PAIRS or not all(math.isfinite(x) and 0.0 <= x < 1.0 for x in values):
+                    raise ValueError(f"DetectorNoiseModel.{chain}_{kind} must be {_NUM_PAIRS} values in [0, 1), "
+                                     f"got {values!r}")  # fmt: skip
+            shares, stays = getattr(self, f"{chain}_probability"), getattr(self, f"{chain}_persistence")
+            for p, (share, stay) in enumerate(zip(shares, stays, strict=True)):
+                if share * (1.0 - stay) > (1.0 - share) + 1e-12:
+                    raise ValueError(f"DetectorNoiseModel.{chain}: pair {p} (joints {LR_PAIRS[p]}) cannot be in that "
+                                     f"state in a share {share:g} of the frames staying with probability {stay:g} "
+                                     f"(needs share·(1 − stay) <= 1 − share)")  # fmt: skip
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path, source: dict[str, Any] | None = None) -> None:
@@ -128,10 +167,10 @@ class DetectorNoiseModel:
         kwargs: dict[str, Any] = {}
         for name in names:
             value = values[name]
-            if name == "joint_sigma_factors":
+            if name in _TUPLE_FIELDS:
                 if not isinstance(value, list) or not all(_is_number(v) for v in value):
-                    raise ValueError(f"detector noise model {where!r}: joint_sigma_factors must be a list of "
-                                     f"{NUM_JOINTS} numbers, got {value!r}")  # fmt: skip
+                    raise ValueError(f"detector noise model {where!r}: {name} must be a list of "
+                                     f"{_TUPLE_FIELDS[name]} numbers, got {value!r}")  # fmt: skip
                 kwargs[name] = tuple(float(v) for v in value)
             elif not _is_number(value):
                 raise ValueError(f"detector noise model {where!r}: {name} must be a number, got {value!r}")
@@ -193,7 +232,32 @@ class DetectorNoiseModel:
         drive = innovation * sigma[..., None] * xi
         drive[0] = sigma[0, :, None] * xi[0]  # start in the stationary distribution
         error = lfilter([1.0], [1.0, -rho], drive, axis=0)  # e_t = ρ·e_{t−1} + drive_t
-        return self._corrupt(k, k + error, rng, image_size, occ)
+        states = None
+        if self.corrupts_pairs:
+            states = np.empty((T, 3, _NUM_PAIRS), dtype=bool)
+            state = None
+            for t in range(T):
+                state = states[t] = self._pair_step(state, rng)
+        return self._corrupt(k, k + error, rng, image_size, occ, states)
+
+    @property
+    def corrupts_pairs(self) -> bool:
+        """Whether any left/right pair swaps or collapses on its own (step 3's chains; none: no draws for them)."""
+        return any(p > 0.0 for chain in _PAIR_CHAINS for p in getattr(self, f"{chain}_probability"))
+
+    def _pair_step(self, previous: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
+        """(3, 6) bool: each pair's [swapped, collapsed, collapsed onto its second joint] this frame.
+
+        From the last frame's states (None: the stationary law).
+        """
+        swapped, collapsed = (
+            _chain_step(getattr(self, f"{chain}_probability"), getattr(self, f"{chain}_persistence"),
+                        None if previous is None else previous[i], rng)
+            for i, chain in enumerate(_PAIR_CHAINS)
+        )  # fmt: skip
+        draw = rng.random(_NUM_PAIRS) < 0.5
+        onto_second = draw if previous is None else np.where(previous[1], previous[2], draw)
+        return np.stack([swapped, collapsed, onto_second])
 
     def _corrupt(
         self,
@@ -202,11 +266,24 @@ class DetectorNoiseModel:
         rng: np.random.Generator,
         image_size: tuple[int, int] | None,
         occluded: np.ndarray | None,
+        pair_states: np.ndarray | None = None,
     ) -> FloatArray:
-        """Steps 3–6 (swaps, outliers, missing joints) on ``out`` = true 2D ``k`` + jitter, (T, 16, 2)."""
+        """Steps 3–6 (swaps, outliers, missing joints) on ``out`` = true 2D ``k`` + jitter, (T, 16, 2).
+
+        ``pair_states``: (T, 3, 6) the pairs' chains of step 3 (:meth:`_pair_step`; None: none).
+        """
         T = k.shape[0]
+        jitter = out - k
         swap = rng.random(T) < self.swap_probability
         out[swap] = out[swap][:, list(FLIP_PERMUTATION)]
+        if pair_states is not None:
+            for p, (a, b) in enumerate(LR_PAIRS):
+                rows = pair_states[:, 0, p]
+                out[rows, a], out[rows, b] = out[rows, b].copy(), out[rows, a].copy()
+                collapsed, onto_b = pair_states[:, 1, p], pair_states[:, 2, p]
+                target = np.where(onto_b[:, None], k[:, b], k[:, a])
+                out[collapsed, a] = target[collapsed] + jitter[collapsed, a]
+                out[collapsed, b] = target[collapsed] + jitter[collapsed, b]
 
         size = self.apparent_size_px(k)
         outlier = rng.random((T, NUM_JOINTS)) < self.outlier_probability
@@ -245,9 +322,11 @@ class DetectorNoiseStream:
         self.model = model
         self.rng = rng
         self._error: FloatArray | None = None
+        self._pairs: np.ndarray | None = None
 
     def reset(self) -> None:
         self._error = None
+        self._pairs = None
 
     def __call__(
         self,
@@ -274,7 +353,26 @@ class DetectorNoiseStream:
             rho = self.model.ar_coefficient
             error = rho * self._error + math.sqrt(1.0 - rho * rho) * sigma * xi
         self._error = error
-        return self.model._corrupt(k, k + error[None], self.rng, image_size, None if occ is None else occ[None])[0]
+        states = None
+        if self.model.corrupts_pairs:
+            self._pairs = self.model._pair_step(self._pairs, self.rng)
+            states = self._pairs[None]
+        return self.model._corrupt(k, k + error[None], self.rng, image_size, None if occ is None else occ[None],
+                                   states)[0]  # fmt: skip
+
+
+def _chain_step(
+    share: tuple[float, ...], stay: tuple[float, ...], previous: np.ndarray | None, rng: np.random.Generator
+) -> np.ndarray:
+    """(6,) bool: a two-state Markov chain per pair, one frame on (None: drawn from its stationary law).
+
+    In the state a share ``share`` of the frames; staying with probability ``stay``, so
+    entering it with share·(1 − stay)/(1 − share).
+    """
+    p, a = np.asarray(share), np.asarray(stay)
+    if previous is None:
+        return rng.random(_NUM_PAIRS) < p
+    return rng.random(_NUM_PAIRS) < np.where(previous, a, p * (1.0 - a) / (1.0 - p))
 
 
 def _is_number(value: Any) -> bool:

@@ -13,13 +13,23 @@ fit reproduces what it was fitted to.
 
 The fit, in the order the parameters depend on each other (steps of the model's docstring):
 
-1. **L/R swaps** (step 3): a frame is *decidable* when its left and right joints lie
-   apart (median distance between the paired true joints ≥ :data:`SWAP_MIN_SEPARATION`
-   × the apparent size L_t); a decidable frame is *swapped* when the detections are
-   much closer to the L/R-flipped truth (median distance below :data:`SWAP_RATIO` × the
-   unflipped one). ``swap_probability`` = swapped / decidable (a swap in an undecidable
-   frame costs nothing and cannot be seen). Swapped frames are flipped back before the
-   jitter is measured, so they keep their jitter and the AR pairs.
+1. **L/R swaps** (step 3), per left/right pair p of
+   :data:`~diverfollow.perception.detector_noise.LR_PAIRS`: a frame is *decidable* for
+   the pair when both joints are in the image and found and lie apart (the true joints'
+   distance ≥ :data:`SWAP_MIN_SEPARATION` × the apparent size L_t). A detection is *on* a
+   true joint of its pair when it is within :data:`SWAP_RATIO` of its distance to the
+   other; the pair is *swapped* when each detection is on the other joint's truth.
+   ``pair_swap_probability[p]`` = swapped / decidable (not collapsed: the model's collapse
+   overrides its swap), ``pair_swap_persistence[p]`` = the share of swapped decidable frames whose
+   successor in the track (decidable too) is swapped, raised where needed to the least
+   the chain allows (π·(1 − a) ≤ 1 − π). A swap in an undecidable frame costs nothing and
+   cannot be seen. The whole-frame ``swap_probability`` is 0: a frame's swaps are its
+   pairs' (a whole-frame swap shows as every pair swapped at once). A decidable pair is
+   *collapsed* when both detections are on the same joint's truth (both found on one
+   limb): ``pair_collapse_probability`` and ``pair_collapse_persistence`` are fitted as
+   the swaps' are. Swapped pairs are crossed back, and the joint of a collapsed pair that
+   sits on the other's truth moved back by that offset, before the jitter is measured, so
+   they keep their jitter and AR pairs.
 2. **Jitter scale** (step 1) on the visible joints (in the image, not occluded): the
    per-axis error e follows N(0, σ²) with σ_tj = (σ₀ + f·L_t)·c_j, so E|e| = σ·√(2/π);
    σ₀ and f are the non-negative least-squares line through |e|·√(π/2)/c_j against L_t,
@@ -67,8 +77,8 @@ from numpy.typing import NDArray
 from scipy.optimize import lsq_linear
 
 from diverfollow.geometry import FloatArray
-from diverfollow.perception.detector_noise import DetectorNoiseModel
-from diverfollow.skeleton import FLIP_PERMUTATION, NUM_JOINTS
+from diverfollow.perception.detector_noise import LR_PAIRS, DetectorNoiseModel
+from diverfollow.skeleton import NUM_JOINTS
 
 __all__ = [
     "MIN_DETECTED_FRAMES",
@@ -85,11 +95,12 @@ __all__ = [
     "simulate_detections",
 ]
 
-#: A decidable frame is swapped when its detections' median distance to the L/R-flipped
-#: truth is below this share of their median distance to the truth.
+#: A detection is on a true joint of its pair when its distance to it is below this share
+#: of its distance to the pair's other true joint (a pair is swapped, collapsed or right by
+#: where its two detections are on).
 SWAP_RATIO = 0.5
-#: A frame's swap is decidable when its paired left and right true joints lie at least this
-#: many apparent sizes L_t apart (median over the pairs): closer, a swap is within the jitter.
+#: A pair's swap is decidable in a frame when its two true joints lie at least this many
+#: apparent sizes L_t apart: closer, a swap is within the jitter.
 SWAP_MIN_SEPARATION = 0.3
 #: An error beyond this many σ of the jitter is a gross outlier.
 OUTLIER_SIGMAS = 4.0
@@ -102,8 +113,8 @@ MIN_VISIBLE_DETECTIONS = 20
 #: Rounds of the alternating jitter fit and outlier rejection (it settles in two or three).
 FIT_ROUNDS = 6
 
-_PAIRED = np.array([j for j in range(NUM_JOINTS) if FLIP_PERMUTATION[j] != j])
-_FLIP = np.array(FLIP_PERMUTATION)
+_PAIR_A = np.array([a for a, _ in LR_PAIRS])
+_PAIR_B = np.array([b for _, b in LR_PAIRS])
 _SQRT_HALF_PI = math.sqrt(math.pi / 2.0)
 
 
@@ -178,10 +189,11 @@ class DetectorErrorFrames:
 class DetectorNoiseFit(NamedTuple):
     """The fitted model and what it was fitted on (counts of frames and joint detections).
 
-    ``counts``: ``frames`` (rows), ``detected_frames`` (the detector ran), ``decidable_frames``
-    and ``swapped_frames`` (step 1), ``visible_detections`` and ``occluded_detections``
-    (joints found), ``outliers`` (flagged, both kinds), ``ar_pairs`` (joint-axis lag-1
-    pairs). ``proportional``: the size spread was too small and σ₀ was fixed at 0.
+    ``counts``: ``frames`` (rows), ``detected_frames`` (the detector ran),
+    ``decidable_pairs`` and ``swapped_pairs`` (step 1: frame-and-pair cases, summed over
+    the 6 pairs), ``visible_detections`` and ``occluded_detections`` (joints found),
+    ``outliers`` (flagged, both kinds), ``ar_pairs`` (joint-axis lag-1 pairs).
+    ``proportional``: the size spread was too small and σ₀ was fixed at 0.
     """
 
     model: DetectorNoiseModel
@@ -224,18 +236,53 @@ def _median_distance(a: FloatArray, b: FloatArray) -> FloatArray:
     return out
 
 
-def _swaps(frames: DetectorErrorFrames, size: FloatArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """(decidable, swapped) per frame (module docstring, step 1)."""
-    k, d = frames.true_px[:, _PAIRED], frames.detected_px[:, _PAIRED]
-    flipped_truth = frames.true_px[:, _FLIP[_PAIRED]]
+class _PairStates(NamedTuple):
+    """Step 1's per frame and left/right pair flags, each (N, 6)."""
+
+    decidable: NDArray[np.bool_]  # both joints in the image, found, and apart
+    swapped: NDArray[np.bool_]  # each detection on the other joint's truth
+    crossed: NDArray[np.bool_]  # swapped, or the one found joint on the other's truth: crossed back
+    collapsed: NDArray[np.bool_]  # both detections on one joint's truth
+    onto_second: NDArray[np.bool_]  # collapsed onto the pair's second joint
+
+
+def _pair_states(frames: DetectorErrorFrames, size: FloatArray) -> _PairStates:
+    """Step 1's flags (module docstring). A detection is *on* a true joint when it lies within
+    :data:`SWAP_RATIO` of its distance to the pair's other true joint."""
+    a, b = _PAIR_A, _PAIR_B
+    k, d = frames.true_px, frames.detected_px
     with np.errstate(invalid="ignore"):
-        separation = _median_distance(k, flipped_truth)
-        direct = _median_distance(d, k)
-        flipped = _median_distance(d, flipped_truth)
-        usable = np.isfinite(d).all(axis=-1) & np.isfinite(k).all(axis=-1) & np.isfinite(flipped_truth).all(axis=-1)
-        decidable = frames.detector_ran & (usable.sum(axis=1) >= 4) & (separation >= SWAP_MIN_SEPARATION * size)
-        swapped = decidable & (flipped < SWAP_RATIO * direct)
-    return decidable, swapped
+        separation = np.linalg.norm(k[:, a] - k[:, b], axis=-1)
+        apart = frames.detector_ran[:, None] & frames.in_image[:, a] & frames.in_image[:, b] & (
+            separation >= SWAP_MIN_SEPARATION * size[:, None])  # fmt: skip
+        a_to_a, a_to_b = np.linalg.norm(d[:, a] - k[:, a], axis=-1), np.linalg.norm(d[:, a] - k[:, b], axis=-1)
+        b_to_a, b_to_b = np.linalg.norm(d[:, b] - k[:, a], axis=-1), np.linalg.norm(d[:, b] - k[:, b], axis=-1)
+        a_on_a, a_on_b = a_to_a < SWAP_RATIO * a_to_b, a_to_b < SWAP_RATIO * a_to_a
+        b_on_a, b_on_b = b_to_a < SWAP_RATIO * b_to_b, b_to_b < SWAP_RATIO * b_to_a
+        found_a, found_b = np.isfinite(a_to_a), np.isfinite(b_to_b)
+    decidable = apart & found_a & found_b
+    swapped = decidable & a_on_b & b_on_a
+    single = apart & (found_a != found_b) & np.where(found_a, a_on_b, b_on_a)
+    onto_second = decidable & a_on_b & b_on_b
+    collapsed = onto_second | (decidable & a_on_a & b_on_a)
+    return _PairStates(decidable, swapped, swapped | single, collapsed, onto_second)
+
+
+def _chains(
+    decidable: NDArray[np.bool_], state: NDArray[np.bool_], track: NDArray[np.int64]
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Each pair's share of decidable frames in ``state`` and its persistence (module docstring, step 1)."""
+    shares, stays = [], []
+    consecutive = track[1:] == track[:-1]
+    for p in range(len(LR_PAIRS)):
+        share = float(state[:, p].sum() / max(int(decidable[:, p].sum()), 1))
+        share = min(share, 0.999)  # a pair always in the state: keep the chain proper
+        both = consecutive & decidable[1:, p] & decidable[:-1, p] & state[:-1, p]
+        stay = float(state[1:, p][both].mean()) if both.any() else 0.0
+        least = max(0.0, (2.0 * share - 1.0) / share) if share > 0 else 0.0  # π(1 − a) <= 1 − π
+        shares.append(share)
+        stays.append(float(np.clip(max(stay, least), 0.0, 0.999)))
+    return tuple(shares), tuple(stays)
 
 
 def _fit_line(abs_error: FloatArray, size: FloatArray, factor: FloatArray, proportional: bool) -> tuple[float, float]:
@@ -277,10 +324,21 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
         float(np.clip(1.0 - (1.0 - occluded_missing) / max(1.0 - dropout, 1e-12), 0.0, 1.0))
     )  # fmt: skip
 
-    # Step 1: swaps, then every swapped frame flipped back (detections, and which were found).
-    decidable, swapped = _swaps(frames, size)
+    # Step 1: swaps per pair, then every swapped pair crossed back (detections, and which were found).
+    pairs = _pair_states(frames, size)
+    decidable, swapped, crossed, collapsed, onto_second = pairs
+    # The model's collapse overrides its swap: a swap shows only where the pair is not collapsed.
+    pair_share, pair_stay = _chains(decidable & ~collapsed, swapped, frames.track)
+    collapse_share, collapse_stay = _chains(decidable, collapsed, frames.track)
     detected = frames.detected_px.copy()
-    detected[swapped] = detected[swapped][:, _FLIP]
+    k = frames.true_px
+    for p, (a, b) in enumerate(LR_PAIRS):
+        rows = crossed[:, p]
+        detected[rows, a], detected[rows, b] = frames.detected_px[rows, b], frames.detected_px[rows, a]
+        # A collapsed pair's joint that sits on the other's truth keeps its jitter, moved back to its own.
+        on_b, on_a = collapsed[:, p] & onto_second[:, p], collapsed[:, p] & ~onto_second[:, p]
+        detected[on_b, a] = frames.detected_px[on_b, a] - k[on_b, b] + k[on_b, a]
+        detected[on_a, b] = frames.detected_px[on_a, b] - k[on_a, a] + k[on_a, b]
     error = detected - frames.true_px
     found = np.isfinite(error).all(axis=-1) & in_image
     radius = np.linalg.norm(np.where(found[..., None], error, 0.0), axis=-1)
@@ -350,15 +408,18 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
 
     model = DetectorNoiseModel(
         sigma0_px=sigma0, sigma_limb_fraction=slope, joint_sigma_factors=tuple(float(f) for f in factors),
-        ar_coefficient=ar, swap_probability=float(swapped.sum() / max(int(decidable.sum()), 1)),
-        outlier_probability=outlier_probability, outlier_radius_limbs=outlier_radius, dropout_probability=dropout,
-        occluded_sigma_factor=occluded_factor, occluded_dropout_probability=occluded_dropout,
+        ar_coefficient=ar, swap_probability=0.0, outlier_probability=outlier_probability,
+        outlier_radius_limbs=outlier_radius, dropout_probability=dropout, occluded_sigma_factor=occluded_factor,
+        occluded_dropout_probability=occluded_dropout, pair_swap_probability=pair_share,
+        pair_swap_persistence=pair_stay, pair_collapse_probability=collapse_share,
+        pair_collapse_persistence=collapse_stay,
     )  # fmt: skip
     counts = {
         "frames": n,
         "detected_frames": int(ran.sum()),
-        "decidable_frames": int(decidable.sum()),
-        "swapped_frames": int(swapped.sum()),
+        "decidable_pairs": int(decidable.sum()),
+        "swapped_pairs": int(swapped.sum()),
+        "collapsed_pairs": int(collapsed.sum()),
         "visible_detections": int((visible & found).sum()),
         "occluded_detections": int((occluded & found).sum()),
         "outliers": int(flagged.sum()),

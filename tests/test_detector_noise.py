@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from diverfollow.perception.detector_noise import DetectorNoiseModel
+from diverfollow.perception.detector_noise import LR_PAIRS, DetectorNoiseModel
 from diverfollow.skeleton import FLIP_PERMUTATION, HEAD, HIP
 
 
@@ -114,3 +114,59 @@ def test_noise_model_validation() -> None:
         DetectorNoiseModel().apply(np.zeros((5, 17, 2)), np.random.default_rng(0))
     with pytest.raises(ValueError, match="occluded"):
         DetectorNoiseModel().apply(np.zeros((5, 16, 2)), np.random.default_rng(0), occluded=np.zeros((4, 16)))
+
+
+def _pair_swaps(out: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(T, 6) whether each left/right pair of the output is the truth's pair crossed."""
+    swapped = []
+    for a, b in LR_PAIRS:
+        direct = np.linalg.norm(out[:, a] - truth[:, a], axis=1) + np.linalg.norm(out[:, b] - truth[:, b], axis=1)
+        crossed = np.linalg.norm(out[:, a] - truth[:, b], axis=1) + np.linalg.norm(out[:, b] - truth[:, a], axis=1)
+        swapped.append(crossed < direct)
+    return np.stack(swapped, axis=1)
+
+
+@pytest.mark.parametrize("form", ["batch", "stream"])
+def test_pair_swaps_are_markov_chains_with_the_fitted_share_and_persistence(form: str) -> None:
+    share, stay = (0.1, 0.5, 0.65, 0.0, 0.38, 0.49), (0.2, 0.74, 0.74, 0.0, 0.8, 0.73)
+    model = dataclasses.replace(DetectorNoiseModel.noiseless(), pair_swap_probability=share, pair_swap_persistence=stay)
+    truth = _still_pose(20000)
+    rng = np.random.default_rng(5)
+    if form == "batch":
+        out = model.apply(truth, rng)
+    else:
+        stream = model.stream(rng)
+        out = np.stack([stream(frame) for frame in truth])
+    swapped = _pair_swaps(out, truth)
+    np.testing.assert_allclose(swapped.mean(axis=0), share, atol=0.03)
+    for p in range(len(LR_PAIRS)):
+        if share[p] > 0:
+            before, after = swapped[:-1, p], swapped[1:, p]
+            assert after[before].mean() == pytest.approx(stay[p], abs=0.03)
+    unswapped = ~swapped.any(axis=1)
+    np.testing.assert_array_equal(out[unswapped], truth[unswapped])  # a noiseless model moves nothing else
+
+
+def test_a_model_without_pair_swaps_draws_as_before() -> None:
+    """Zero pair shares draw nothing for the chains: the same Generator gives the same output as ever."""
+    truth = _still_pose(50)
+    plain = DetectorNoiseModel()
+    off = dataclasses.replace(plain, pair_swap_persistence=(0.5,) * 6)  # persistence alone swaps nothing
+    expected = plain.apply(truth, np.random.default_rng(1))
+    np.testing.assert_array_equal(off.apply(truth, np.random.default_rng(1)), expected)
+
+
+def test_collapsed_pairs_put_both_joints_on_one_limb() -> None:
+    share, stay = (0.0, 0.3, 0.6, 0.0, 0.2, 0.0), (0.0, 0.8, 0.85, 0.0, 0.5, 0.0)
+    model = dataclasses.replace(DetectorNoiseModel.noiseless(), pair_collapse_probability=share,
+                                pair_collapse_persistence=stay)  # fmt: skip
+    truth = _still_pose(20000)
+    out = model.apply(truth, np.random.default_rng(8))
+    for p, (a, b) in enumerate(LR_PAIRS):
+        collapsed = np.all(out[:, a] == out[:, b], axis=1)
+        assert collapsed.mean() == pytest.approx(share[p], abs=0.03)
+        if share[p] > 0:
+            assert collapsed[1:][collapsed[:-1]].mean() == pytest.approx(stay[p], abs=0.03)
+            on_b = np.all(out[collapsed, a] == truth[collapsed, b], axis=1)
+            assert on_b.mean() == pytest.approx(0.5, abs=0.1)  # either limb, even odds per collapse
+            assert np.all(on_b | np.all(out[collapsed, b] == truth[collapsed, a], axis=1))

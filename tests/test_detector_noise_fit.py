@@ -29,8 +29,10 @@ TEMPLATE = np.array([
 TRUTH = DetectorNoiseModel(
     sigma0_px=1.5, sigma_limb_fraction=0.03,
     joint_sigma_factors=(1.0, 0.8, 1.2, 1.6, 0.8, 1.2, 1.6, 0.9, 0.9, 1.1, 1.0, 1.3, 1.7, 1.0, 1.3, 1.7),
-    ar_coefficient=0.7, swap_probability=0.03, outlier_probability=0.02, outlier_radius_limbs=1.5,
+    ar_coefficient=0.7, swap_probability=0.0, outlier_probability=0.02, outlier_radius_limbs=1.5,
     dropout_probability=0.03, occluded_sigma_factor=2.0, occluded_dropout_probability=0.3,
+    pair_swap_probability=(0.06, 0.3, 0.3, 0.05, 0.2, 0.25), pair_swap_persistence=(0.3, 0.75, 0.75, 0.3, 0.8, 0.7),
+    pair_collapse_probability=(0.0, 0.2, 0.4, 0.0, 0.1, 0.3), pair_collapse_persistence=(0.0, 0.8, 0.85, 0.0, 0.6, 0.7),
 )  # fmt: skip
 
 
@@ -65,8 +67,13 @@ def test_fit_recovers_the_model_that_made_the_data() -> None:
     assert model.sigma_limb_fraction == pytest.approx(TRUTH.sigma_limb_fraction * scale, rel=0.06)
     np.testing.assert_allclose(model.sigma_px(frames.true_px[::250]), TRUTH.sigma_px(frames.true_px[::250]), rtol=0.06)
     assert model.ar_coefficient == pytest.approx(0.7, abs=0.03)
-    assert model.swap_probability == pytest.approx(0.03, abs=0.008)
-    assert model.outlier_probability == pytest.approx(0.02, abs=0.003)
+    assert model.swap_probability == 0.0  # the pairs carry the swaps
+    # 3 sigma; a swap shows only where its pair is not collapsed (the ankles: 60 % of the frames)
+    np.testing.assert_allclose(model.pair_swap_probability, TRUTH.pair_swap_probability, atol=0.05)
+    np.testing.assert_allclose(model.pair_swap_persistence, TRUTH.pair_swap_persistence, atol=0.08)
+    np.testing.assert_allclose(model.pair_collapse_probability, TRUTH.pair_collapse_probability, atol=0.04)
+    np.testing.assert_allclose(model.pair_collapse_persistence, TRUTH.pair_collapse_persistence, atol=0.08)
+    assert model.outlier_probability == pytest.approx(0.02, abs=0.005)  # pair errors it misses count as outliers
     assert model.outlier_radius_limbs == pytest.approx(1.5, rel=0.06)
     assert model.dropout_probability == pytest.approx(0.03, abs=0.004)
     assert model.occluded_sigma_factor == pytest.approx(2.0, rel=0.06)
@@ -110,13 +117,17 @@ def test_json_round_trip_and_validation(tmp_path: Path) -> None:
 
     good = payload["model"]
     cases = [
-        (write(good, format="other/1"), "expected format 'diverfollow.detector_noise_model/1', found 'other/1'"),
+        (write(good, format="other/1"), "expected format 'diverfollow.detector_noise_model/2', found 'other/1'"),
         (write({k: v for k, v in good.items() if k != "ar_coefficient"}), r"fields missing \['ar_coefficient'\]"),
         (write({**good, "jitter": 1.0}), r"unknown \['jitter'\]"),
         (write({**good, "swap_probability": 1.5}), "swap_probability must be a probability in \\[0, 1\\], got 1.5"),
         (write({**good, "sigma0_px": "2"}), "sigma0_px must be a number, got '2'"),
         (write({**good, "dropout_probability": True}), "dropout_probability must be a number, got True"),
         (write({**good, "joint_sigma_factors": [1.0] * 15}), "joint_sigma_factors must be 16 values"),
+        (write({**good, "pair_swap_probability": [0.1] * 5}), "pair_swap_probability must be 6 values in"),
+        (write({**good, "pair_swap_persistence": "high"}), "pair_swap_persistence must be a list of 6 numbers"),
+        (write({**good, "pair_swap_probability": [0.9] * 6, "pair_swap_persistence": [0.5] * 6}),
+         "pair_swap: pair 0 .* cannot be in that state in a share 0.9 of the frames staying with probability 0.5"),
         (write([1, 2]), "'model' must be an object"),
     ]
     for bad, message in cases:
