@@ -5,7 +5,11 @@ estimate within 1 s of the diver being fully in view again. Each episode of Foll
 (scripted follower, ``--scenario``, seeds from ``--seed``) runs this cycle until its time
 limit:
 
-1. **follow** for ``--settle-s`` seconds with the scripted follower on the mode's estimate;
+1. **follow** for ``--settle-s`` seconds with the scripted follower — on the true pose
+   (``--drive truth``, the default: every mode then sees the same manoeuvres, and a mode
+   that would lose the diver while following is still measured; the lost timeout is set
+   to its maximum, so losing the track does not end the episode) or on the mode's own
+   estimate (``--drive estimate``);
 2. **look away**: the vehicle yaws at full rate until the diver's true bearing is beyond
    100° (well outside the camera's ±40°), then holds its heading, until the diver has been
    out of view (``info["in_view"]`` false) for ``--away-s`` seconds — long enough that the
@@ -70,6 +74,8 @@ class ReacquisitionOptions:
     settle_s: float = option(6.0, "seconds of following before each look-away")
     away_s: float = option(3.0, "seconds the diver stays out of view in each look-away")
     timeout_s: float = option(5.0, "seconds after the diver is fully in view again before a cycle is a miss")
+    drive: str = option("truth", "what the follower acts on: the true pose (the same manoeuvres for every mode) or "
+                        "the mode's own estimate", choices=("truth", "estimate"))  # fmt: skip
     set: list[str] = option(None, "scenario override key=value (repeatable)", repeat=True)
     out: str = option("runs/reacquisition", "output folder")
     quiet: bool = option(False, "no per-episode lines")
@@ -99,15 +105,21 @@ def _fully_in_view(world: Any) -> bool:
 
 def run_cycles(env: gym.Env, policy: Any, seed: int, options: ReacquisitionOptions) -> list[dict[str, Any]]:
     """One episode of follow / look away / turn back / re-acquire cycles (module docstring); one record per cycle."""
+    from diverfollow.envs.perception_modes import OraclePerception
+
     observation, info = env.reset(seed=seed)
     policy.reset()
     world = env.unwrapped.world  # type: ignore[attr-defined]
+    truth = OraclePerception()
+    truth.reset(world, np.random.default_rng(0))
     period = 1.0 / world.scenario.camera.rate_hz
     phase, since, back_at = "follow", info["time_s"], 0.0
     cycle: dict[str, Any] = {}  # the latencies of the cycle being re-acquired
     cycles: list[dict[str, Any]] = []
     while True:
         if phase == "follow":
+            if options.drive == "truth":
+                observation = env.unwrapped.observation_for(truth.update(world, None))  # type: ignore[attr-defined]
             action = policy(observation)
         elif phase == "away":  # turn until the diver is well behind the camera's field of view, then hold
             turn = 1.0 if abs(info["bearing_rad"]) < _AWAY_BEARING_RAD else 0.0
@@ -166,6 +178,8 @@ def run(options: ReacquisitionOptions) -> dict[str, Any]:
     from diverfollow.policies.scripted import ScriptedFollower
 
     overrides = dict(parse_set_args(options.set))
+    if options.drive == "truth":
+        overrides.setdefault("follow.lost_timeout_s", "120")  # the mode's lost track must not end the episode
     results: dict[str, Any] = {}
     for mode in options.modes:
         cycles: list[dict[str, Any]] = []

@@ -315,6 +315,14 @@ class DiverEnv(gym.Env[np.ndarray, np.ndarray], Generic[TruthT]):
             self._estimate = self._estimate._replace(valid=False, age_s=self._estimate.age_s + self.world.dt)
         return self._estimate
 
+    def observation_for(self, estimate: DiverEstimate) -> np.ndarray:
+        """The observation a policy would get this step if the perception had given ``estimate``.
+
+        For harnesses that drive the vehicle on another estimate than the mode's (e.g. the
+        truth's, :mod:`diverfollow.reacquisition`) while the mode under test runs as ever.
+        """
+        return self._get_obs(estimate)
+
     def _get_obs(self, estimate: DiverEstimate) -> np.ndarray:
         v_body, w_body = self.world.auv_velocity_body()
         observation = build_observation(

@@ -34,6 +34,12 @@ def test_summary_counts_misses_and_latencies():
     assert summarise([])["valid"]["within_target"] is None
 
 
+def test_an_unknown_drive_is_refused_by_the_parser(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["--drive", "autopilot", "--out", str(tmp_path / "x")])
+    assert "invalid choice: 'autopilot'" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
