@@ -10,7 +10,11 @@ scenario key can be a factor, the ``faults.*`` keys included; keys and values ar
 before Ray starts, the task and each policy in a worker beside the first cells.
 
 The cells run as Ray tasks: on a local Ray started for the sweep by default (``--workers``
-at once, default the cores), or on an existing cluster with ``--address``. Each finished
+at once, default the cores), or on an existing cluster with ``--address``. A Ray kept
+running on this machine (``ray start --head``, then ``--address auto``) saves each sweep
+Ray's own start and stop, 3.4 s here: for many small sweeps it is the faster way (the
+8-cell benchmark sweep: 2 workers 1.65× faster than 1 on a kept Ray, 1.45–1.52× on a
+fresh one). Each finished
 cell is written to ``OUT/cells/<id>.json`` at once, so the sweep is resumable: a rerun of
 the same sweep into the same folder runs only the cells without a result, an interrupted
 one included; a cell that raises (or whose worker dies) is retried ``--retries`` times and
