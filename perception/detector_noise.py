@@ -75,9 +75,9 @@ class DetectorNoiseModel:
        ``pair_collapse_persistence``): both joints of the pair land on the same limb —
        on one joint's true position (chosen with even odds when the collapse starts, kept
        while it lasts), each with its own jitter. A heatmap detector does this when both
-       the left and the right heatmap peak on the more salient limb (measured on the
+       the left and the right heatmap peak on the more salient limb (fitted to the
        stage-3 detector in follow episodes, the diver seen from behind: ankles collapsed
-       in 92 % of the frames, knees 75 %, wrists 61 %, elbows 50 %). A collapsed pair
+       in 82 % of the frames, knees 62 %, wrists 59 %, elbows 45 %). A collapsed pair
        overrides its swap.
     4. **Gross outliers.** With probability ``outlier_probability`` per joint and frame the
        joint lands uniformly in a disc of radius ``outlier_radius_limbs`` · L_t around its
