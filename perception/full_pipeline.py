@@ -277,7 +277,9 @@ class FullPipeline:
         tracked = time.perf_counter()
         if found < MIN_DETECTED_JOINTS:
             keypoints = None
-        step = self.pipeline.push(keypoints, dt, camera_pose=camera_pose)
+        confidence = None if detection is None else np.clip(
+            np.nan_to_num(np.asarray(detection.confidence, dtype=np.float64)), 0.0, 1.0)  # a plug-in's scale too
+        step = self.pipeline.push(keypoints, dt, camera_pose=camera_pose, keypoint_confidence=confidence)
         localiser_ms = self._localiser.elapsed_ms
         stage_ms = {
             "tracker": 1e3 * ((boxed - started) + (tracked - detected)) - localiser_ms,

@@ -219,6 +219,7 @@ class PerceptionPipeline:
         camera_pose: tuple[FloatArray, FloatArray] | None = None,
         true_joints_3d: ArrayLike | None = None,
         true_bones_3d: ArrayLike | None = None,
+        keypoint_confidence: ArrayLike | None = None,
     ) -> PipelineStep:
         """Process one camera frame.
 
@@ -236,6 +237,9 @@ class PerceptionPipeline:
                 its bone directions kept (:func:`~diverfollow.perception.pose_solver.with_bone_lengths`;
                 ``shape_3d="true_scale"``: the scale correction made perfect); excludes
                 ``true_joints_3d``.
+            keypoint_confidence: (16,) the detector's per-joint confidence in [0, 1], which
+                weights each joint's 2D in the shape refinement (``shape_refinement="bones"``;
+                ignored otherwise); None: every found joint alike.
         """
         if true_joints_3d is not None and true_bones_3d is not None:
             raise ValueError("true_joints_3d and true_bones_3d exclude each other (pass at most one)")
@@ -274,7 +278,8 @@ class PerceptionPipeline:
             correct_scale=self.scale_correction == "limbs",
         )  # fmt: skip
         if self.shape_refinement == "bones" and true_joints_3d is None and true_bones_3d is None:
-            solution = self._refined(solution, np.asarray(lifted[:, 0:3], np.float64), detected, points_px)
+            solution = self._refined(solution, np.asarray(lifted[:, 0:3], np.float64), detected, points_px,
+                                     keypoint_confidence)  # fmt: skip
         solved_at = time.perf_counter()
         measurement = None
         if solution.pnp.valid:
@@ -292,7 +297,8 @@ class PerceptionPipeline:
         return PipelineStep(filtered, solution, lifted, _stage_ms(started, lifted_at, solved_at, time.perf_counter()))
 
     def _refined(
-        self, solution: DiverPoseSolution, lifted_3d: FloatArray, detected: FloatArray, points_px: FloatArray
+        self, solution: DiverPoseSolution, lifted_3d: FloatArray, detected: FloatArray, points_px: FloatArray,
+        confidence: ArrayLike | None = None,
     ) -> DiverPoseSolution:
         """``solution`` with its shape fitted to the bone lengths and the detected 2D, PnP run again on it.
 
@@ -307,7 +313,8 @@ class PerceptionPipeline:
                              "pipeline or to reset()")  # fmt: skip
         pnp = solution.pnp
         placed = solution.joints_body @ pnp.rotation.T + pnp.translation
-        fitted = refine_shape(placed, detected, self.bone_lengths_m, lifted_3d, self.intrinsics)
+        fitted = refine_shape(placed, detected, self.bone_lengths_m, lifted_3d, self.intrinsics,
+                              confidence=confidence)  # fmt: skip
         if not fitted.valid:
             return solution
         joints = fitted.joints_camera

@@ -121,6 +121,7 @@ def refine_shape(
     lifted_root_relative: ArrayLike,
     camera: PinholeCamera,
     config: RefinementConfig | None = None,
+    confidence: ArrayLike | None = None,
 ) -> RefinedShape:
     """Fit the diver's joints to the detections, its bone lengths and the lifter's shape (module docstring).
 
@@ -132,10 +133,14 @@ def refine_shape(
             the bones' directions are used).
         camera: the pinhole camera of the detections.
         config: residual weights and limits (default :class:`RefinementConfig`).
+        confidence: (16,) the detector's per-joint confidence in [0, 1]: joint j's 2D
+            residual is weighted by √c_j (its σ divided by it), so a doubtful joint pulls
+            less and a zero-confidence one not at all; None: every found joint alike.
 
     Raises:
         ValueError: an argument of the wrong shape, a non-finite start, shape or bone
-            length, a bone length that is not positive, or fewer than 3 detected joints.
+            length, a bone length that is not positive, a confidence outside [0, 1], or
+            fewer than 3 detected joints.
     """
     config = config or RefinementConfig()
     start = _check("initial_camera", initial_camera, (NUM_JOINTS, 3))
@@ -152,8 +157,14 @@ def refine_shape(
     has_direction = lifted_norm > 1e-9
     direction_prior = np.where(has_direction[:, None], lifted_bones / np.maximum(lifted_norm, 1e-9)[:, None], 0.0)
     fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
+    weight = np.ones(NUM_JOINTS)
+    if confidence is not None:
+        weight = _check("confidence", confidence, (NUM_JOINTS,))
+        if np.any((weight < 0.0) | (weight > 1.0)):
+            raise ValueError(f"confidence must lie in [0, 1], got {weight.tolist()}")
     seen = np.flatnonzero(found)
     u = detected[seen]
+    root_weight = np.repeat(np.sqrt(weight[seen]), 2)  # per residual row (x, y of each seen joint)
     s_px, s_bone, s_dir = config.pixel_sigma_px, config.bone_sigma_m, config.direction_sigma
     n_px = 2 * len(seen)
     n_res = n_px + 4 * NUM_BONES
@@ -168,7 +179,7 @@ def refine_shape(
         P = X[seen]
         z = np.maximum(P[:, 2], 1e-6)
         pixel = np.stack([fx * P[:, 0] / z + cx, fy * P[:, 1] / z + cy], axis=1) - u
-        return np.concatenate([pixel.ravel() / s_px, (norm - lengths) / s_bone,
+        return np.concatenate([root_weight * pixel.ravel() / s_px, (norm - lengths) / s_bone,
                                ((bones / norm[:, None] - direction_prior) * has_direction[:, None]).ravel() / s_dir])
 
     def jacobian(x: FloatArray) -> FloatArray:
@@ -182,6 +193,7 @@ def refine_shape(
         J[rows, cols + 2] = -fx * P[:, 0] / (z * z * s_px)
         J[rows + 1, cols + 1] = fy / (z * s_px)
         J[rows + 1, cols + 2] = -fy * P[:, 1] / (z * z * s_px)
+        J[:n_px] *= root_weight[:, None]
         d = bones / norm[:, None]
         bone_rows = n_px + np.arange(NUM_BONES)
         for axis in range(3):

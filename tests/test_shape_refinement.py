@@ -77,6 +77,30 @@ def test_refinement_keeps_an_exact_shape_exact():
     np.testing.assert_allclose(fitted.joints_camera, truth, atol=1e-6)
 
 
+def test_a_zero_confidence_joint_counts_as_missing_and_a_doubtful_one_pulls_less():
+    truth, pixels = scene(4, 4.0)
+    lifted = flattened(truth, 0.7) - truth[0]
+    start = lifted + truth[0]
+    bad = pixels.copy()
+    bad[12] += [80.0, -60.0]  # a wrist found far from where it is
+    confidence = np.ones(16)
+    confidence[12] = 0.0
+    ignored = refine_shape(start, bad, bone_lengths(truth), lifted, CAMERA, confidence=confidence)
+    missing = pixels.copy()
+    missing[12] = np.nan
+    np.testing.assert_allclose(ignored.joints_camera, refine_shape(start, missing, bone_lengths(truth), lifted,
+                                                                   CAMERA).joints_camera, atol=1e-6)  # fmt: skip
+    confidence[12] = 0.2
+    doubtful = refine_shape(start, bad, bone_lengths(truth), lifted, CAMERA, confidence=confidence)
+    trusted = refine_shape(start, bad, bone_lengths(truth), lifted, CAMERA)
+    pull = [np.linalg.norm(f.joints_camera[12] - ignored.joints_camera[12]) for f in (doubtful, trusted)]
+    assert 0.0 < pull[0] < pull[1]
+    with pytest.raises(ValueError, match=r"confidence must lie in \[0, 1\]"):
+        refine_shape(start, pixels, bone_lengths(truth), lifted, CAMERA, confidence=np.full(16, 1.5))
+    with pytest.raises(ValueError, match="confidence must have shape"):
+        refine_shape(start, pixels, bone_lengths(truth), lifted, CAMERA, confidence=np.ones(15))
+
+
 def test_refinement_flags_a_fit_that_misses_the_bones():
     truth, pixels = scene(5, 5.0)
     strict = RefinementConfig(max_evaluations=1, max_bone_error_m=1e-6)
