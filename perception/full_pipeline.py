@@ -43,7 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from diverfollow.camera import CameraIntrinsics
 from diverfollow.geometry import FloatArray
-from diverfollow.perception.crop_tracker import CropTracker, CropTrackerConfig, FrameLocaliser
+from diverfollow.perception.crop_tracker import BoxSource, CropTracker, CropTrackerConfig, FrameLocaliser
 from diverfollow.perception.kalman import FilterConfig
 from diverfollow.perception.keypoint_detector import (
     KeypointDetection,
@@ -61,6 +61,7 @@ from diverfollow.perception.pipeline import (
 
 __all__ = [
     "DETECTION_RESIDUAL",
+    "FEATURELESS_RANGE",
     "DETECTOR_BACKENDS",
     "SCALE_RANGE",
     "STAGES",
@@ -80,6 +81,11 @@ DETECTOR_BACKENDS: tuple[str, ...] = ("torch", "onnx")
 #: diagonal (median over joints; PerceptionPipeline's ``max_detection_residual``): a
 #: lifter misled by a partial view or stale joints gives no measurement, not a wrong one.
 DETECTION_RESIDUAL = 0.1
+#: A frame whose intensities all lie within this many levels of each other (a dark or saturated
+#: blackout, a lens cap) shows no diver: neither the localiser nor the detector runs on it. A
+#: learned detector still puts joints over its threshold on such a uniform crop (the stage-4
+#: one: 8 of 16, as many as a detection needs), and nothing it could find there is a diver.
+FEATURELESS_RANGE = 2
 #: The scale correction s a fresh pose may need (PerceptionPipeline's ``scale_range``): the
 #: lifter learnt metric divers, so a skeleton it made 25 % too small or large is not trusted.
 SCALE_RANGE = (0.8, 1.25)
@@ -261,9 +267,10 @@ class FullPipeline:
                              f"got {frame.shape} {frame.dtype}")  # fmt: skip
         self._localiser.elapsed_ms = 0.0
         started = time.perf_counter()
-        box = self.tracker.box_for(frame)
+        featureless = int(frame.max()) - int(frame.min()) <= FEATURELESS_RANGE
+        box = None if featureless else self.tracker.box_for(frame)
         boxed = time.perf_counter()
-        source = self.tracker.source.value
+        source = BoxSource.NONE.value if featureless else self.tracker.source.value
         detection: KeypointDetection | None = None
         keypoints: FloatArray | None = None
         found = 0

@@ -324,8 +324,8 @@ def test_full_mode_is_given_the_dark_frame_and_detects_no_diver_in_it():
         if info["faults"]["blackout"]:
             assert info["camera_frame"] and not info["estimate_valid"]
             assert frame.min() == frame.max() and int(frame[0, 0, 0]) in (0, 255)
-            # The shipped detector puts 4 joints over its threshold on a uniform crop, fewer than a detection needs.
-            assert info["perception"]["joints_found"] < MIN_DETECTED_JOINTS
+            # A uniform frame runs neither the localiser nor the detector (FEATURELESS_RANGE): no joint, no box.
+            assert info["perception"]["joints_found"] == 0 < MIN_DETECTED_JOINTS
             dark_frames += 1
         else:
             assert frame.min() < frame.max()  # a rendered frame

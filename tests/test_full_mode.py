@@ -190,8 +190,13 @@ def test_no_box_means_no_detection_and_outside_joints_are_missing(tmp_path: Path
         step = empty.push(black, 0.1)
         assert step.box_px is None and step.detection is None and step.pipeline.solution is None
         assert not step.pipeline.filtered.valid and step.tracker_state in ("acquiring", "lost")
+    # A uniform frame (a blackout) runs neither the localiser nor the detector, whatever they would say.
+    blind = FullPipeline(MustNotRun(), Everywhere(), pipeline)
+    step = blind.push(black, 0.1)
+    assert step.box_px is None and step.box_source == "none" and step.joints_found == 0
+    textured = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
     outside = FullPipeline(HalfOutside(), Everywhere(), pipeline)
-    step = outside.push(black, 0.1)
+    step = outside.push(textured, 0.1)
     assert step.joints_found == 6 and step.pipeline.solution is None and not step.pipeline.filtered.valid
     with pytest.raises(ValueError, match=r"frame_rgb must be a \(120, 160, 3\) uint8 RGB image .* got \(120, 160\)"):
         outside.push(black[..., 0], 0.1)
