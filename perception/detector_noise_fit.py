@@ -227,15 +227,6 @@ def _apparent_size(true_px: FloatArray) -> FloatArray:
     return DetectorNoiseModel.noiseless().apparent_size_px(true_px)
 
 
-def _median_distance(a: FloatArray, b: FloatArray) -> FloatArray:
-    """(N,) median over joints of ‖a − b‖ (NaN joints ignored; NaN if none)."""
-    d = np.linalg.norm(a - b, axis=-1)
-    out = np.full(len(d), np.nan)
-    some = np.isfinite(d).any(axis=1)
-    out[some] = np.nanmedian(d[some], axis=1)
-    return out
-
-
 class _PairStates(NamedTuple):
     """Step 1's per frame and left/right pair flags, each (N, 6)."""
 
@@ -325,8 +316,7 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
     )  # fmt: skip
 
     # Step 1: swaps per pair, then every swapped pair crossed back (detections, and which were found).
-    pairs = _pair_states(frames, size)
-    decidable, swapped, crossed, collapsed, onto_second = pairs
+    decidable, swapped, crossed, collapsed, onto_second = _pair_states(frames, size)
     # The model's collapse overrides its swap: a swap shows only where the pair is not collapsed.
     pair_share, pair_stay = _chains(decidable & ~collapsed, swapped, frames.track)
     collapse_share, collapse_stay = _chains(decidable, collapsed, frames.track)

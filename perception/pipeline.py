@@ -121,7 +121,7 @@ class PerceptionPipeline:
         if shape_refinement not in SHAPE_REFINEMENTS:
             raise ValueError(f"shape_refinement must be one of {SHAPE_REFINEMENTS}, got {shape_refinement!r}")
         self.shape_refinement = shape_refinement
-        self.bone_lengths_m = None if bone_lengths_m is None else self._check_bones(bone_lengths_m)
+        self.bone_lengths_m = None if bone_lengths_m is None else _bone_lengths(bone_lengths_m)
         if scale_range is not None and not (0.0 < scale_range[0] <= 1.0 <= scale_range[1]):
             raise ValueError(f"scale_range must be (low, high) with 0 < low <= 1 <= high, or None, got {scale_range!r}")
         self.scale_range = scale_range
@@ -142,7 +142,7 @@ class PerceptionPipeline:
         self.intrinsics = intrinsics
         self.solver = solver if solver is not None else PoseSolver(intrinsics)
         self.filter = DiverPoseFilter(filter_config)
-        self.limb_lengths_m = self._check_limbs(limb_lengths_m)
+        self.limb_lengths_m = _limb_lengths(limb_lengths_m)
         self._last_seen = np.full((NUM_JOINTS, 2), np.nan)
         self._previous: PnPResult | None = None
         self._misses = 0
@@ -176,30 +176,15 @@ class PerceptionPipeline:
             shape_refinement=shape_refinement, bone_lengths_m=bone_lengths_m,
         )  # fmt: skip
 
-    @staticmethod
-    def _check_bones(bone_lengths_m: ArrayLike) -> FloatArray:
-        bones = np.asarray(bone_lengths_m, dtype=np.float64)
-        if bones.shape != (NUM_BONES,) or not np.all(np.isfinite(bones)) or np.any(bones <= 0):
-            raise ValueError(f"bone_lengths_m must be {NUM_BONES} positive lengths (m, skeleton.bone_lengths order), "
-                             f"got {bone_lengths_m!r}")  # fmt: skip
-        return bones
-
-    @staticmethod
-    def _check_limbs(limb_lengths_m: ArrayLike) -> FloatArray:
-        limbs = np.asarray(limb_lengths_m, dtype=np.float64)
-        if limbs.shape != (len(LIMBS),) or not np.all(np.isfinite(limbs)) or np.any(limbs <= 0):
-            raise ValueError(f"limb_lengths_m must be {len(LIMBS)} positive lengths (m), got {limb_lengths_m!r}")
-        return limbs
-
     def reset(
         self, limb_lengths_m: ArrayLike | None = None, filter_config: FilterConfig | None = None,
         bone_lengths_m: ArrayLike | None = None,
     ) -> None:  # fmt: skip
         """Start a new track (optionally for a diver with other limb or bone lengths, or other filter parameters)."""
         if limb_lengths_m is not None:
-            self.limb_lengths_m = self._check_limbs(limb_lengths_m)
+            self.limb_lengths_m = _limb_lengths(limb_lengths_m)
         if bone_lengths_m is not None:
-            self.bone_lengths_m = self._check_bones(bone_lengths_m)
+            self.bone_lengths_m = _bone_lengths(bone_lengths_m)
         if filter_config is not None:
             self.filter = DiverPoseFilter(filter_config)
         self._new_track()
@@ -377,6 +362,22 @@ class PerceptionPipeline:
         if int(np.count_nonzero(np.all(np.isfinite(points), axis=1))) < MIN_DETECTED_JOINTS:
             return None
         return points
+
+
+def _lengths(values: ArrayLike, name: str, count: int, unit: str) -> FloatArray:
+    """``values`` as ``count`` positive finite lengths, or ValueError naming ``name``."""
+    lengths = np.asarray(values, dtype=np.float64)
+    if lengths.shape != (count,) or not np.all(np.isfinite(lengths)) or np.any(lengths <= 0):
+        raise ValueError(f"{name} must be {count} positive lengths ({unit}), got {values!r}")
+    return lengths
+
+
+def _limb_lengths(values: ArrayLike) -> FloatArray:
+    return _lengths(values, "limb_lengths_m", len(LIMBS), "m")
+
+
+def _bone_lengths(values: ArrayLike) -> FloatArray:
+    return _lengths(values, "bone_lengths_m", NUM_BONES, "m, skeleton.bone_lengths order")
 
 
 def _stage_ms(started: float, lifted: float, solved: float, filtered: float) -> dict[str, float]:
