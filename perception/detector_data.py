@@ -118,6 +118,8 @@ class DatasetSpec:
         water, suits, behaviours, height_range_m: the scene limits (:class:`SceneLimits`, which
             validates them): ``"random"`` or a preset's water; the suit colours and behaviours
             drawn from (empty: all); the body heights (m; ``None``: the config's bounds).
+        follow_share: the share of frames drawn as follow views, the diver seen from behind
+            (:class:`SceneLimits`; 0: none, every frame drawn as before the option existed).
     """
 
     seed: int = 0
@@ -131,6 +133,7 @@ class DatasetSpec:
     suits: tuple[str, ...] = ()
     behaviours: tuple[str, ...] = ()
     height_range_m: tuple[float, float] | None = None
+    follow_share: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("seed", "frames", "shard_size", "width", "height"):
@@ -162,7 +165,7 @@ class DatasetSpec:
         heights = (
             None if self.height_range_m is None else (float(self.height_range_m[0]), float(self.height_range_m[1]))
         )
-        return SceneLimits(self.water, tuple(self.suits), tuple(self.behaviours), heights)
+        return SceneLimits(self.water, tuple(self.suits), tuple(self.behaviours), heights, self.follow_share)
 
     @property
     def shards(self) -> int:
@@ -244,7 +247,11 @@ class DetectorFrameRenderer:
         camera_depth = min(max(camera_depth, CAMERA_CLEARANCE_M), s.water.seafloor_depth_m - CAMERA_CLEARANCE_M)
         camera_position = np.array([0.0, 0.0, -camera_depth])
 
-        R_extra = mat_from_euler(*np.radians([draw.extra_roll_deg, draw.extra_pitch_deg, draw.extra_yaw_deg]))
+        yaw_deg = draw.extra_yaw_deg
+        if draw.follow_view:  # the yaw is the heading relative to the line of sight: turn the diver to it
+            sight_deg = math.degrees(math.atan2(to_spine[1], to_spine[0]))
+            yaw_deg = sight_deg - math.degrees(motion.heading_rad) + draw.extra_yaw_deg
+        R_extra = mat_from_euler(*np.radians([draw.extra_roll_deg, draw.extra_pitch_deg, yaw_deg]))
         target = camera_position + to_spine
         qpos = qpos.copy()
         qpos[0:3] = target + R_extra @ (qpos[0:3] - spine)
@@ -334,7 +341,7 @@ def manifest_for(spec: DatasetSpec, command: str) -> dict[str, Any]:
 
 
 #: The DatasetSpec fields that came with the scene limits (absent from older manifests).
-_LIMIT_FIELDS = ("water", "suits", "behaviours", "height_range_m")
+_LIMIT_FIELDS = ("water", "suits", "behaviours", "height_range_m", "follow_share")
 
 
 def check_resumable(out: Path, spec: DatasetSpec) -> None:

@@ -213,6 +213,46 @@ class HeatmapNet(nn.Module):
         """Trainable parameters."""
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
 
+    def grow_from(self, smaller: HeatmapNet) -> None:
+        """Start from ``smaller``, a trained net with this one's first branches: the same function, more room.
+
+        ``smaller`` must equal this net in everything but its number of branches (its widths a
+        prefix of these). Every tensor of ``smaller`` is copied into the same place here; the new
+        branches keep their initialisation, and the batch norms of the exchanges that carry a new
+        branch into an old one start at zero (scale and shift), so that the grown net computes
+        exactly ``smaller``'s heatmaps until training moves them (HRNet grows its branches stage by
+        stage; here a trained net is grown).
+
+        Raises:
+            ValueError: ``smaller`` is not such a net.
+        """
+        old = len(smaller.widths)
+        same = (smaller.input_size, smaller.stem_blocks, smaller.num_modules, smaller.blocks_per_module,
+                smaller.num_joints) == (self.input_size, self.stem_blocks, self.num_modules, self.blocks_per_module,
+                                        self.num_joints)  # fmt: skip
+        if not (same and old < len(self.widths) and tuple(smaller.widths) == self.widths[:old]):
+            raise ValueError(
+                f"detector: can grow only from a net with fewer branches and otherwise the same architecture "
+                f"(widths a prefix of {list(self.widths)}), got widths {list(smaller.widths)}, input "
+                f"{smaller.input_size}, {smaller.stem_blocks} stem blocks, {smaller.num_modules} modules of "
+                f"{smaller.blocks_per_module} blocks"
+            )
+        ours = self.state_dict()
+        for name, tensor in smaller.state_dict().items():
+            if name not in ours or ours[name].shape != tensor.shape:
+                raise ValueError(f"detector: {name} of the smaller net has no place in the grown one")
+            ours[name] = tensor.detach().clone()
+        self.load_state_dict(ours)
+        with torch.no_grad():
+            for module in self.modules_:
+                module_ = cast(FusionModule, module)
+                for j in range(old):
+                    for i in range(old, len(self.widths)):
+                        batch_norm = cast(nn.Sequential, cast(nn.ModuleList, module_.fuse[j])[i])[1]
+                        assert isinstance(batch_norm, nn.BatchNorm2d)
+                        batch_norm.weight.zero_()
+                        batch_norm.bias.zero_()
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Heatmaps of a batch of normalised crops.
 

@@ -29,6 +29,16 @@ Distributions (all from one ``numpy.random.Generator``):
 - diver depth uniform in [diver.depth_min_m, diver.depth_max_m] of the default scenario,
   moved as needed to keep the camera between 1 m below the surface and 1 m above the seafloor.
 
+Follow views (``SceneLimits.follow_share``, 0 by default): that share of the frames shows
+what a following vehicle sees, the diver from behind. Such a frame redraws, from
+``choice_rng`` after everything above, the diver's extra yaw as its heading relative to the
+camera's line of sight (uniform in ±:data:`FOLLOW_YAW_DEG`; 0: swimming straight away), its
+extra pitch and roll in ±:data:`FOLLOW_TILT_DEG`, and the Spine pixel over the central
+:data:`FOLLOW_IMAGE_SHARE` of the image (a tracking vehicle keeps the diver near the centre);
+the rest is drawn as above. Uniform draws put only about a quarter of the views within 45°
+of behind, and few of them along the swimming direction, which is the view the follow
+scenarios show for whole episodes.
+
 Held-out sets (:class:`SceneLimits`): a dataset may fix the water to a scenario preset's
 ``water`` section (``medium``: nominal water, ``turbid``) and restrict the suits, the
 behaviours and the body heights it draws, so that a training set can leave out what a
@@ -72,6 +82,12 @@ EXTRA_TILT_DEG = 45.0
 AUV_ROLL_DEG = 10.0
 #: Camera depth limits (m) below the surface and above the seafloor.
 CAMERA_CLEARANCE_M = 1.0
+#: Largest heading (deg) of the diver relative to the camera's line of sight in a follow view.
+FOLLOW_YAW_DEG = 40.0
+#: Largest extra pitch and roll (deg) of the diver in a follow view.
+FOLLOW_TILT_DEG = 15.0
+#: Share of the image width and height, centred, over which a follow view's Spine pixel is drawn.
+FOLLOW_IMAGE_SHARE = 0.7
 
 #: Names of the categorical fields, in the order their integer codes index.
 CATEGORIES: dict[str, tuple[str, ...]] = {
@@ -116,6 +132,7 @@ class SceneLimits:
         behaviours: the behaviours to draw from (names of ``BEHAVIOURS``); empty: all.
         height_range_m: (low, high) body heights to draw from (m), inside ``diver.height_m``'s
             bounds; ``None``: those bounds.
+        follow_share: the share of frames drawn as follow views (module docstring), in [0, 1].
 
     Raises:
         ValueError: a value outside its choices or bounds, named as the CLI flag.
@@ -125,8 +142,11 @@ class SceneLimits:
     suits: tuple[str, ...] = ()
     behaviours: tuple[str, ...] = ()
     height_range_m: tuple[float, float] | None = None
+    follow_share: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.follow_share, (int, float)) and 0.0 <= self.follow_share <= 1.0):
+            raise ValueError(f"--follow-share must be a number in [0, 1], got {self.follow_share!r}")
         if self.water != RANDOM_WATER and self.water not in PRESET_NAMES:
             raise ValueError(
                 f"--water must be {RANDOM_WATER} or a scenario preset from {{{', '.join(PRESET_NAMES)}}}, "
@@ -149,7 +169,9 @@ class SceneLimits:
                 )
 
     @classmethod
-    def parse(cls, water: str, suits: str, behaviours: str, height_range: str) -> SceneLimits:
+    def parse(
+        cls, water: str, suits: str, behaviours: str, height_range: str, follow_share: float = 0.0
+    ) -> SceneLimits:
         """The limits from the CLI's text: comma-separated names ("" for all) and ``lo:hi`` ("" for all)."""
         heights: tuple[float, float] | None = None
         if height_range:
@@ -162,7 +184,7 @@ class SceneLimits:
                 raise ValueError(
                     f"--height-range must be lo:hi in metres (e.g. 1.6:1.8), got {height_range!r}"
                 ) from None
-        return cls(water, _names(suits), _names(behaviours), heights)
+        return cls(water, _names(suits), _names(behaviours), heights, follow_share)
 
     def water_config(self) -> WaterConfig | None:
         """The fixed water section (the preset's), or ``None`` when the water is drawn."""
@@ -189,12 +211,15 @@ class SceneDraw:
         spine_u_px, spine_v_px: where the Spine joint projects (px, OpenCV convention; may
             lie outside the image).
         extra_yaw_deg, extra_pitch_deg, extra_roll_deg: the diver's rotation about its Spine
-            joint, R = Rz(yaw)·Ry(pitch)·Rx(roll) in the world frame, after the motion.
+            joint, R = Rz(yaw)·Ry(pitch)·Rx(roll) in the world frame, after the motion. In a
+            follow view the yaw is instead the diver's heading relative to the camera's line of
+            sight (the renderer turns the diver to it).
         auv_yaw_deg, auv_pitch_deg, auv_roll_deg: the AUV's attitude, R_world_body =
             Rz(yaw)·Ry(pitch)·Rx(roll) (body x forward, y left, z up; pitch > 0 nose down).
         diver_depth_m: depth of the Spine joint below the surface (m).
         jerlov_type, turbidity, light_level, noise_std, blur_sigma_px, marine_snow, vignetting:
             the water and camera effects, as the scenario keys ``water.*`` of the same names.
+        follow_view: a follow view (module docstring): the diver seen from behind.
     """
 
     behaviour: str
@@ -220,6 +245,7 @@ class SceneDraw:
     blur_sigma_px: float
     marine_snow: float
     vignetting: float
+    follow_view: bool = False
 
     def water(self, base: WaterConfig) -> WaterConfig:
         """``base`` with this draw's water keys (validated by the scenario config)."""
@@ -264,8 +290,8 @@ def draw_scene(
 
     ``range_m`` is the (min, max) camera-to-Spine range (m); ``scenario`` gives the diver's
     depth range and the seafloor (the other ranges are the config's bounds, not its values).
-    ``limits`` restricts the draws (module docstring); restricted suits or behaviours are
-    drawn from ``choice_rng``, which must then be given.
+    ``limits`` restricts the draws (module docstring); restricted suits or behaviours and
+    follow views are drawn from ``choice_rng``, which must then be given.
     """
     near, far = range_m
     width, height = intrinsics.width, intrinsics.height
@@ -300,9 +326,28 @@ def draw_scene(
         vignetting=float(rng.uniform(*config_bounds(WaterConfig, "vignetting"))),
     )
     fixed = limits.water_config()
-    if fixed is None:
-        return draw
-    return dataclasses.replace(draw, **{key: getattr(fixed, key) for key in DRAWN_WATER_KEYS})
+    if fixed is not None:
+        draw = dataclasses.replace(draw, **{key: getattr(fixed, key) for key in DRAWN_WATER_KEYS})
+    if limits.follow_share > 0.0:
+        if choice_rng is None:
+            raise ValueError("draw_scene: follow views need a choice_rng")
+        if choice_rng.random() < limits.follow_share:
+            draw = _follow_view(draw, choice_rng, width, height)
+    return draw
+
+
+def _follow_view(draw: SceneDraw, rng: np.random.Generator, width: int, height: int) -> SceneDraw:
+    """``draw`` made a follow view: heading, tilt and Spine pixel redrawn from ``rng`` (module docstring)."""
+    margin = 0.5 * (1.0 - FOLLOW_IMAGE_SHARE)
+    return dataclasses.replace(
+        draw,
+        follow_view=True,
+        extra_yaw_deg=float(rng.uniform(-FOLLOW_YAW_DEG, FOLLOW_YAW_DEG)),
+        extra_pitch_deg=float(rng.uniform(-FOLLOW_TILT_DEG, FOLLOW_TILT_DEG)),
+        extra_roll_deg=float(rng.uniform(-FOLLOW_TILT_DEG, FOLLOW_TILT_DEG)),
+        spine_u_px=float(rng.uniform(margin * width - 0.5, (1.0 - margin) * width - 0.5)),
+        spine_v_px=float(rng.uniform(margin * height - 0.5, (1.0 - margin) * height - 0.5)),
+    )
 
 
 def spine_in_camera(draw: SceneDraw, intrinsics: CameraIntrinsics) -> np.ndarray:

@@ -10,7 +10,8 @@ whole shards in N spawned processes, one OpenGL context each.
 Scene limits, for held-out sets (recorded in the manifest; by default everything is drawn):
 ``--water medium`` fixes every frame's water to a preset's (``medium`` is nominal water,
 ``turbid`` the murky preset); ``--suits``, ``--behaviours`` and ``--height-range lo:hi``
-restrict the draws, so that a training set can leave out what a held-out set shows::
+restrict the draws, so that a training set can leave out what a held-out set shows; ``--follow-share``
+draws that share of the frames as a following vehicle sees the diver (from behind)::
 
     python -m diverfollow.perception.make_detector_data --out runs/det_heldout_nominal --frames 4000 \\
         --seed 2000 --water medium
@@ -44,6 +45,7 @@ class MakeDetectorDataOptions:
     suits: str = option("", "comma-separated suit colours to draw from; empty: all")
     behaviours: str = option("", "comma-separated diver behaviours to draw from; empty: all")
     height_range: str = option("", "lo:hi body heights to draw from (m); empty: the scenario's bounds")
+    follow_share: float = option(0.0, "share of frames drawn as follow views (the diver from behind, near the centre)")
     workers: int = option(1, "worker processes, each rendering whole shards (the shards do not depend on it)")
     progress: bool = option(True, "show a progress bar")
 
@@ -58,11 +60,14 @@ def main(argv: list[str] | None = None) -> list[int]:
     try:
         if not options.out:
             raise ValueError("--out is required: the folder to write the shards to")
-        limits = SceneLimits.parse(options.water, options.suits, options.behaviours, options.height_range)
+        limits = SceneLimits.parse(
+            options.water, options.suits, options.behaviours, options.height_range, options.follow_share
+        )
         spec = DatasetSpec(
             seed=options.seed, frames=options.frames, shard_size=options.shard_size, width=options.width,
             height=options.height, range_min_m=options.range_min_m, range_max_m=options.range_max_m,
             water=limits.water, suits=limits.suits, behaviours=limits.behaviours, height_range_m=limits.height_range_m,
+            follow_share=limits.follow_share,
         )  # fmt: skip
         out = check_output_dir(options.out, "--out")
         arguments = sys.argv[1:] if argv is None else argv

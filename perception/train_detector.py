@@ -106,8 +106,9 @@ class TrainDetectorOptions:
     checkpoint: str = option("", "per-epoch checkpoint file; empty: <out without .pt>.ckpt.pt")
     resume: bool = option(False, "continue from --checkpoint (same options; --epochs may not change)")
     init_weights: str = option(
-        "", "start from this detector weights file (fine-tuning; its architecture must match the options); "
-        "its training record joins the card's lineage",
+        "", "start from this detector weights file (fine-tuning; its architecture must match the options, or "
+        "have fewer branches: the net is then grown from it, HeatmapNet.grow_from); its training record joins the "
+        "card's lineage",
     )
     epochs: int = option(40, "training epochs (the cosine schedule spans them)")
     minutes: float = option(0.0, "wall-time budget (min): stop after the last epoch that fits; 0: none")
@@ -343,12 +344,18 @@ def train(opts: TrainDetectorOptions, command: str = "") -> TrainResult:
     prior_seconds = 0.0
     lineage: list[dict[str, Any]] = []  # earlier training runs, oldest first
     if initial is not None:
-        if detector_config(initial.model) != detector_config(model):
+        if detector_config(initial.model) == detector_config(model):
+            model.load_state_dict(initial.model.state_dict())
+        elif len(initial.model.widths) < len(model.widths):
+            try:
+                model.grow_from(initial.model)
+            except ValueError as error:
+                raise WeightsFileError(opts.init_weights, f"--init-weights: {error}", "detector weights") from None
+        else:
             raise WeightsFileError(
                 opts.init_weights, f"--init-weights has the architecture {detector_config(initial.model)}, "
                 f"these options build {detector_config(model)}", "detector weights",
             )  # fmt: skip
-        model.load_state_dict(initial.model.state_dict())
         earlier = initial.training
         lineage = [*earlier.get("lineage", []), {
             "command": earlier.get("command", ""), "epochs": earlier.get("epoch", 0), "weights": opts.init_weights,

@@ -42,6 +42,32 @@ def test_three_branch_net_and_gradients_reach_every_branch() -> None:
     assert lowest is not None and lowest.abs().sum() > 0
 
 
+def test_a_grown_net_computes_the_smaller_ones_heatmaps_and_trains_its_new_branch() -> None:
+    torch.manual_seed(0)
+    small = HeatmapNet(input_size=64, widths=(8, 16), stem_blocks=0, num_modules=2)
+    with torch.no_grad():  # trained-looking batch-norm statistics, not the identity ones
+        for module in small.modules():
+            if isinstance(module, torch.nn.BatchNorm2d):
+                module.running_mean.uniform_(-0.2, 0.2)
+                module.running_var.uniform_(0.5, 2.0)
+                module.bias.uniform_(-0.1, 0.1)
+    small.eval()
+    grown = HeatmapNet(input_size=64, widths=(8, 16, 32), stem_blocks=0, num_modules=2)
+    grown.grow_from(small)
+    grown.eval()
+    x = torch.randn(3, 3, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(grown(x), small(x), atol=1e-6, rtol=0)
+    grown.train()
+    grown(x).square().mean().backward()
+    opened = grown.modules_[0].fuse[0][2][1].weight.grad  # the new branch into the old high-resolution one
+    assert opened is not None and opened.abs().sum() > 0
+    for bad in (HeatmapNet(input_size=64, widths=(8, 24), stem_blocks=0, num_modules=2),
+                HeatmapNet(input_size=64, widths=(8, 16), stem_blocks=0, num_modules=1)):  # fmt: skip
+        with pytest.raises(ValueError, match=r"^detector: can grow only from a net with fewer branches"):
+            HeatmapNet(input_size=64, widths=(8, 16, 32), stem_blocks=0, num_modules=2).grow_from(bad)
+
+
 @pytest.mark.parametrize(
     ("shape", "error"),
     [((1, 3, 96, 96), ValueError), ((1, 1, 128, 128), ValueError), ((3, 128, 128), ValueError)],
