@@ -24,7 +24,7 @@ from diverfollow.perception.lifter_weights import INPUT_NORMALISATION, OUTPUT_LA
 if TYPE_CHECKING:
     from diverfollow.perception.train_lifter import EpochRecord, TrainLifterOptions
 
-__all__ = ["describe_device", "model_card", "training_throughput"]
+__all__ = ["describe_device", "model_card", "trained_on", "training_throughput"]
 
 
 def _cpu_name() -> str:
@@ -45,6 +45,24 @@ def describe_device(device: torch.device) -> str:
     if device.type == "cpu":
         return f"CPU {_cpu_name()}, {os.cpu_count()} logical cores, torch device cpu"
     return f"torch device {device}"
+
+
+def _epoch_span(invocation: dict[str, Any]) -> str:
+    first, last = invocation["first_epoch"], invocation["last_epoch"]
+    return f"epoch {first}" if first == last else f"epochs {first}–{last}" if last > first else "no epoch"
+
+
+def trained_on(invocations: Sequence[dict[str, Any]]) -> str:
+    """The device a run trained on, or each invocation's where a resume moved it to another.
+
+    Args:
+        invocations: the run's commands, oldest first, each with ``device`` (:func:`describe_device`),
+            ``first_epoch`` and ``last_epoch``.
+    """
+    trained = [i for i in invocations if i["last_epoch"] >= i["first_epoch"]] or list(invocations[-1:])
+    if len({i["device"] for i in trained}) == 1:
+        return str(trained[0]["device"])
+    return "; ".join(f"{i['device']} ({_epoch_span(i)})" for i in trained)
 
 
 def training_throughput(history: Sequence[EpochRecord]) -> tuple[int, float, float]:
@@ -73,6 +91,7 @@ def model_card(
     stopped_early: bool,
     lineage: Sequence[dict[str, Any]],
     device: str,
+    invocations: Sequence[dict[str, Any]] = (),
 ) -> str:
     """The card's Markdown.
 
@@ -82,13 +101,17 @@ def model_card(
         recipe: :func:`~diverfollow.perception.train_lifter.build_training_views`'s description of the data.
         history: one record per epoch, in order.
         best: the shipped (best-validation) epoch.
-        wall_seconds: the run's wall time (s), data generation and validation included.
+        wall_seconds: the run's wall time (s), data generation and validation included (of every
+            invocation, for a resumed run).
         parameters: the model's parameter count.
         train_windows: receptive-field windows in the training split.
         weights_name: the weights file's name.
-        stopped_early: the wall-time budget stopped the run.
+        stopped_early: the wall-time budget stopped the run before ``opts.epochs``.
         lineage: the earlier runs the initial weights came from, oldest first (empty: random init).
-        device: :func:`describe_device` of the device the model trained on.
+        device: :func:`describe_device` of the device the model trained on (of each invocation's,
+            where a resume moved the run to another).
+        invocations: the commands that trained this run, oldest first (more than one: it was
+            resumed), each with ``command``, ``first_epoch``, ``last_epoch``, ``wall_seconds``, ``device``.
     """
     final = history[-1]
     loop_windows, loop_seconds, loop_rate = training_throughput(history)
@@ -123,11 +146,22 @@ def model_card(
             "`--channels 1024` to find out).\n"
         )
     stop_note = (
-        f"Training stopped at the wall-time budget (--max-minutes {opts.max_minutes:g}) during epoch {final.epoch}; "
-        "that epoch was validated and checkpointed as usual.\n"
+        f"The run stopped after epoch {final.epoch} of {opts.epochs} at its wall-time budget (--max-minutes "
+        f"{opts.max_minutes:g}); resume it with the same command and `--resume`.\n"
         if stopped_early
         else ""
     )
+    resumed_note = ""
+    if len(invocations) > 1:
+        listed = "\n".join(
+            f"{i}. `{stage['command']}` ({_epoch_span(stage)}, {stage['wall_seconds'] / 60:.1f} min, {stage['device']})"
+            for i, stage in enumerate(invocations, 1)
+        )
+        resumed_note = (
+            "\n\nThe run was stopped and resumed (`--resume`, from its checkpoint); its invocations, oldest first "
+            "(the same options in one invocation give the same weights, on the same device and torch thread "
+            f"count):\n\n{listed}"
+        )
     loss_text = (
         f"L = λ·MPJPE(3D) + (1 − λ)·SmoothL1_β(2D), λ = {opts.lambda_3d:g}, β = {opts.beta:g} (2D in normalised "
         "image coordinates)"
@@ -210,7 +244,7 @@ val limb ratio | seconds | windows/s (training loop) |
 {command}
 ```
 
-Seed {opts.seed}.{init_note}
+Seed {opts.seed}; epoch e's batch order and dropout from `SeedSequence([{opts.seed}, 3, e])`.{resumed_note}{init_note}
 
 ## Data recipe
 

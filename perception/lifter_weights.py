@@ -19,7 +19,9 @@ Layout (``format`` = :data:`WEIGHTS_FORMAT`)::
     training             what the run that wrote it recorded (command, figures, wall time,
                          device, lineage: the earlier runs it was fine-tuned from, oldest first)
 
-Checkpoints add ``optimiser`` and ``options`` (plain values) and load the same way.
+A training checkpoint (the training command's ``last.pt``) is a weights file with the run's
+state added (options, optimiser, schedule, history, the best epoch's weights, wall time;
+:func:`~diverfollow.perception.train_lifter.read_checkpoint`), read the same way.
 
 A file that cannot be used — missing, empty, truncated, not a torch archive, holding
 objects other than plain data, of another format, with missing fields or tensors that do

@@ -14,14 +14,25 @@ Run as ``python -m diverfollow.perception.train_lifter``. The recipe:
    placements are all new, and it is never augmented.
 2. **Training**: the single-output strided form (:meth:`TemporalLifter.forward_strided`) on
    random windows, Adam with a per-epoch exponential learning-rate decay, the paper's loss
-   (:func:`losses.lifter_loss`, λ = 0.46, β = 0.2).
+   (:func:`losses.lifter_loss`, λ = 0.46, β = 0.2), on ``--device`` (``cpu``, ``cuda``,
+   ``cuda:N`` or ``auto``; one that does not exist is refused before any data is made).
+   Epoch e's batch order and dropout come from ``SeedSequence([seed, 3, e])`` alone, so
+   they do not depend on how many epochs ran before in the same process.
 3. **Validation** each epoch in the form the model is used: the full-sequence form on whole,
    edge-padded validation sequences (:func:`lifter.lift_sequence`, equal to the streaming
    lifter up to float rounding): MPJPE (mm) of the root-relative 3D joints and the mean
    pixel error of the refined 2D against the clean projection, beside the raw detector's.
-4. **Checkpoints** each epoch (``last.pt``, ``best.pt``, atomic writes); at the end the best
-   epoch's weights go to ``<out>/videopose5ch_<config>.pt`` and the model card to
-   ``<out>/README.md``.
+4. **Checkpoints** each epoch in ``--checkpoint-dir`` (atomic writes): ``best.pt``, the best
+   epoch's weights, and ``last.pt``, everything a resume needs (model, optimiser, schedule,
+   history, the best epoch and its weights, wall time, lineage). ``--resume`` continues from
+   ``last.pt``: the training data is made again from the seed, and the run ends with the
+   weights and history of an uninterrupted run, bit for bit on the same device and torch
+   thread count (another device or thread count may round differently). Options that
+   would change the result must be the checkpoint's (:data:`RESUMABLE_CHANGES` may differ;
+   ``--epochs`` too, the schedule does not depend on it). ``--max-minutes`` stops
+   cleanly after the last epoch that fits. At the end, the best epoch's weights go to
+   ``<out>/<architecture>_<config>.pt`` (CPU tensors, whatever the device) and the model
+   card to ``<out>/README.md``.
 
 Beside it: :mod:`~diverfollow.perception.lifter_weights` (the weights format, its writer
 and the one safe loader, :func:`~diverfollow.perception.lifter_weights.load_lifter`) and
@@ -34,6 +45,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import shlex
 import sys
 import time
@@ -53,11 +65,15 @@ from diverfollow.io import write_atomic
 from diverfollow.perception.augmentation import augment_dataset
 from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.perception.lifter import TemporalLifter, pad_edges
-from diverfollow.perception.lifter_card import describe_device, model_card
+from diverfollow.perception.lifter_card import describe_device, model_card, trained_on
 from diverfollow.perception.lifter_weights import (
+    TRAIN_COMMAND,
+    WEIGHTS_FORMAT,
     WeightsFileError,
+    check_state_dict,
     load_lifter,
     model_config,
+    read_weights,
     save_weights,
     training_lineage,
     weights_payload,
@@ -70,12 +86,15 @@ from diverfollow.perception.virtual_camera import VirtualCamera, make_camera_seq
 from diverfollow.skeleton import limb_lengths
 
 __all__ = [
+    "RESUMABLE_CHANGES",
     "EpochRecord",
     "TrainLifterOptions",
     "TrainResult",
     "ValidationResult",
     "main",
+    "read_checkpoint",
     "train",
+    "training_device",
     "validate",
 ]
 
@@ -87,6 +106,19 @@ VIEWS_PER_ACTION = 4
 #: Lifter variants: output channels per joint.
 ARCHITECTURES = ("videopose5ch", "videopose3d")
 OUT_FEATURES = {"videopose5ch": 5, "videopose3d": 3}
+
+#: What ``last.pt`` holds beside a weights file's fields: everything a resume needs.
+CHECKPOINT_FIELDS = (
+    "model_config", "state_dict", "camera_rate_hz", "input_normalisation", "options", "optimiser", "scheduler",
+    "history", "best_epoch", "best_state_dict", "wall_seconds", "lineage", "invocations",
+)  # fmt: skip
+#: Options that may differ between a checkpoint's run and the run resuming it: they change no
+#: result (``epochs`` not below the epochs trained: the schedule does not depend on it;
+#: ``device`` and ``threads`` may change the float rounding, and the card names each invocation's device).
+RESUMABLE_CHANGES = ("resume", "max_minutes", "threads", "quiet", "device", "epochs", "out", "checkpoint_dir")
+DEVICE_FORMS = "cpu, cuda, cuda:N or auto"
+#: What the checkpoint's read errors call it.
+CHECKPOINT = "lifter checkpoint"
 
 
 @dataclass
@@ -127,7 +159,9 @@ class TrainLifterOptions:
     camera_rate_hz: float = option(10.0, "frame rate (Hz) of the data: the camera rate the lifter will run at")
     out: str = option("perception/weights", "directory of the weights file and its model card")
     checkpoint_dir: str = option("", "directory of the per-epoch checkpoints; empty: <out>/checkpoints")
-    max_minutes: float = option(0.0, "wall-time budget in minutes: stop cleanly (validate, save) before it; 0: none")
+    max_minutes: float = option(0.0, "wall-time budget in minutes: stop after the last epoch that fits; 0: none")
+    resume: bool = option(False, "continue from <checkpoint-dir>/last.pt (same options, but --epochs may change)")
+    device: str = option("cpu", f"torch device to train on: {DEVICE_FORMS} (cuda if there is one, else cpu)")
     init_weights: str = option("", "start from this weights file (same architecture and size) instead of a random init")
     threads: int = option(0, "torch CPU threads; 0: torch's default")
     quiet: bool = option(False, "no progress bar")
@@ -169,6 +203,8 @@ class TrainLifterOptions:
             raise ValueError(f"--max-minutes must be >= 0 (0: no budget), got {self.max_minutes!r}")
         if not self.out:
             raise ValueError("--out must name a directory")
+        if not re.fullmatch(r"cpu|cuda(:\d+)?|auto", self.device):
+            raise ValueError(f"--device must be {DEVICE_FORMS}, got {self.device!r}")
 
     @property
     def widths(self) -> tuple[int, ...]:
@@ -180,6 +216,10 @@ class TrainLifterOptions:
                 f"got {self.filter_widths!r}"
             )
         return widths
+
+    @property
+    def checkpoint_folder(self) -> Path:
+        return Path(self.checkpoint_dir) if self.checkpoint_dir else Path(self.out) / "checkpoints"
 
     @property
     def receptive_field(self) -> int:
@@ -222,6 +262,13 @@ class EpochRecord(NamedTuple):
     seconds: float
     train_seconds: float
 
+    def to_plain(self) -> dict[str, Any]:
+        return {**self._asdict(), "val": self.val._asdict()}
+
+    @classmethod
+    def from_plain(cls, record: dict[str, Any]) -> EpochRecord:
+        return cls(**{**record, "val": ValidationResult(**record["val"])})
+
 
 class TrainResult(NamedTuple):
     weights_path: Path
@@ -234,8 +281,14 @@ class TrainResult(NamedTuple):
 
 # --------------------------------------------------------------------------- data
 def _split_rng(seed: int, split: int) -> np.random.Generator:
-    """Independent seed streams: 0 training data, 1 validation data, 2 torch initialisation."""
+    """Independent seed streams: 0 training data, 1 validation data, 2 torch initialisation; 3 is the epochs'."""
     return np.random.default_rng(np.random.SeedSequence([seed, split]))
+
+
+def _epoch_seeds(seed: int, epoch: int) -> tuple[int, int]:
+    """Epoch ``epoch``'s (batch order, dropout) torch seeds: from (seed, epoch) alone, so a resume repeats them."""
+    order, dropout = np.random.SeedSequence([seed, 3, epoch]).generate_state(2, dtype=np.uint64)
+    return int(order), int(dropout)
 
 
 def _in_front(views: list[CameraSequence]) -> list[CameraSequence]:
@@ -299,6 +352,7 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
     through the full-sequence form, one output per frame.
     """
     was_training = model.training
+    device = next(model.parameters()).device
     model.eval()
     errors_3d, errors_2d, errors_det, ratios = [], [], [], []
     try:
@@ -309,8 +363,8 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
                 by_length.setdefault(v.frames, []).append(v)
             for group in by_length.values():
                 inputs = [normalise_pixels(fill_missing_keypoints(v.keypoints_2d), v.intrinsics) for v in group]
-                x = torch.as_tensor(np.stack(inputs), dtype=torch.float32)
-                out = model(pad_edges(x, model.receptive_field, model.causal)).numpy().astype(np.float64)
+                x = torch.as_tensor(np.stack(inputs), dtype=torch.float32, device=device)
+                out = model(pad_edges(x, model.receptive_field, model.causal)).cpu().numpy().astype(np.float64)
                 for i, v in enumerate(group):
                     errors_3d.append(np.linalg.norm(out[i, ..., :3] - v.joints_3d_root_relative, axis=-1).ravel())
                     ratios.append((limb_lengths(out[i, ..., :3]) / limb_lengths(v.joints_3d_root_relative)).ravel())
@@ -332,6 +386,97 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
     )
 
 
+# --------------------------------------------------------------------------- device and checkpoints
+def training_device(spec: str) -> torch.device:
+    """The torch device ``--device`` names, checked to exist here (``auto``: cuda if there is one, else cpu).
+
+    Raises:
+        ValueError: a CUDA device this machine does not have (the message names ``--device``,
+            the value and the devices there are).
+    """
+    name = ("cuda" if torch.cuda.is_available() else "cpu") if spec == "auto" else spec
+    if name == "cpu":
+        return torch.device("cpu")
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    available = ", ".join(["cpu", *(f"cuda:{i}" for i in range(count))])
+    if count == 0:
+        why = "this torch is built without CUDA" if torch.version.cuda is None else "torch finds no CUDA GPU"
+        raise ValueError(f"--device {spec!r}: no CUDA device here ({why}: torch {torch.__version__}); "
+                         f"available: {available}")  # fmt: skip
+    index = int(name.partition(":")[2] or 0)
+    if index >= count:
+        raise ValueError(f"--device {spec!r}: there is no CUDA device {index}; available: {available}")
+    return torch.device("cuda", index)
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """A ``last.pt`` training checkpoint, read safely (tensors and plain values only) and checked for its fields.
+
+    Raises:
+        WeightsFileError: as :func:`~diverfollow.perception.lifter_weights.read_weights`.
+    """
+    return read_weights(path, WEIGHTS_FORMAT, CHECKPOINT_FIELDS, CHECKPOINT)
+
+
+def _resumable_checkpoint(opts: TrainLifterOptions) -> dict[str, Any]:
+    """``last.pt``'s contents, refused unless written with the same options (except those changing nothing)."""
+    path = opts.checkpoint_folder / "last.pt"
+    if not path.exists():
+        raise WeightsFileError(path, "no such file: --resume continues the last.pt that a run with these --out "
+                               "and --checkpoint-dir writes after every epoch", CHECKPOINT)  # fmt: skip
+    payload = read_checkpoint(path)
+    theirs, ours = payload["options"], dataclasses.asdict(opts)
+    if not isinstance(theirs, dict) or not isinstance(payload["history"], list):
+        raise WeightsFileError(path, "its options are not a dict or its history not a list", CHECKPOINT)
+    changed = [f"--{k.replace('_', '-')} {ours[k]!r} here, {theirs.get(k)!r} there"
+               for k in ours if k not in RESUMABLE_CHANGES and theirs.get(k) != ours[k]]  # fmt: skip
+    if changed:
+        raise WeightsFileError(path, f"--resume needs the checkpoint's options ({'; '.join(changed)})", CHECKPOINT)
+    if len(payload["history"]) > opts.epochs:
+        raise WeightsFileError(path, f"--resume: it has trained {len(payload['history'])} epochs already, more "
+                               f"than --epochs {opts.epochs}", CHECKPOINT)  # fmt: skip
+    return payload
+
+
+def _restore_training(
+    path: Path, payload: dict[str, Any], model: TemporalLifter, optimiser: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+) -> tuple[list[EpochRecord], int, dict[str, torch.Tensor]]:  # fmt: skip
+    """Load a checkpoint's state into ``model`` (on its device), ``optimiser`` and ``scheduler``.
+
+    Returns:
+        The history so far, the best epoch and its weights (CPU).
+
+    Raises:
+        WeightsFileError: a state that does not fit the model these options build.
+    """
+    model.load_state_dict(check_state_dict(path, model, payload["state_dict"], CHECKPOINT))
+    best_state = check_state_dict(path, model, payload["best_state_dict"], CHECKPOINT)
+    try:
+        optimiser.load_state_dict(payload["optimiser"])
+        scheduler.load_state_dict(payload["scheduler"])
+        history = [EpochRecord.from_plain(record) for record in payload["history"]]
+        best_epoch = int(payload["best_epoch"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        problem = (str(exc).strip().splitlines() or [""])[0][:160]
+        raise WeightsFileError(path, f"its training state does not fit these options ({type(exc).__name__}: "
+                               f"{problem})", CHECKPOINT) from None  # fmt: skip
+    if not 1 <= best_epoch <= len(history):
+        raise WeightsFileError(path, f"best epoch {best_epoch} is not one of its {len(history)} epochs", CHECKPOINT)
+    return history, best_epoch, best_state
+
+
+def _on_cpu(value: Any) -> Any:
+    """``value`` (an optimiser's state dict) with its tensors on the CPU, so a checkpoint loads anywhere."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu()
+    if isinstance(value, dict):
+        return {k: _on_cpu(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_on_cpu(v) for v in value)
+    return value
+
+
 # --------------------------------------------------------------------------- training
 def _describe_model(model: TemporalLifter) -> str:
     widths = ",".join(str(w) for w in model.filter_widths)
@@ -340,24 +485,34 @@ def _describe_model(model: TemporalLifter) -> str:
 
 
 def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
-    """Run the whole recipe of the module docstring; returns where the weights and card went."""
+    """Run the whole recipe of the module docstring; returns where the weights and card went.
+
+    Raises:
+        ValueError: a ``--device`` this machine does not have, or data without a usable view.
+        WeightsFileError: an unusable ``--init-weights``, or ``--resume`` with an unreadable
+            checkpoint or one written with other options. Both are raised before any data is made.
+    """
     start = time.monotonic()
     budget = opts.max_minutes * 60.0 if opts.max_minutes > 0 else math.inf
+    device = training_device(opts.device)
     if opts.threads:
         torch.set_num_threads(opts.threads)
-    command = command or " ".join(shlex.quote(a) for a in ["python", "-m", "diverfollow.perception.train_lifter"])
+    if device.type == "cuda":
+        # cuDNN's default convolution kernels may add in any order: a resume must repeat the bits.
+        torch.backends.cudnn.deterministic = True
+    command = command or TRAIN_COMMAND
     out_dir = Path(opts.out)
-    ckpt_dir = Path(opts.checkpoint_dir) if opts.checkpoint_dir else out_dir / "checkpoints"
+    ckpt_dir = opts.checkpoint_folder
 
-    # The start weights are read (safely) and checked before any data is generated.
-    start_model = load_lifter(opts.init_weights, camera_rate_hz=opts.camera_rate_hz) if opts.init_weights else None
-    lineage = training_lineage(opts.init_weights) if opts.init_weights else []
-    train_views, recipe = build_training_views(opts)
-    if not train_views:
-        raise ValueError("every training view was dropped (diver too close to the camera); use more --train-sequences")
-    val_views = build_validation_views(opts)
-    rf = opts.receptive_field
-    windows = LifterWindows(train_views, rf, causal=True, frame_stride=opts.frame_stride)
+    # The checkpoint or the start weights are read (safely) and checked before any data is generated;
+    # a resume starts from its checkpoint, not from --init-weights again.
+    resumed = _resumable_checkpoint(opts) if opts.resume else None
+    initial = opts.init_weights and resumed is None
+    start_model = load_lifter(opts.init_weights, camera_rate_hz=opts.camera_rate_hz) if initial else None
+    if resumed is not None:
+        lineage = list(resumed["lineage"])
+    else:
+        lineage = training_lineage(opts.init_weights) if opts.init_weights else []
 
     torch.manual_seed(int(_split_rng(opts.seed, 2).integers(2**62)))
     model = TemporalLifter(
@@ -372,28 +527,53 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
                 opts.init_weights, f"--init-weights is a {_describe_model(start_model)} model; these options build a "
                 f"{_describe_model(model)} one (same --architecture, --channels and --filter-widths needed)",
             ) from None
+    model.to(device)
     parameters = sum(p.numel() for p in model.parameters())
-    device = describe_device(next(model.parameters()).device)
     config = model_config(model, opts.dropout)
     optimiser = torch.optim.Adam(model.parameters(), lr=opts.lr)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=opts.lr_decay)
-    batch_order = torch.Generator().manual_seed(opts.seed)
-    per_epoch = len(windows) if opts.samples_per_epoch == 0 else min(opts.samples_per_epoch, len(windows))
-    sampler = RandomSampler(windows, replacement=False, num_samples=per_epoch, generator=batch_order)
-    loader = DataLoader(windows, batch_size=opts.batch_size, sampler=sampler, drop_last=False)
-
     history: list[EpochRecord] = []
     best: EpochRecord | None = None
     best_state: dict[str, torch.Tensor] | None = None
-    validation_seconds = 0.0
-    stopped_early = False
-    for epoch in range(1, opts.epochs + 1):
+    prior_seconds = 0.0
+    earlier: list[dict[str, Any]] = []  # the invocations this one resumes, oldest first
+    if resumed is not None:
+        history, best_epoch, best_state = _restore_training(
+            ckpt_dir / "last.pt", resumed, model, optimiser, scheduler
+        )
+        best = history[best_epoch - 1]
+        prior_seconds = float(resumed["wall_seconds"])
+        earlier = list(resumed["invocations"])
+    device_name = describe_device(device)
+    first_epoch = len(history) + 1
+
+    def invocation(last_epoch: int) -> dict[str, Any]:
+        return {"command": command, "first_epoch": first_epoch, "last_epoch": last_epoch,
+                "wall_seconds": time.monotonic() - start, "device": device_name}  # fmt: skip
+
+    train_views, recipe = build_training_views(opts)
+    if not train_views:
+        raise ValueError("every training view was dropped (diver too close to the camera); use more --train-sequences")
+    val_views = build_validation_views(opts)
+    windows = LifterWindows(train_views, opts.receptive_field, causal=True, frame_stride=opts.frame_stride)
+    per_epoch = len(windows) if opts.samples_per_epoch == 0 else min(opts.samples_per_epoch, len(windows))
+
+    last_epoch_seconds = 0.0
+    for epoch in range(first_epoch, opts.epochs + 1):
+        if history and time.monotonic() - start + last_epoch_seconds > budget:
+            break
         epoch_start = time.monotonic()
+        order_seed, dropout_seed = _epoch_seeds(opts.seed, epoch)
+        torch.manual_seed(dropout_seed)  # dropout draws from torch's default generators (CPU and CUDA)
+        sampler = RandomSampler(windows, replacement=False, num_samples=per_epoch,
+                                generator=torch.Generator().manual_seed(order_seed))  # fmt: skip
+        loader = DataLoader(windows, batch_size=opts.batch_size, sampler=sampler, drop_last=False)
         model.train()
         lr = optimiser.param_groups[0]["lr"]
         total, seen = 0.0, 0
         bar = tqdm(loader, desc=f"epoch {epoch}/{opts.epochs}", unit="batch", disable=opts.quiet, leave=False)
-        for inputs, target_3d, target_2d in bar:
+        for batch in bar:
+            inputs, target_3d, target_2d = (t.to(device) for t in batch)
             pred = model.forward_strided(inputs)[:, 0]
             if model.out_features == 5:
                 loss = lifter_loss(pred, target_3d, target_2d, opts.lambda_3d, opts.beta)
@@ -407,17 +587,12 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
             total += float(loss.detach()) * inputs.shape[0]
             seen += inputs.shape[0]
             bar.set_postfix(loss=f"{total / seen:.4f}")
-            # Leave room to validate and save this epoch before the budget runs out.
-            if time.monotonic() - start + 1.5 * validation_seconds + 5.0 > budget:
-                stopped_early = True
-                break
         bar.close()
         train_seconds = time.monotonic() - epoch_start
         scheduler.step()
-        val_start = time.monotonic()
         val = validate(model, val_views)
-        validation_seconds = time.monotonic() - val_start
-        record = EpochRecord(epoch, total / max(seen, 1), seen, lr, val, time.monotonic() - epoch_start, train_seconds)
+        last_epoch_seconds = time.monotonic() - epoch_start
+        record = EpochRecord(epoch, total / max(seen, 1), seen, lr, val, last_epoch_seconds, train_seconds)
         history.append(record)
         if not opts.quiet:
             tqdm.write(
@@ -428,25 +603,33 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         # The file's "training" record: this epoch's figures in checkpoints, the run's in the final file.
         summary: dict[str, Any] = {
             "epoch": epoch, "val_mpjpe_mm": val.mpjpe_mm, "val_refined_2d_px": val.refined_2d_px,
-            "val_limb_ratio": val.limb_ratio,
+            "val_limb_ratio": val.limb_ratio, "device": device_name,
         }  # fmt: skip
+        if best is None or val.mpjpe_mm < best.val.mpjpe_mm:
+            best = record
+            best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            save_weights(ckpt_dir / "best.pt", weights_payload(best_state, config, opts.camera_rate_hz, summary))
+        assert best_state is not None
         save_weights(
             ckpt_dir / "last.pt",
             {
                 **weights_payload(model.state_dict(), config, opts.camera_rate_hz, summary),
-                "optimiser": optimiser.state_dict(),
                 "options": dataclasses.asdict(opts),
+                "optimiser": _on_cpu(optimiser.state_dict()),
+                "scheduler": scheduler.state_dict(),
+                "history": [r.to_plain() for r in history],
+                "best_epoch": best.epoch,
+                "best_state_dict": best_state,
+                "wall_seconds": prior_seconds + time.monotonic() - start,
+                "lineage": lineage,
+                "invocations": [*earlier, invocation(epoch)],
             },
         )
-        if best is None or val.mpjpe_mm < best.val.mpjpe_mm:
-            best = record
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            save_weights(ckpt_dir / "best.pt", weights_payload(best_state, config, opts.camera_rate_hz, summary))
-        if stopped_early or time.monotonic() - start + validation_seconds + 10.0 > budget:
-            stopped_early = stopped_early or epoch < opts.epochs
-            break
     assert best is not None and best_state is not None
-    wall = time.monotonic() - start
+    stopped_early = len(history) < opts.epochs
+    wall = prior_seconds + time.monotonic() - start
+    invocations = [*earlier, invocation(len(history))]
+    device_names = trained_on(invocations)
     weights_path = out_dir / f"{opts.architecture}_{opts.config_name}.pt"
     summary = {
         "command": command,
@@ -458,16 +641,17 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         "final_val_mpjpe_mm": history[-1].val.mpjpe_mm,
         "wall_seconds": wall,
         "parameters": parameters,
-        "device": device,
+        "device": device_names,
         "train_windows": sum(r.samples for r in history),
         "train_loop_seconds": sum(r.train_seconds for r in history),
         "lineage": lineage,
+        "invocations": invocations,
     }
     save_weights(weights_path, weights_payload(best_state, config, opts.camera_rate_hz, summary))
     card = model_card(
         opts, command=command, recipe=recipe, history=history, best=best, wall_seconds=wall, parameters=parameters,
         train_windows=len(windows), weights_name=weights_path.name, stopped_early=stopped_early, lineage=lineage,
-        device=device,
+        device=device_names, invocations=invocations,
     )  # fmt: skip
     card_path = out_dir / "README.md"
     write_atomic(card_path, card.encode())
@@ -485,16 +669,19 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"train_lifter: error: {exc}", file=sys.stderr)
         return 2
-    command = " ".join(shlex.quote(a) for a in ["python", "-m", "diverfollow.perception.train_lifter", *args])
+    command = " ".join(shlex.quote(a) for a in [*TRAIN_COMMAND.split(), *args])
     try:
         result = train(opts, command)
-    except WeightsFileError as exc:  # a bad --init-weights: one line, no traceback
+    except ValueError as exc:  # a bad --device, --init-weights or checkpoint (WeightsFileError): one line
         print(f"train_lifter: error: {exc}", file=sys.stderr)
         return 2
     best = result.history[result.best_epoch - 1]
+    stopped = (f"; stopped at the budget after epoch {result.history[-1].epoch} of {opts.epochs}: continue with "
+               "the same command and --resume" if result.stopped_early else "")  # fmt: skip
     print(
         f"wrote {result.weights_path} (best epoch {result.best_epoch}: val MPJPE {best.val.mpjpe_mm:.1f} mm, "
         f"refined 2D {best.val.refined_2d_px:.2f} px) and {result.card_path} in {result.wall_seconds / 60:.1f} min"
+        f"{stopped}"
     )
     return 0
 

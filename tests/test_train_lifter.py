@@ -218,11 +218,130 @@ def test_unknown_augmentation_is_refused(capsys):
 
 def test_max_minutes_stops_cleanly(tmp_path):
     opts = TrainLifterOptions(channels=16, filter_widths="3,3", train_sequences=6, frames=40, val_sequences=4,
-                              epochs=50, batch_size=64, out=str(tmp_path), max_minutes=0.05, quiet=True)  # fmt: skip
+                              epochs=50, batch_size=64, out=str(tmp_path), max_minutes=0.01, quiet=True)  # fmt: skip
     result = train_lifter.train(opts)
     assert result.stopped_early and len(result.history) < 50
     assert result.weights_path.is_file()
-    assert "stopped at the wall-time budget" in result.card_path.read_text()
+    assert train_lifter.read_checkpoint(tmp_path / "checkpoints" / "last.pt")["training"]["epoch"] == len(
+        result.history
+    )
+    assert f"stopped after epoch {len(result.history)} of 50 at its wall-time budget" in result.card_path.read_text()
+
+
+def _figures(checkpoint: dict) -> list[dict]:
+    """A checkpoint's per-epoch history without its wall times: what a resume must repeat exactly."""
+    return [{k: v for k, v in r.items() if k not in ("seconds", "train_seconds")} for r in checkpoint["history"]]
+
+
+def _tensors(state: dict) -> dict[str, torch.Tensor]:
+    """Every tensor of a (nested) state dict, by its path: the optimiser's moments and steps too."""
+    if isinstance(state, torch.Tensor):
+        return {"": state}
+    if isinstance(state, dict):
+        items = state.items()
+    elif isinstance(state, list | tuple):
+        items = enumerate(state)
+    else:
+        return {}
+    return {f"{k}/{path}": t for k, v in items for path, t in _tensors(v).items()}
+
+
+@pytest.mark.parametrize(
+    "device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU"))]
+)
+def test_a_stopped_run_resumed_repeats_an_uninterrupted_one_bit_for_bit(device, tmp_path, capsys):
+    name = "videopose5ch_c16_w33_10hz.pt"
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    assert train_lifter.main([*TINY, "--epochs", "3", "--device", device, "--out", str(whole)]) == 0
+    # Stopped by the budget after epoch 1 (the first epoch always runs; a second never fits in 6 ms) ...
+    run = [*TINY, "--device", device, "--out", str(split)]
+    assert train_lifter.main([*run, "--epochs", "3", "--max-minutes", "0.0001"]) == 0
+    assert "stopped at the budget after epoch 1 of 3" in capsys.readouterr().out
+    assert train_lifter.read_checkpoint(split / "checkpoints" / "last.pt")["training"]["epoch"] == 1
+    assert "The run stopped after epoch 1 of 3" in (split / "README.md").read_text()
+    # ... then resumed twice, one epoch at a time (--epochs may change: the schedule does not depend on it).
+    assert train_lifter.main([*run, "--epochs", "2", "--resume"]) == 0
+    assert train_lifter.main([*run, "--epochs", "3", "--resume"]) == 0
+    ours, theirs = (train_lifter.read_checkpoint(d / "checkpoints" / "last.pt") for d in (split, whole))
+    assert ours["training"]["epoch"] == theirs["training"]["epoch"] == 3
+    assert _figures(ours) == _figures(theirs) and ours["best_epoch"] == theirs["best_epoch"]
+    assert ours["scheduler"] == theirs["scheduler"]
+    for key in ("state_dict", "best_state_dict", "optimiser"):
+        expected = _tensors(theirs[key])
+        assert expected and _tensors(ours[key]).keys() == expected.keys()
+        for path, tensor in expected.items():
+            assert torch.equal(_tensors(ours[key])[path], tensor), (key, path)
+    for path, tensor in read_weights(whole / name)["state_dict"].items():
+        assert torch.equal(read_weights(split / name)["state_dict"][path], tensor), path
+    training = read_weights(split / name)["training"]
+    invocations = training["invocations"]
+    assert [(i["first_epoch"], i["last_epoch"]) for i in invocations] == [(1, 1), (2, 2), (3, 3)]
+    assert training["wall_seconds"] == pytest.approx(sum(i["wall_seconds"] for i in invocations), abs=0.1)
+    card = (split / "README.md").read_text()
+    assert "stopped and resumed" in card and "The run stopped after" not in card
+    assert all(f"`{i['command']}` (epoch {i['first_epoch']}, " in card for i in invocations)
+    assert f"Trained on {training['device']}" in card and training["device"].startswith("GPU" if device == "cuda"
+                                                                                         else "CPU")  # fmt: skip
+
+
+def test_a_resume_with_options_that_change_the_result_is_refused_in_one_line(tiny_run, capsys):
+    last = tiny_run / "checkpoints" / "last.pt"
+    before = last.stat().st_mtime_ns
+    run = [*TINY, "--seed", "5", "--out", str(tiny_run), "--resume"]
+    assert train_lifter.main([*run, "--epochs", "3", "--lr", "0.01", "--dropout", "0.1"]) == 2
+    assert capsys.readouterr().err == (
+        f"train_lifter: error: lifter checkpoint {str(last)!r}: --resume needs the checkpoint's options "
+        "(--dropout 0.1 here, 0.25 there; --lr 0.01 here, 0.003 there)\n"
+    )
+    assert train_lifter.main([*run, "--epochs", "2"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "it has trained 3 epochs already, more than --epochs 2" in err
+    assert last.stat().st_mtime_ns == before
+
+
+def _no_data(*args, **kwargs):
+    raise AssertionError("training data was generated before the check")
+
+
+@pytest.mark.parametrize("kind", ["missing", "truncated", "weights_file"])
+def test_a_missing_or_corrupt_checkpoint_is_refused_before_any_data(kind, tiny_run, tmp_path, capsys, monkeypatch):
+    checkpoints = tmp_path / "ckpt"
+    checkpoints.mkdir()
+    last = checkpoints / "last.pt"
+    good = (tiny_run / "checkpoints" / "last.pt").read_bytes()
+    if kind == "truncated":
+        last.write_bytes(good[: len(good) // 2])
+    elif kind == "weights_file":  # best.pt: weights without the training state
+        last.write_bytes((tiny_run / "checkpoints" / "best.pt").read_bytes())
+    expected = {"missing": "no such file", "truncated": "not a readable torch file",
+                "weights_file": "missing field 'options'"}[kind]  # fmt: skip
+    monkeypatch.setattr(train_lifter, "build_training_views", _no_data)
+    out = tmp_path / "out"
+    argv = [*TINY, "--epochs", "3", "--seed", "5", "--resume", "--checkpoint-dir", str(checkpoints), "--out", str(out)]
+    assert train_lifter.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"train_lifter: error: lifter checkpoint {str(last)!r}: ")
+    assert expected in err and "Traceback" not in err
+    assert not out.exists() and [p.name for p in checkpoints.iterdir()] == ([] if kind == "missing" else ["last.pt"])
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the refusal is for a machine without a GPU")
+@pytest.mark.parametrize("device", ["cuda", "cuda:1"])
+def test_a_device_that_is_not_here_is_refused_before_any_data(device, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(train_lifter, "build_training_views", _no_data)
+    assert train_lifter.main([*TINY, "--device", device, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"train_lifter: error: --device {device!r}: no CUDA device here")
+    assert err.endswith("; available: cpu\n") and err.count("\n") == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_device_auto_is_the_gpu_if_there_is_one_and_bad_names_are_refused():
+    gpu = torch.cuda.is_available()
+    assert train_lifter.training_device("auto") == (torch.device("cuda", 0) if gpu else torch.device("cpu"))
+    assert train_lifter.training_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match=r"^--device must be cpu, cuda, cuda:N or auto, got 'gpu'$"):
+        TrainLifterOptions(device="gpu")
 
 
 def test_shipped_weights_load_stream_and_have_their_card():
@@ -304,3 +423,14 @@ def test_every_weights_read_goes_through_the_safe_loader():
             if path.name != "lifter_weights.py" and "torch.load(" in path.read_text():
                 offenders.append(str(path.relative_to(root)))
     assert not offenders, f"torch.load outside perception/lifter_weights.py: {offenders}"
+
+
+def test_the_card_names_each_device_a_resume_moved_the_run_to():
+    from diverfollow.perception.lifter_card import trained_on
+
+    cpu, gpu = "CPU x, torch device cpu", "GPU y, torch device cuda:0"
+    same = [{"device": cpu, "first_epoch": 1, "last_epoch": 2}, {"device": cpu, "first_epoch": 3, "last_epoch": 3}]
+    assert trained_on(same) == cpu
+    moved = [{"device": cpu, "first_epoch": 1, "last_epoch": 2}, {"device": cpu, "first_epoch": 3, "last_epoch": 2},
+             {"device": gpu, "first_epoch": 3, "last_epoch": 5}]  # fmt: skip
+    assert trained_on(moved) == f"{cpu} (epochs 1–2); {gpu} (epochs 3–5)"  # the middle one trained no epoch
