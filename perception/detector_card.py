@@ -115,6 +115,12 @@ def detector_card(
         if opts.lr_schedule == "cosine"
         else f"step: {opts.lr:g}, ×0.1 at 2/3 and 8/9 of {opts.epochs} epochs"
     )
+    flip = (
+        " after averaging them with the mirrored crop's, left and right swapped back (flip test: validated so, and "
+        "recorded in the file, so a loaded detector runs it)"
+        if opts.flip_test
+        else ""
+    )
     return f"""# 2D diver keypoint detector — `{weights_name}`
 
 Written by `python -m diverfollow.perception.train_detector`; do not edit by hand. It is rewritten
@@ -122,7 +128,7 @@ with the weights at every improvement of the validation PCK, and at the end of t
 
 An HRNet-style top-down heatmap network (`diverfollow.perception.detector_net.HeatmapNet`):
 a {opts.input_size}×{opts.input_size} RGB crop around one diver → 16 heatmaps
-({opts.input_size // 4}×{opts.input_size // 4}, stride 4, Human3.6M 16-joint order), decoded with DARK;
+({opts.input_size // 4}×{opts.input_size // 4}, stride 4, Human3.6M 16-joint order), decoded with DARK{flip};
 a joint whose heatmap peak is below {opts.min_confidence:g} is missing. Load with
 `TorchKeypointDetector.from_weights(path)` or `diverfollow.perception.detector_weights.load_detector(path)`
 (the file holds only tensors and plain values and is read with `weights_only=True`).

@@ -14,6 +14,7 @@ Layout (``format`` = :data:`DETECTOR_WEIGHTS_FORMAT`)::
     heatmap_stride       crop pixels per heatmap pixel (4)
     sigma                the training targets' Gaussian sigma (heatmap px): DARK's kernel
     min_confidence       heatmap peak below which a joint is missing (calibrated on held-out renders)
+    flip_test            optional (absent: false): heatmaps averaged with the mirrored crop's, as trained
     joint_order          the 16 joint names, Human3.6M order
     training             what the run that wrote it recorded (command, figures, wall time)
 
@@ -71,12 +72,14 @@ class LoadedDetector(NamedTuple):
         sigma: its targets' Gaussian sigma (heatmap px), for DARK decoding.
         min_confidence: its missing-joint threshold.
         training: the file's ``training`` record.
+        flip_test: whether it runs with the flip test (the file's ``flip_test``; False when absent).
     """
 
     model: HeatmapNet
     sigma: float
     min_confidence: float
     training: dict[str, Any]
+    flip_test: bool = False
 
 
 def detector_config(model: HeatmapNet) -> dict[str, Any]:
@@ -92,7 +95,7 @@ def detector_config(model: HeatmapNet) -> dict[str, Any]:
 
 
 def detector_payload(
-    model: HeatmapNet, sigma: float, min_confidence: float, training: dict[str, Any]
+    model: HeatmapNet, sigma: float, min_confidence: float, training: dict[str, Any], flip_test: bool = False
 ) -> dict[str, Any]:
     """The contents of a detector weights file (module docstring), tensors copied to the CPU.
 
@@ -101,6 +104,7 @@ def detector_payload(
         sigma: the Gaussian sigma (heatmap px) of its training targets.
         min_confidence: the heatmap peak below which a joint is missing.
         training: what the run records about itself (plain values only).
+        flip_test: whether it is run with the flip test (its validation was).
     """
     return {
         "format": DETECTOR_WEIGHTS_FORMAT,
@@ -110,6 +114,7 @@ def detector_payload(
         "heatmap_stride": model.stride,
         "sigma": float(sigma),
         "min_confidence": float(min_confidence),
+        "flip_test": bool(flip_test),
         "joint_order": list(JOINT_NAMES),
         "training": training,
     }
@@ -163,8 +168,13 @@ def load_detector(path: str | Path) -> LoadedDetector:
         model = HeatmapNet(**{k: config[k] for k in DETECTOR_CONFIG_KEYS})
     except (TypeError, ValueError) as exc:
         raise WeightsFileError(path, f"bad model_config ({exc})", KIND) from None
+    flip_test = payload.get("flip_test", False)
+    if not isinstance(flip_test, bool):
+        raise WeightsFileError(path, f"flip_test must be true or false, got {flip_test!r}", KIND)
     state = check_state_dict(path, model, payload["state_dict"], KIND)
     model.load_state_dict(state)
     training = payload.get("training", {})
-    return LoadedDetector(model.eval(), float(sigma), float(threshold), training if isinstance(training, dict) else {})
+    return LoadedDetector(
+        model.eval(), float(sigma), float(threshold), training if isinstance(training, dict) else {}, flip_test
+    )
 

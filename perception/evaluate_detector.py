@@ -48,7 +48,7 @@ REPORT_FORMAT = "diverfollow.detector-evaluation/1"
 #: The looser PCK threshold reported beside PCK@0.05 (a share of the box diagonal).
 LOOSE_PCK_FRACTION = 0.1
 #: The dataset's scene limits the report repeats beside its seed and size (what the frames show).
-DATASET_KEYS = ("water", "suits", "behaviours", "height_range_m")
+DATASET_KEYS = ("water", "suits", "behaviours", "height_range_m", "follow_share")
 
 
 @dataclass
@@ -63,6 +63,10 @@ class EvaluateDetectorOptions:
     max_frames: int = option(0, "read at most this many frames (the first); 0: all")
     batch_size: int = option(32, "frames per detector call")
     threads: int = option(0, "CPU threads for the network; 0: the library's setting")
+    flip_test: str = option(
+        "model", "model (as the weights file or ONNX metadata says), on or off: the flip test "
+        "(heatmaps averaged with the mirrored crop's)", choices=("model", "on", "off"),
+    )
 
     def __post_init__(self) -> None:
         if not self.data:
@@ -123,7 +127,8 @@ def evaluate(
         "format": REPORT_FORMAT,
         "data": {**reader.describe(), **{key: options.get(key) for key in DATASET_KEYS if key in options},
                  "usable_frames": len(detections.frame_index)},  # fmt: skip
-        "detector": {"name": detector.name, "min_confidence": detector.min_confidence},
+        "detector": {"name": detector.name, "min_confidence": detector.min_confidence,
+                     "flip_test": bool(getattr(detector, "flip_test", False))},
         "box_expand": box_expand,
         "pck_fractions": [PCK_FRACTION, LOOSE_PCK_FRACTION],
         "bands": bands,
@@ -143,7 +148,8 @@ def report_markdown(report: dict[str, Any]) -> str:
     lines = [
         f"# Detector evaluation: `{Path(str(data['folder'])).name}`",
         "",
-        f"- detector: {report['detector'].get('file') or report['detector']['name']}",
+        f"- detector: {report['detector'].get('file') or report['detector']['name']}"
+        + (" (flip test)" if report["detector"].get("flip_test") else ""),
         f"- data: `{data['folder']}`, seed {data['seed']}, {data['frames']} frames read, {data['usable_frames']} "
         f"usable for keypoints{f'; {held_out}' if held_out else ''}",
         f"- path: the full frame and the true diver box x{report['box_expand']:g} through the detector, "
@@ -176,11 +182,12 @@ def _detector(options: EvaluateDetectorOptions) -> tuple[KeypointDetector, dict[
     from diverfollow.perception.keypoint_detector import OnnxKeypointDetector, TorchKeypointDetector
 
     threads = options.threads or None
+    flip = None if options.flip_test == "model" else options.flip_test == "on"
     path = Path(options.detector_onnx or options.detector_weights or shipped_weights("detector"))
     source = {"file": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""}
     if options.detector_onnx:
-        return OnnxKeypointDetector(path, num_threads=threads or 2), source
-    return TorchKeypointDetector.from_weights(path, num_threads=threads), source
+        return OnnxKeypointDetector(path, num_threads=threads or 2, flip_test=flip), source
+    return TorchKeypointDetector.from_weights(path, num_threads=threads, flip_test=flip), source
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:

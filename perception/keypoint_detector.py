@@ -11,7 +11,9 @@ returns a :class:`KeypointDetection`. Joints below the detector's ``min_confiden
 
 Two implementations of top-down heatmap detectors share one front and back end
 (:class:`HeatmapKeypointDetector`: crop with :class:`~diverfollow.perception.heatmap_decoding.CropTransform`,
-normalise, run, DARK-decode, map back to the frame) and differ in what runs the network:
+normalise, run, DARK-decode, map back to the frame; with ``flip_test`` the heatmaps are
+averaged with those of the mirrored crop, its left and right joints swapped back, as HRNet
+tests) and differ in what runs the network:
 
 * :class:`TorchKeypointDetector` — our :class:`~diverfollow.perception.detector_net.HeatmapNet`
   in PyTorch (``from_weights`` loads a weights file safely);
@@ -52,7 +54,7 @@ from diverfollow.perception.heatmap_decoding import (
     heatmap_to_crop,
     missing_joints,
 )
-from diverfollow.skeleton import JOINT_NAMES, NUM_JOINTS
+from diverfollow.skeleton import FLIP_PERMUTATION, JOINT_NAMES, NUM_JOINTS
 
 __all__ = [
     "ONNX_FORMAT",
@@ -144,6 +146,8 @@ class HeatmapKeypointDetector(ABC):
         margin: crop side over the box's longer side.
         input_mean: per-channel RGB mean of [0, 1] intensities the network expects.
         input_std: per-channel RGB standard deviation.
+        flip_test: average each crop's heatmaps with its mirror image's (left and right joints
+            swapped back): twice the network's work, a steadier estimate.
     """
 
     def __init__(
@@ -156,6 +160,7 @@ class HeatmapKeypointDetector(ABC):
         margin: float = DEFAULT_MARGIN,
         input_mean: Sequence[float] = INPUT_MEAN,
         input_std: Sequence[float] = INPUT_STD,
+        flip_test: bool = False,
     ) -> None:
         if not (0.0 <= min_confidence <= 1.0):
             raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence!r}")
@@ -169,6 +174,7 @@ class HeatmapKeypointDetector(ABC):
         self.margin = float(margin)
         self.input_mean = tuple(float(m) for m in input_mean)
         self.input_std = tuple(float(s) for s in input_std)
+        self.flip_test = bool(flip_test)
 
     @abstractmethod
     def heatmaps(self, crops: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -196,10 +202,16 @@ class HeatmapKeypointDetector(ABC):
         frames = [_check_frame(f) for f in frames_rgb]
         transforms = [self.transform_for(f.shape, b) for f, b in zip(frames, boxes_px, strict=True)]
         crops = np.stack([t.crop(f) for t, f in zip(transforms, frames, strict=True)])
-        heatmaps = np.asarray(self.heatmaps(normalise_crops(crops, self.input_mean, self.input_std)))
-        expected = (len(frames), NUM_JOINTS, self.input_size // self.stride, self.input_size // self.stride)
+        normalised = normalise_crops(crops, self.input_mean, self.input_std)
+        if self.flip_test:  # the mirrored crops in the same call; heatmap column k mirrors to S/stride - 1 - k
+            normalised = np.concatenate([normalised, np.ascontiguousarray(normalised[..., ::-1])])
+        heatmaps = np.asarray(self.heatmaps(normalised))
+        expected = (len(normalised), NUM_JOINTS, self.input_size // self.stride, self.input_size // self.stride)
         if heatmaps.shape != expected:
             raise ValueError(f"detector {self.name!r} returned heatmaps of shape {heatmaps.shape}, expected {expected}")
+        if self.flip_test:
+            mirrored = heatmaps[len(frames) :, list(FLIP_PERMUTATION), :, ::-1]
+            heatmaps = 0.5 * (heatmaps[: len(frames)] + mirrored)
         decoded = decode_heatmaps(heatmaps, sigma=self.sigma)
         points_crop = heatmap_to_crop(decoded.keypoints_hm, self.stride)
         results = []
@@ -217,7 +229,7 @@ class TorchKeypointDetector(HeatmapKeypointDetector):
 
     Args:
         model: the network (put in eval mode here).
-        sigma, min_confidence, margin: as :class:`HeatmapKeypointDetector`.
+        sigma, min_confidence, margin, flip_test: as :class:`HeatmapKeypointDetector`.
         num_threads: torch intra-op threads to set (None: leave torch's setting).
     """
 
@@ -228,23 +240,28 @@ class TorchKeypointDetector(HeatmapKeypointDetector):
         min_confidence: float = DEFAULT_MIN_CONFIDENCE,
         margin: float = DEFAULT_MARGIN,
         num_threads: int | None = None,
+        flip_test: bool = False,
     ) -> None:
-        super().__init__(model.input_size, model.stride, "heatmapnet-torch", sigma, min_confidence, margin)
+        super().__init__(model.input_size, model.stride, "heatmapnet-torch", sigma, min_confidence, margin,
+                         flip_test=flip_test)  # fmt: skip
         self.model = model.eval()
         if num_threads is not None:
             torch.set_num_threads(num_threads)
 
     @classmethod
     def from_weights(
-        cls, path: str | Path, margin: float = DEFAULT_MARGIN, num_threads: int | None = None
-    ) -> TorchKeypointDetector:
-        """The detector of a weights file (safe load; sigma and threshold as the file records them).
+        cls, path: str | Path, margin: float = DEFAULT_MARGIN, num_threads: int | None = None,
+        flip_test: bool | None = None,
+    ) -> TorchKeypointDetector:  # fmt: skip
+        """The detector of a weights file (safe load; sigma, threshold and flip test as the file records them;
+        ``flip_test`` True or False overrides the file's).
 
         Raises:
             WeightsFileError: the file cannot be used (one line naming it and the problem).
         """
         loaded = load_detector(path)
-        return cls(loaded.model, loaded.sigma, loaded.min_confidence, margin, num_threads)
+        flip = loaded.flip_test if flip_test is None else flip_test
+        return cls(loaded.model, loaded.sigma, loaded.min_confidence, margin, num_threads, flip_test=flip)
 
     def heatmaps(self, crops: NDArray[np.float32]) -> NDArray[np.float32]:
         with torch.inference_mode():
@@ -263,7 +280,7 @@ class OnnxKeypointDetector(HeatmapKeypointDetector):
     """An ONNX heatmap model (module docstring: the contract) run by onnxruntime on the CPU.
 
     The input size and stride come from the model's input and output shapes; the input
-    normalisation and sigma from its ``diverfollow.*`` metadata where it has them
+    normalisation, sigma and flip test from its ``diverfollow.*`` metadata where it has them
     (:func:`export_onnx` writes them), our defaults otherwise.
 
     Args:
@@ -271,6 +288,7 @@ class OnnxKeypointDetector(HeatmapKeypointDetector):
         min_confidence, margin: as :class:`HeatmapKeypointDetector`.
         num_threads: onnxruntime intra-op threads.
         sigma: overrides the model's metadata (None: the metadata's, else DEFAULT_SIGMA).
+        flip_test: overrides the model's metadata (None: the metadata's, else off).
 
     Raises:
         ImportError: onnxruntime is not installed (the message says how to install it).
@@ -284,6 +302,7 @@ class OnnxKeypointDetector(HeatmapKeypointDetector):
         margin: float = DEFAULT_MARGIN,
         num_threads: int = 2,
         sigma: float | None = None,
+        flip_test: bool | None = None,
     ) -> None:
         ort = _require("onnxruntime")
         path = Path(path)
@@ -316,6 +335,7 @@ class OnnxKeypointDetector(HeatmapKeypointDetector):
             min_confidence, margin,
             json.loads(meta["diverfollow.input_mean"]) if "diverfollow.input_mean" in meta else INPUT_MEAN,
             json.loads(meta["diverfollow.input_std"]) if "diverfollow.input_std" in meta else INPUT_STD,
+            meta.get("diverfollow.flip_test") == "true" if flip_test is None else flip_test,
         )  # fmt: skip
         self.path = path
         self.session = session
@@ -327,11 +347,12 @@ class OnnxKeypointDetector(HeatmapKeypointDetector):
         return np.asarray(out, dtype=np.float32)
 
 
-def export_onnx(model: HeatmapNet, path: str | Path, sigma: float = DEFAULT_SIGMA) -> None:
+def export_onnx(model: HeatmapNet, path: str | Path, sigma: float = DEFAULT_SIGMA, flip_test: bool = False) -> None:
     """Write ``model`` as an ONNX heatmap model (the contract in the module docstring), atomically.
 
     Batch size is dynamic; the crop size is the model's ``input_size``. The metadata records
-    the format (:data:`ONNX_FORMAT`), input normalisation, stride, sigma and the joint order.
+    the format (:data:`ONNX_FORMAT`), input normalisation, stride, sigma, whether it is run
+    with the flip test, and the joint order.
     The model's train/eval mode is restored afterwards.
 
     Raises:
@@ -361,6 +382,7 @@ def export_onnx(model: HeatmapNet, path: str | Path, sigma: float = DEFAULT_SIGM
         "diverfollow.input_std": json.dumps(list(INPUT_STD)),
         "diverfollow.stride": str(model.stride),
         "diverfollow.sigma": repr(float(sigma)),
+        "diverfollow.flip_test": "true" if flip_test else "false",
         "diverfollow.joints": json.dumps(list(JOINT_NAMES)),
     }
     for key, value in metadata.items():

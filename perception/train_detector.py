@@ -143,6 +143,9 @@ class TrainDetectorOptions:
         DEFAULT_BOX_EXPAND, "validation box: the true box's sides scaled by this about its centre"
     )
     min_confidence: float = option(DEFAULT_MIN_CONFIDENCE, "heatmap peak below which a joint is missing")
+    flip_test: bool = option(
+        False, "validate with the flip test (heatmaps averaged with the mirrored crop's) and record it in the weights"
+    )
     seed: int = option(0, "seed of every random draw (initialisation, sample order, augmentation)")
     threads: int = option(0, "torch CPU threads; 0: torch's default")
     quiet: bool = option(False, "no per-epoch lines")
@@ -245,7 +248,7 @@ class TrainResult(NamedTuple):
 # --------------------------------------------------------------------------- validation
 def validate(
     model: HeatmapNet, reader: ShardReader, *, sigma: float, min_confidence: float, box_expand: float,
-    batch_size: int = 32,
+    batch_size: int = 32, flip_test: bool = False,
 ) -> dict[str, BandResult]:  # fmt: skip
     """The detector's figures per range band on ``reader``'s usable frames, through ``detect_batch`` (module doc).
 
@@ -253,7 +256,7 @@ def validate(
     command shares: the figures here are the ones it reports for the same weights and data.
     """
     was_training = model.training
-    detector = TorchKeypointDetector(model, sigma=sigma, min_confidence=min_confidence)
+    detector = TorchKeypointDetector(model, sigma=sigma, min_confidence=min_confidence, flip_test=flip_test)
     try:
         detections = detect_dataset(detector, reader, box_expand=box_expand, batch_size=batch_size)
     finally:
@@ -419,14 +422,15 @@ def train(opts: TrainDetectorOptions, command: str = "") -> TrainResult:
         train_seconds = time.monotonic() - epoch_start
         scheduler.step()
         val = validate(model, val_reader, sigma=opts.sigma, min_confidence=opts.min_confidence,
-                       box_expand=opts.val_box_expand)  # fmt: skip
+                       box_expand=opts.val_box_expand, flip_test=opts.flip_test)  # fmt: skip
         last_epoch_seconds = time.monotonic() - epoch_start
         record = EpochRecord(epoch, total / max(seen, 1), seen, lr, val, last_epoch_seconds, train_seconds)
         history.append(record)
         improved = best_epoch == 0 or val["all"].pck > history[best_epoch - 1].val["all"].pck
         if improved:
             best_epoch = epoch
-            save_detector_weights(opts.out, detector_payload(model, opts.sigma, opts.min_confidence, summary(epoch)))
+            payload = detector_payload(model, opts.sigma, opts.min_confidence, summary(epoch), opts.flip_test)
+            save_detector_weights(opts.out, payload)
         save_detector_weights(opts.checkpoint_path, {
             "format": CHECKPOINT_FORMAT, "options": dataclasses.asdict(opts), "epoch": epoch,
             "model_config": detector_config(model),

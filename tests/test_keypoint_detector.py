@@ -30,7 +30,7 @@ from diverfollow.perception.keypoint_detector import (
     export_onnx,
 )
 from diverfollow.perception.lifter_weights import WeightsFileError, save_weights
-from diverfollow.skeleton import NUM_JOINTS
+from diverfollow.skeleton import FLIP_PERMUTATION, NUM_JOINTS
 
 
 def _tiny_net(seed: int = 0) -> HeatmapNet:
@@ -120,6 +120,30 @@ def test_torch_detector_batch_equals_single_frames() -> None:
         assert np.all(np.isfinite(alone.keypoints_px)) and np.all((alone.confidence >= 0) & (alone.confidence <= 1))
 
 
+def test_flip_test_is_mirror_symmetric_and_averages_both_views() -> None:
+    # The flip-tested detector of a mirrored frame is the mirror of its detection of the frame (left and right
+    # swapped, x -> W - 1 - x): a wrong joint permutation or a heatmap column off by one breaks it. A plain
+    # detector is not symmetric so (its network is not), and the flip test lands between it and its mirror.
+    frame, box = _frame(3), (30.0, 10.0, 90.0, 110.0)
+    width = frame.shape[1]
+    mirrored_box = (width - 1 - box[2], box[1], width - 1 - box[0], box[3])
+
+    def mirror(points: NDArray[np.float64]) -> NDArray[np.float64]:
+        out = np.asarray(points, np.float64)[list(FLIP_PERMUTATION)].copy()
+        out[:, 0] = width - 1 - out[:, 0]
+        return out
+
+    flipped = TorchKeypointDetector(_tiny_net(), flip_test=True, min_confidence=0.0)
+    plain = TorchKeypointDetector(_tiny_net(), min_confidence=0.0)
+    ours, theirs = flipped.detect(frame, box), flipped.detect(np.ascontiguousarray(frame[:, ::-1]), mirrored_box)
+    np.testing.assert_allclose(theirs.keypoints_px, mirror(ours.keypoints_px), atol=1e-3)
+    np.testing.assert_allclose(theirs.confidence, ours.confidence[list(FLIP_PERMUTATION)], atol=1e-5)
+    a, b = plain.detect(frame, box), plain.detect(np.ascontiguousarray(frame[:, ::-1]), mirrored_box)
+    assert np.abs(b.keypoints_px - mirror(a.keypoints_px)).max() > 0.5
+    # The averaged heatmaps' peaks: at most the larger of the two views' confidences.
+    assert np.all(ours.confidence <= np.maximum(a.confidence, b.confidence[list(FLIP_PERMUTATION)]) + 1e-6)
+
+
 # --------------------------------------------------------------------------- weights
 def test_weights_round_trip(tmp_path: Path) -> None:
     net = _tiny_net(seed=2)
@@ -134,6 +158,19 @@ def test_weights_round_trip(tmp_path: Path) -> None:
         torch.testing.assert_close(loaded.model(x), net(x), rtol=0, atol=0)
     detector = TorchKeypointDetector.from_weights(path)
     assert (detector.sigma, detector.min_confidence, detector.input_size) == (1.75, 0.4, 64)
+    assert not detector.flip_test and not loaded.flip_test
+    # The flip test is part of the file (as validated); from_weights may override it.
+    flipped = tmp_path / "flipped.pt"
+    save_detector_weights(flipped, detector_payload(net, 1.75, 0.4, {}, flip_test=True))
+    assert load_detector(flipped).flip_test and TorchKeypointDetector.from_weights(flipped).flip_test
+    assert not TorchKeypointDetector.from_weights(flipped, flip_test=False).flip_test
+    older = detector_payload(net, 1.75, 0.4, {})
+    del older["flip_test"]  # a file from before the field: no flip test
+    save_detector_weights(tmp_path / "older.pt", older)
+    assert not load_detector(tmp_path / "older.pt").flip_test
+    save_detector_weights(tmp_path / "bad.pt", {**older, "flip_test": "yes"})
+    with pytest.raises(WeightsFileError, match=r"flip_test must be true or false, got 'yes'"):
+        load_detector(tmp_path / "bad.pt")
 
 
 def test_damaged_weights_are_one_line_errors(tmp_path: Path) -> None:
@@ -198,6 +235,15 @@ def test_onnx_export_matches_pytorch(exported: tuple[HeatmapNet, Path]) -> None:
     torch_detection = TorchKeypointDetector(net).detect(_frame(), (30.0, 10.0, 70.0, 100.0))
     onnx_detection = detector.detect(_frame(), (30.0, 10.0, 70.0, 100.0))
     np.testing.assert_allclose(onnx_detection.confidence, torch_detection.confidence, atol=1e-4)
+    assert not detector.flip_test
+    # Exported with the flip test, the ONNX detector runs it as the torch one does.
+    flipped_path = path.with_name("flipped.onnx")
+    export_onnx(net, flipped_path, sigma=1.5, flip_test=True)
+    flipped = OnnxKeypointDetector(flipped_path)
+    assert flipped.flip_test and not OnnxKeypointDetector(flipped_path, flip_test=False).flip_test
+    torch_flipped = TorchKeypointDetector(net, flip_test=True).detect(_frame(), (30.0, 10.0, 70.0, 100.0))
+    onnx_flipped = flipped.detect(_frame(), (30.0, 10.0, 70.0, 100.0))
+    np.testing.assert_allclose(onnx_flipped.keypoints_px, torch_flipped.keypoints_px, atol=1e-2)
 
 
 def test_onnx_bad_files_are_one_line_errors(tmp_path: Path, exported: tuple[HeatmapNet, Path]) -> None:

@@ -209,9 +209,13 @@ def test_command_end_to_end_and_resume_repeats_an_uninterrupted_run(rendered_dat
         _run(rendered_dataset, tmp_path / "other" / "det.pt", "--widths", "8,24", "--init-weights", str(whole))
     # More branches: the net grows from the weights (the same heatmaps until it trains; detector_net's test).
     grown = tmp_path / "grown" / "det.pt"
-    assert _run(rendered_dataset, grown, "--epochs", "1", "--widths", "8,16,32", "--init-weights", str(whole)) == 0
-    assert load_detector(grown).model.widths == (8, 16, 32)
-    assert f"`{whole}` were this run's --init-weights" in grown.with_suffix(".md").read_text()
+    # It validates with the flip test when asked, and the weights file says so.
+    assert _run(rendered_dataset, grown, "--epochs", "1", "--widths", "8,16,32", "--init-weights", str(whole),
+                "--flip-test") == 0  # fmt: skip
+    assert load_detector(grown).model.widths == (8, 16, 32) and load_detector(grown).flip_test
+    assert not load_detector(whole).flip_test
+    card = grown.with_suffix(".md").read_text()
+    assert f"`{whole}` were this run's --init-weights" in card and "(flip test:" in card
 
 
 def test_foreground_weighted_loss_is_the_weighted_sum_of_its_pixels() -> None:
