@@ -38,6 +38,7 @@ import pickle
 import re
 import warnings
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,7 @@ __all__ = [
     "OUTPUT_LAYOUT",
     "WEIGHTS_FORMAT",
     "WeightsFileError",
+    "check_resume_options",
     "check_state_dict",
     "load_lifter",
     "model_config",
@@ -236,6 +238,23 @@ def read_weights(
         if key not in payload:
             raise WeightsFileError(path, f"missing field {key!r}", kind)
     return payload
+
+
+def check_resume_options(
+    path: str | Path, theirs: Any, ours: dict[str, Any], may_differ: Sequence[str], kind: str
+) -> None:
+    """Refuse a resume whose options (``ours``, a training command's option fields) differ from the
+    checkpoint's (``theirs``) in a field outside ``may_differ`` (those that change no result).
+
+    Raises:
+        WeightsFileError: one line naming every differing option as its flag, here and there.
+    """
+    if not isinstance(theirs, dict):
+        raise WeightsFileError(path, f"its options are a {type(theirs).__name__}, expected a dict", kind)
+    changed = [f"--{k.replace('_', '-')} {ours[k]!r} here, {theirs.get(k)!r} there"
+               for k in ours if k not in may_differ and theirs.get(k) != ours[k]]  # fmt: skip
+    if changed:
+        raise WeightsFileError(path, f"--resume needs the checkpoint's options ({'; '.join(changed)})", kind)
 
 
 def training_lineage(path: str | Path) -> list[dict[str, Any]]:

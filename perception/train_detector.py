@@ -71,7 +71,7 @@ from diverfollow.perception.detector_weights import (
 from diverfollow.perception.heatmap_decoding import DEFAULT_MIN_CONFIDENCE, DEFAULT_SIGMA
 from diverfollow.perception.keypoint_detector import TorchKeypointDetector
 from diverfollow.perception.lifter_card import describe_device
-from diverfollow.perception.lifter_weights import WeightsFileError, read_weights
+from diverfollow.perception.lifter_weights import WeightsFileError, check_resume_options, read_weights
 
 __all__ = [
     "BANDS",
@@ -307,12 +307,7 @@ def _resumable_checkpoint(opts: TrainDetectorOptions) -> dict[str, Any]:
     """``--checkpoint``'s contents, refused unless written with the same options (except those changing nothing)."""
     path = opts.checkpoint_path
     payload = read_checkpoint(path)
-    theirs, ours = payload["options"], dataclasses.asdict(opts)
-    changed = [f"--{k.replace('_', '-')} {ours[k]!r} here, {theirs.get(k)!r} there"
-               for k in ours if k not in RESUMABLE_CHANGES and theirs.get(k) != ours[k]]  # fmt: skip
-    if changed:
-        raise WeightsFileError(path, f"--resume needs the checkpoint's options ({'; '.join(changed)})",
-                               "detector checkpoint")  # fmt: skip
+    check_resume_options(path, payload["options"], dataclasses.asdict(opts), RESUMABLE_CHANGES, "detector checkpoint")
     return payload
 
 

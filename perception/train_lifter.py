@@ -70,6 +70,7 @@ from diverfollow.perception.lifter_weights import (
     TRAIN_COMMAND,
     WEIGHTS_FORMAT,
     WeightsFileError,
+    check_resume_options,
     check_state_dict,
     load_lifter,
     model_config,
@@ -425,13 +426,9 @@ def _resumable_checkpoint(opts: TrainLifterOptions) -> dict[str, Any]:
         raise WeightsFileError(path, "no such file: --resume continues the last.pt that a run with these --out "
                                "and --checkpoint-dir writes after every epoch", CHECKPOINT)  # fmt: skip
     payload = read_checkpoint(path)
-    theirs, ours = payload["options"], dataclasses.asdict(opts)
-    if not isinstance(theirs, dict) or not isinstance(payload["history"], list):
-        raise WeightsFileError(path, "its options are not a dict or its history not a list", CHECKPOINT)
-    changed = [f"--{k.replace('_', '-')} {ours[k]!r} here, {theirs.get(k)!r} there"
-               for k in ours if k not in RESUMABLE_CHANGES and theirs.get(k) != ours[k]]  # fmt: skip
-    if changed:
-        raise WeightsFileError(path, f"--resume needs the checkpoint's options ({'; '.join(changed)})", CHECKPOINT)
+    if not isinstance(payload["history"], list):
+        raise WeightsFileError(path, "its history is not a list", CHECKPOINT)
+    check_resume_options(path, payload["options"], dataclasses.asdict(opts), RESUMABLE_CHANGES, CHECKPOINT)
     if len(payload["history"]) > opts.epochs:
         raise WeightsFileError(path, f"--resume: it has trained {len(payload['history'])} epochs already, more "
                                f"than --epochs {opts.epochs}", CHECKPOINT)  # fmt: skip
