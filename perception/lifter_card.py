@@ -10,6 +10,7 @@ device. The training command (:mod:`diverfollow.perception.train_lifter`) writes
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import platform
 from collections.abc import Sequence
@@ -18,11 +19,14 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from diverfollow.config import RANGE_BANDS_M
 from diverfollow.perception.lifter import TemporalLifter
+from diverfollow.perception.lifter_validation import POSE_BANDS, POSE_FRAME_STRIDE
 from diverfollow.perception.lifter_weights import INPUT_NORMALISATION, OUTPUT_LAYOUT
+from diverfollow.perception.lifter_windows import RANGE_BIN_QUANTILES, RangeBins
 
 if TYPE_CHECKING:
-    from diverfollow.perception.train_lifter import EpochRecord, TrainLifterOptions
+    from diverfollow.perception.train_lifter import EpochRecord, TrainLifterOptions, ValidationResult
 
 __all__ = ["describe_device", "model_card", "trained_on", "training_throughput"]
 
@@ -72,6 +76,63 @@ def training_throughput(history: Sequence[EpochRecord]) -> tuple[int, float, flo
     return windows, seconds, windows / seconds if seconds > 0 else float("nan")
 
 
+def _cm(value: float, signed: bool = False) -> str:
+    """A length in cm for a table cell; "–" where there was nothing to measure (NaN)."""
+    return "–" if math.isnan(value) else f"{value:+.1f}" if signed else f"{value:.1f}"
+
+
+def _bands(values: Sequence[float], signed: bool = False) -> str:
+    return " / ".join(_cm(v, signed) for v in values)
+
+
+def _pose_columns(val: ValidationResult) -> str:
+    """The per-epoch table's pose-level cells: translation median, mean, per band; depth error."""
+    pose = val.pose
+    return (f"{_cm(pose.median_cm)} | {_cm(pose.mean_cm)} | {_bands([pose.band_median_cm(b) for b in POSE_BANDS])} | "
+            f"{_cm(pose.depth_error_cm, signed=True)}")  # fmt: skip
+
+
+def _range_table(bins: RangeBins, history: Sequence[EpochRecord], balanced: bool) -> str:
+    """The training windows per range bin: in the data, and (``--range-balance``) in the run's draws."""
+    edges = bins.edges_m
+    drawn = [sum(r.range_drawn[b] for r in history if r.range_drawn) for b in range(len(bins.counts))]
+    total_drawn = sum(drawn)
+    lines = []
+    for b, (count, share) in enumerate(zip(bins.counts, bins.shares, strict=True)):
+        # No row starts with a digit: the per-epoch table's rows are the card's only ones that do.
+        if b == 0:
+            span = f"< {edges[1]:.2f}"
+        elif b == len(bins.counts) - 1:
+            span = f"≥ {edges[b]:.2f}"
+        else:
+            span = f"[{edges[b]:.2f}, {edges[b + 1]:.2f})"
+        after = f" {100 * drawn[b] / total_drawn:.1f} |" if balanced and total_drawn else ""
+        lines.append(f"| {span} | {count} | {100 * share:.1f} |{after}")
+    low, high = (100 * q for q in RANGE_BIN_QUANTILES)
+    head = "| range (m) | windows | share of the data (%) |"
+    rule = "| --- | --- | --- |"
+    if balanced:
+        head += " share of the windows drawn (%, all epochs) |"
+        rule += " --- |"
+        how = (f"With `--range-balance` every bin gave an equal share of each epoch's windows, drawn without "
+               f"replacement within it: {total_drawn} windows over the run's {len(history)} epochs. A bin with fewer "
+               "windows than its share gives all of them, and the other bins share the rest.")  # fmt: skip
+    else:
+        how = "The windows were drawn uniformly (`--range-balance` off): each epoch's draw has the data's shares."
+    return f"""### Range bins of the training windows
+
+The range is the target frame's Spine joint distance from the camera (m, the eval's ‖t‖); {len(bins.counts)} \
+log-spaced bins
+between the {low:g} % and {high:g} % quantiles of the windows' ranges, the windows beyond them counted in the end \
+bins.
+{how}
+
+{head}
+{rule}
+{chr(10).join(lines)}
+"""
+
+
 def _parameter_count(widths: Sequence[int], channels: int) -> int:
     model = TemporalLifter(filter_widths=widths, channels=channels)
     return sum(p.numel() for p in model.parameters())
@@ -92,6 +153,7 @@ def model_card(
     lineage: Sequence[dict[str, Any]],
     device: str,
     invocations: Sequence[dict[str, Any]] = (),
+    range_bins: RangeBins | None = None,
 ) -> str:
     """The card's Markdown.
 
@@ -112,6 +174,8 @@ def model_card(
             where a resume moved the run to another).
         invocations: the commands that trained this run, oldest first (more than one: it was
             resumed), each with ``command``, ``first_epoch``, ``last_epoch``, ``wall_seconds``, ``device``.
+        range_bins: the training windows' range bins (:func:`~diverfollow.perception.lifter_windows.range_bins`),
+            tabulated with the shares drawn; None: no table.
     """
     final = history[-1]
     loop_windows, loop_seconds, loop_rate = training_throughput(history)
@@ -127,7 +191,8 @@ def model_card(
     }[opts.augment]
     rows = "\n".join(
         f"| {r.epoch} | {r.samples} | {r.lr:.3g} | {r.train_loss:.4f} | {r.val.mpjpe_mm:.1f} | "
-        f"{r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | {r.val.limb_ratio:.3f} | {r.seconds:.0f} | "
+        f"{r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | {r.val.limb_ratio:.3f} | {_pose_columns(r.val)} | "
+        f"{r.seconds:.0f} | "
         f"{r.samples / r.train_seconds if r.train_seconds > 0 else float('nan'):.0f} |"
         for r in history
     )
@@ -136,6 +201,19 @@ def model_card(
         f"{r.val.limb_ratio:.3f} |"
         for label, r in (("best (shipped)", best), ("final", final))
     )
+    pose_results = "\n".join(
+        f"| {label} | {r.epoch} | {r.val.pose.frames} | {100 * r.val.pose.valid_share:.1f} | "
+        f"{_cm(r.val.pose.median_cm)} | {_cm(r.val.pose.mean_cm)} | "
+        f"{_bands([r.val.pose.band_median_cm(b) for b in POSE_BANDS])} | {_cm(r.val.pose.depth_error_cm, True)} | "
+        f"{_bands([r.val.pose.band_depth_error_cm(b) for b in POSE_BANDS], signed=True)} |"
+        for label, r in (("best (shipped)", best), ("final", final))
+    )
+    band_spans = ", ".join(f"{name} {low:.2f}–{high:.2f} m" for name, (low, high) in RANGE_BANDS_M.items())
+    band_frames = ", ".join(f"{b} {best.val.pose.band_frames(b)}" for b in POSE_BANDS)
+    selected_by = {"mpjpe": "validation MPJPE", "translation": "the pose-level median validation translation error"}[
+        opts.select_by
+    ]
+    range_section = "" if range_bins is None else "\n" + _range_table(range_bins, history, opts.range_balance)
     paper_note = ""
     if opts.channels != 1024:
         paper_note = (
@@ -224,18 +302,32 @@ the file holds only tensors and plain values and is read with `weights_only=True
 | --- | --- | --- | --- | --- | --- |
 {results}
 
-The shipped weights are those of the best epoch by validation MPJPE. Refined 2D is measured
+The shipped weights are those of the best epoch by {selected_by} (`--select-by {opts.select_by}`). \
+Refined 2D is measured
 against the clean projection of the true 3D; the detector column is the raw (noisy) 2D the
 lifter was fed, for comparison. The limb ratio is the mean estimated / true length of the 8 limbs
 of the scale correction: below 1, that correction scales the pose up and the diver is placed too
 far by the shortfall. {best.val.frames} validation frames.
 
+Pose level: the run-time pose solver (limb-length scale correction from the true limb lengths, torso frame,
+RANSAC PnP on the {"refined" if opts.architecture == "videopose5ch" else "detector's"} 2D) places the diver from \
+the lifted output on every {POSE_FRAME_STRIDE}th validation frame;
+translation error ‖t̂ − t‖ of the torso origin (Spine) in cm over the frames with a valid pose, per eval range band
+by the true range ({band_spans}; valid frames of the best epoch:
+{band_frames}), and the signed depth error t̂_z − t_z (cm, positive: placed too far).
+
+| | epoch | frames solved | valid pose (%) | t median (cm) | t mean (cm) | t median close / medium / long (cm) | \
+z error (cm) | z error close / medium / long (cm) |
+| --- | --- | --- | --- | --- | --- | --- | --- | --- |
+{pose_results}
+
 {stop_note}
 ### Per epoch
 
 | epoch | windows | lr | train loss | val MPJPE (mm) | val refined 2D (px) | val detector 2D (px) | \
-val limb ratio | seconds | windows/s (training loop) |
-| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |
+val limb ratio | val t median (cm) | val t mean (cm) | val t close / medium / long (cm) | val z error (cm) | \
+seconds | windows/s (training loop) |
+| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |
 {rows}
 
 ## Command
@@ -259,11 +351,12 @@ Seed {opts.seed}; epoch e's batch order and dropout from `SeedSequence([{opts.se
 * Detector noise (`DetectorNoiseModel`): {", ".join(f"{k} = {v}" for k, v in noise.items())}.
 * Augmentation (training split only): {augment}; {recipe["sequences_after_augmentation"]} sequences after it.
 * Windows: {train_windows} receptive-field windows (frame stride {opts.frame_stride}); per epoch
-  {"all of them" if opts.samples_per_epoch == 0 else f"{opts.samples_per_epoch} drawn without replacement"},
+  {"all of them" if opts.samples_per_epoch == 0 else f"{opts.samples_per_epoch} drawn without replacement"}\
+{", range-balanced (below)" if opts.range_balance else ""},
   batch {opts.batch_size}.
 * Validation: {opts.val_sequences} new divers (seed stream SeedSequence([{opts.seed}, 1]): different
   bodies, motions and placements), one view each, same camera and noise models, no augmentation.
-
+{range_section}
 ## Training
 
 Adam, lr {opts.lr:g}, ×{opts.lr_decay:g} per epoch; loss {loss_text}; dropout {opts.dropout:g}; \

@@ -6,11 +6,18 @@ detector's 2D of the frames the lifter sees (normalised image coordinates), the 
 root-relative 3D joints (m, OpenCV camera frame) and its clean refined 2D (DESIGN §2).
 :func:`fill_missing_keypoints` fills the detector's missed joints as the streaming lifter
 does at run time.
+
+``--range-balance`` of the training command draws the windows so that every camera-to-diver
+range bin has the same share: :attr:`LifterWindows.target_range_m` is each window's range,
+:func:`range_bins` bins it (log-spaced, :data:`RANGE_BINS` bins between the
+:data:`RANGE_BIN_QUANTILES` of the data), and :func:`range_balanced_draw` draws an equal number
+of windows from each bin, without replacement.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -20,9 +27,28 @@ from torch.utils.data import Dataset
 from diverfollow.camera import normalise_pixels
 from diverfollow.geometry import FloatArray
 from diverfollow.perception.sequences import CameraSequence, check_joint_array
-from diverfollow.skeleton import NUM_JOINTS
+from diverfollow.skeleton import NUM_JOINTS, SPINE
 
-__all__ = ["LifterWindows", "fill_missing_keypoints"]
+__all__ = [
+    "RANGE_BINS",
+    "RANGE_BIN_QUANTILES",
+    "LifterWindows",
+    "RangeBins",
+    "fill_missing_keypoints",
+    "range_balanced_draw",
+    "range_bins",
+]
+
+#: Range bins of ``--range-balance``, log-spaced: the image scale of the diver goes as 1 / range,
+#: so equal log steps are equal steps of apparent size. Over the default training data (the 1–99 %
+#: quantiles are 2.8–16.5 m after the depth augmentation; measured on 100 motions) 8 bins are each
+#: 1.25× wide, about as wide as the eval's close band (2.64–3.50 m, 1.32×): each of the eval's bands
+#: is about one bin (edges 2.78, 3.47, 4.34, 5.42, 6.78, 8.47, 10.59, 13.24, 16.55 m).
+RANGE_BINS = 8
+#: The outer edges are these quantiles of the windows' ranges, and the windows beyond them count
+#: in the end bins: a few windows far outside the bulk (a diver passing the lagging camera) would
+#: otherwise make near-empty end bins whose handful of windows were drawn again every epoch.
+RANGE_BIN_QUANTILES = (0.01, 0.99)
 
 
 def fill_missing_keypoints(keypoints_2d: ArrayLike) -> FloatArray:
@@ -57,6 +83,101 @@ def fill_missing_keypoints(keypoints_2d: ArrayLike) -> FloatArray:
     return np.where(frame_any[..., None], filled, mean[:, None, :])
 
 
+class RangeBins(NamedTuple):
+    """Camera-to-diver range bins of a set of windows (:func:`range_bins`).
+
+    edges_m: (B + 1,) increasing bin edges (m); bin b is [edges_m[b], edges_m[b + 1]), and the
+        first and last bins also hold the windows below and above the outer edges.
+    bin_of: (N,) the bin of each window, 0 … B − 1.
+    counts: (B,) windows per bin.
+    """
+
+    edges_m: FloatArray
+    bin_of: NDArray[np.int64]
+    counts: NDArray[np.int64]
+
+    @property
+    def shares(self) -> FloatArray:
+        """(B,) share of the windows in each bin."""
+        return self.counts / max(int(self.counts.sum()), 1)
+
+    def drawn(self, indices: ArrayLike) -> NDArray[np.int64]:
+        """(B,) how many of the windows ``indices`` fall in each bin."""
+        return np.bincount(self.bin_of[np.asarray(indices, dtype=np.int64)], minlength=len(self.counts))
+
+    def balanced_quotas(self, num_samples: int, generator: torch.Generator) -> NDArray[np.int64]:
+        """(B,) windows to draw from each bin: ``num_samples`` shared equally among the bins with windows.
+
+        A bin with fewer windows than its share gives all of them and the others share the rest
+        equally; the few windows left over by the integer division go to bins drawn at random.
+
+        Raises:
+            ValueError: ``num_samples`` not in [1, windows].
+        """
+        total = int(self.counts.sum())
+        if not (isinstance(num_samples, int) and 1 <= num_samples <= total):
+            raise ValueError(f"num_samples must be an integer in [1, {total}] (the windows), got {num_samples!r}")
+        quotas = np.zeros_like(self.counts)
+        left = num_samples
+        while left > 0:
+            open_bins = np.flatnonzero(quotas < self.counts)
+            share = left // len(open_bins)
+            if share == 0:  # fewer left than open bins: one more each for `left` of them, drawn at random
+                chosen = open_bins[torch.randperm(len(open_bins), generator=generator)[:left].numpy()]
+                quotas[chosen] += 1
+                break
+            added = np.minimum(share, self.counts[open_bins] - quotas[open_bins])
+            quotas[open_bins] += added
+            left -= int(added.sum())
+        return quotas
+
+
+def range_bins(
+    ranges_m: ArrayLike, bins: int = RANGE_BINS, quantiles: tuple[float, float] = RANGE_BIN_QUANTILES
+) -> RangeBins:
+    """Bin ranges (m) into ``bins`` log-spaced bins between their ``quantiles``.
+
+    Raises:
+        ValueError: no ranges, a range that is not finite and positive, or a bad ``bins`` or ``quantiles``.
+    """
+    r = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
+    if r.size == 0 or not (np.all(np.isfinite(r)) and np.all(r > 0.0)):
+        raise ValueError("ranges_m must be at least one finite range > 0 (m)")
+    if not (isinstance(bins, int) and bins >= 1):
+        raise ValueError(f"bins must be an integer >= 1, got {bins!r}")
+    low_q, high_q = quantiles
+    if not 0.0 <= low_q < high_q <= 1.0:
+        raise ValueError(f"quantiles must be (low, high) with 0 <= low < high <= 1, got {quantiles!r}")
+    low, high = (float(q) for q in np.quantile(r, [low_q, high_q]))
+    high = max(high, low * (1.0 + 1e-6))  # every window at one range: one narrow bin holds them all
+    edges = np.geomspace(low, high, bins + 1)
+    bin_of = np.searchsorted(edges[1:-1], r, side="right").astype(np.int64)
+    return RangeBins(edges, bin_of, np.bincount(bin_of, minlength=bins).astype(np.int64))
+
+
+def range_balanced_draw(bins: RangeBins, num_samples: int, generator: torch.Generator) -> torch.Tensor:
+    """``num_samples`` distinct window indices with every range bin equally represented, in random order.
+
+    Each bin gives its :meth:`RangeBins.balanced_quotas` of windows, drawn uniformly without
+    replacement within the bin; the union is then shuffled. Drawing whole bins to quota, not
+    window by window with weight 1 / (windows in its bin) as
+    :class:`torch.utils.data.WeightedRandomSampler` does, keeps the shares exact: a weighted
+    draw without replacement thins the small bins as it goes and leaves them short (measured:
+    11.4–13.5 % instead of 12.5 % per bin, drawing 30 000 of 594 000 default-recipe windows),
+    and :func:`torch.multinomial` refuses more than 2^24 windows. All draws come from ``generator``.
+    """
+    quotas = bins.balanced_quotas(num_samples, generator)
+    members = np.argsort(bins.bin_of, kind="stable")  # window indices, bin by bin
+    starts = np.concatenate([[0], np.cumsum(bins.counts)])
+    chosen = [
+        members[starts[b] + torch.randperm(int(bins.counts[b]), generator=generator)[:quota].numpy()]
+        for b, quota in enumerate(quotas)
+        if quota > 0
+    ]
+    picked = torch.from_numpy(np.concatenate(chosen))
+    return picked[torch.randperm(len(picked), generator=generator)]
+
+
 class LifterWindows(Dataset):
     """Receptive-field windows of :class:`CameraSequence` for VideoPose5CH training.
 
@@ -72,7 +193,9 @@ class LifterWindows(Dataset):
       3D, in normalised image coordinates (X/Z, Y/Z): jitter-free, as DESIGN §2 says.
 
     ``frame_stride`` keeps every n-th target frame (neighbouring windows overlap almost
-    entirely, so a stride > 1 thins the data at little cost).
+    entirely, so a stride > 1 thins the data at little cost). :attr:`target_range_m` is each
+    item's range: the distance (m) of frame t's Spine joint from the camera centre, the
+    range ‖t‖ of the eval's bands.
     """
 
     def __init__(
@@ -94,6 +217,7 @@ class LifterWindows(Dataset):
         self._targets_3d: list[NDArray[np.float32]] = []
         self._targets_2d: list[NDArray[np.float32]] = []
         index: list[tuple[int, int]] = []
+        ranges: list[FloatArray] = []
         for s, seq in enumerate(sequences):
             K = seq.intrinsics
             kp = fill_missing_keypoints(seq.keypoints_2d)
@@ -107,7 +231,10 @@ class LifterWindows(Dataset):
             self._targets_3d.append(seq.joints_3d_root_relative.astype(np.float32))
             self._targets_2d.append((seq.joints_3d[..., :2] / z[..., None]).astype(np.float32))
             index.extend((s, t) for t in range(0, seq.frames, frame_stride))
+            ranges.append(np.linalg.norm(seq.joints_3d[::frame_stride, SPINE], axis=-1))
         self._index = np.array(index, dtype=np.int64)
+        #: (N,) range of each item's target frame (m): its Spine joint's distance from the camera.
+        self.target_range_m: FloatArray = np.concatenate(ranges)
         offset = np.arange(receptive_field)
         self._offsets = offset - (receptive_field - 1) if causal else offset - (receptive_field - 1) // 2
 

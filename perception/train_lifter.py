@@ -17,11 +17,28 @@ Run as ``python -m diverfollow.perception.train_lifter``. The recipe:
    (:func:`losses.lifter_loss`, λ = 0.46, β = 0.2), on ``--device`` (``cpu``, ``cuda``,
    ``cuda:N`` or ``auto``; one that does not exist is refused before any data is made).
    Epoch e's batch order and dropout come from ``SeedSequence([seed, 3, e])`` alone, so
-   they do not depend on how many epochs ran before in the same process.
+   they do not depend on how many epochs ran before in the same process. The windows are
+   drawn uniformly, or with ``--range-balance`` so that each camera-to-diver range bin
+   (:func:`lifter_windows.range_bins`: 8 log-spaced bins over the data's 1–99 % range
+   quantiles) has the same share of the draw: after the depth augmentation close views are
+   a small share of the data (with the default recipe 3.8 % of the windows lie below 4 m and
+   1.5 % in the eval's close band, 2.64–3.50 m), and the lifter learnt them flattened. Each
+   bin gives an equal share of the epoch's windows, drawn without replacement within it
+   (:func:`lifter_windows.range_balanced_draw`; it needs ``--samples-per-epoch``, since a
+   draw of every window cannot change the shares). The card tabulates the bins, their share
+   of the data and of the windows drawn.
 3. **Validation** each epoch in the form the model is used: the full-sequence form on whole,
    edge-padded validation sequences (:func:`lifter.lift_sequence`, equal to the streaming
    lifter up to float rounding): MPJPE (mm) of the root-relative 3D joints and the mean
-   pixel error of the refined 2D against the clean projection, beside the raw detector's.
+   pixel error of the refined 2D against the clean projection, beside the raw detector's;
+   and the pose-level score (:func:`lifter_validation.pose_score`): the run-time pose solver
+   (limb-length scale correction, torso frame, RANSAC PnP on the refined 2D) places the
+   diver from the lifted output on every 5th frame, and the translation error (cm; median,
+   mean, median per eval range band) and signed depth error (cm, positive: too far) of the
+   solved position are recorded (the scoring measured 3.4 s an epoch for the default 64 × 200
+   validation frames, 2560 of them solved, on a 2-core CPU busy with another training; all
+   12 800 took 16.7 s and moved the median by 0.01 cm). ``--select-by`` picks the score that
+   chooses the best epoch: ``mpjpe`` or ``translation`` (the median translation error).
 4. **Checkpoints** each epoch in ``--checkpoint-dir`` (atomic writes): ``best.pt``, the best
    epoch's weights, and ``last.pt``, everything a resume needs (model, optimiser, schedule,
    history, the best epoch and its weights, wall time, lineage). ``--resume`` continues from
@@ -38,6 +55,19 @@ Beside it: :mod:`~diverfollow.perception.lifter_weights` (the weights format, it
 and the one safe loader, :func:`~diverfollow.perception.lifter_weights.load_lifter`) and
 :mod:`~diverfollow.perception.lifter_card` (the model card). ``--init-weights`` is read
 through that loader and checked before any data is generated.
+
+The shipped lifter's last stage (its card, ``perception/weights/README.md``) fine-tuned on
+range-balanced windows, its shipped epoch chosen by where the solver places the diver, in
+sessions of 45 minutes: the first without ``--resume``, each later one the same command with
+``--resume`` (the data is made again from the seed; the run continues from ``last.pt``)::
+
+    python -m diverfollow.perception.train_lifter --channels 256 --filter-widths 3,3,3,3,3 \
+        --epochs 60 --batch-size 256 --lr 0.00024 --lr-decay 0.95 --beta 0.002 --bone-weight 1.0 \
+        --train-sequences 800 --frames 300 --val-sequences 64 --augment depth_angle \
+        --terrestrial-fraction 0.5 --samples-per-epoch 30000 --seed 0 --camera-rate-hz 10 \
+        --range-balance --select-by translation \
+        --init-weights perception/weights/videopose5ch_c256_w33333_10hz.pt \
+        --out runs/lifter_rb --checkpoint-dir runs/lifter_rb/ckpt --max-minutes 45 --threads 2 [--resume]
 """
 
 from __future__ import annotations
@@ -49,7 +79,7 @@ import re
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -66,6 +96,7 @@ from diverfollow.perception.augmentation import augment_dataset
 from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.perception.lifter import TemporalLifter, pad_edges
 from diverfollow.perception.lifter_card import describe_device, model_card, trained_on
+from diverfollow.perception.lifter_validation import NO_POSE_SCORE, PoseScore, pose_score
 from diverfollow.perception.lifter_weights import (
     TRAIN_COMMAND,
     WEIGHTS_FORMAT,
@@ -79,7 +110,7 @@ from diverfollow.perception.lifter_weights import (
     training_lineage,
     weights_payload,
 )
-from diverfollow.perception.lifter_windows import LifterWindows, fill_missing_keypoints
+from diverfollow.perception.lifter_windows import LifterWindows, fill_missing_keypoints, range_balanced_draw, range_bins
 from diverfollow.perception.losses import bone_length_loss, lifter_loss, mpjpe
 from diverfollow.perception.motion_data import generate_diver_sequences, generate_terrestrial_sequences
 from diverfollow.perception.sequences import CameraSequence
@@ -88,6 +119,7 @@ from diverfollow.skeleton import limb_lengths
 
 __all__ = [
     "RESUMABLE_CHANGES",
+    "SELECTION_SCORES",
     "EpochRecord",
     "TrainLifterOptions",
     "TrainResult",
@@ -117,6 +149,10 @@ CHECKPOINT_FIELDS = (
 #: result (``epochs`` not below the epochs trained: the schedule does not depend on it;
 #: ``device`` and ``threads`` may change the float rounding, and the card names each invocation's device).
 RESUMABLE_CHANGES = ("resume", "max_minutes", "threads", "quiet", "device", "epochs", "out", "checkpoint_dir")
+#: The values of options newer than a checkpoint's run: that run had them so (they did not exist).
+OPTIONS_BEFORE_RECORDED = {"range_balance": False, "select_by": "mpjpe"}
+#: ``--select-by``: the validation score that picks the best epoch (lower is better).
+SELECTION_SCORES = ("mpjpe", "translation")
 DEVICE_FORMS = "cpu, cuda, cuda:N or auto"
 #: What the checkpoint's read errors call it.
 CHECKPOINT = "lifter checkpoint"
@@ -156,6 +192,15 @@ class TrainLifterOptions:
     terrestrial_fraction: float = option(0.5, "share of the training motions that are terrestrial (upright land)")
     frame_stride: int = option(1, "keep every n-th frame of a training sequence as a window target")
     samples_per_epoch: int = option(0, "windows drawn (without replacement) per epoch; 0: all of them")
+    range_balance: bool = option(
+        False, "draw the windows so that every camera-to-diver range bin (8 log-spaced bins between the 1st "
+        "and 99th percentiles of the data's ranges) has the same share; needs --samples-per-epoch",
+    )
+    select_by: str = option(
+        "mpjpe", "the validation score that picks the best epoch (the shipped weights): mpjpe (3D MPJPE) or "
+        "translation (median error of the diver's position as the run-time pose solver places it)",
+        choices=SELECTION_SCORES,
+    )
     seed: int = option(0, "seed of every random draw (data, initialisation, batch order)")
     camera_rate_hz: float = option(10.0, "frame rate (Hz) of the data: the camera rate the lifter will run at")
     out: str = option("perception/weights", "directory of the weights file and its model card")
@@ -204,6 +249,11 @@ class TrainLifterOptions:
             raise ValueError(f"--max-minutes must be >= 0 (0: no budget), got {self.max_minutes!r}")
         if not self.out:
             raise ValueError("--out must name a directory")
+        if self.select_by not in SELECTION_SCORES:
+            raise ValueError(f"--select-by must be one of {', '.join(SELECTION_SCORES)}, got {self.select_by!r}")
+        if self.range_balance and self.samples_per_epoch == 0:
+            raise ValueError("--range-balance needs --samples-per-epoch >= 1: a draw of every window without "
+                             "replacement cannot change the range bins' shares")  # fmt: skip
         if not re.fullmatch(r"cpu|cuda(:\d+)?|auto", self.device):
             raise ValueError(f"--device must be {DEVICE_FORMS}, got {self.device!r}")
 
@@ -243,6 +293,8 @@ class ValidationResult(NamedTuple):
     limb_ratio: mean over frames and the 8 limbs of the scale correction of estimated /
         true limb length (1: unbiased; below 1 the limb-length correction scales the pose
         up, and the solver places the diver too far, by the shortfall).
+    pose: where the run-time pose solver places the diver from the lifted output
+        (:func:`~diverfollow.perception.lifter_validation.pose_score`).
     """
 
     mpjpe_mm: float
@@ -250,10 +302,27 @@ class ValidationResult(NamedTuple):
     detector_2d_px: float
     frames: int
     limb_ratio: float = math.nan
+    pose: PoseScore = NO_POSE_SCORE
+
+    def score(self, select_by: str) -> float:
+        """The ``--select-by`` score (lower is better; NaN, no valid pose at all, counts as the worst)."""
+        value = self.mpjpe_mm if select_by == "mpjpe" else self.pose.median_cm
+        return value if math.isfinite(value) else math.inf
+
+    def to_plain(self) -> dict[str, Any]:
+        return {**self._asdict(), "pose": self.pose._asdict()}
+
+    @classmethod
+    def from_plain(cls, record: dict[str, Any]) -> ValidationResult:
+        pose = record.get("pose")
+        return cls(**{**record, "pose": NO_POSE_SCORE if pose is None else PoseScore(**pose)})
 
 
 class EpochRecord(NamedTuple):
-    """One epoch: ``seconds`` is its whole wall time (s), ``train_seconds`` that of its training loop alone."""
+    """One epoch: ``seconds`` is its whole wall time (s), ``train_seconds`` that of its training loop alone.
+
+    ``range_drawn``: the windows drawn from each range bin (``--range-balance``; empty otherwise).
+    """
 
     epoch: int
     train_loss: float
@@ -262,13 +331,15 @@ class EpochRecord(NamedTuple):
     val: ValidationResult
     seconds: float
     train_seconds: float
+    range_drawn: tuple[int, ...] = ()
 
     def to_plain(self) -> dict[str, Any]:
-        return {**self._asdict(), "val": self.val._asdict()}
+        return {**self._asdict(), "val": self.val.to_plain()}
 
     @classmethod
     def from_plain(cls, record: dict[str, Any]) -> EpochRecord:
-        return cls(**{**record, "val": ValidationResult(**record["val"])})
+        return cls(**{**record, "val": ValidationResult.from_plain(record["val"]),
+                      "range_drawn": tuple(record.get("range_drawn", ()))})  # fmt: skip
 
 
 class TrainResult(NamedTuple):
@@ -347,15 +418,20 @@ def build_validation_views(opts: TrainLifterOptions) -> list[CameraSequence]:
 # --------------------------------------------------------------------------- validation
 @torch.no_grad()
 def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size: int = 16) -> ValidationResult:
-    """MPJPE (mm) and refined-2D error (px) of ``model`` over whole sequences, in eval mode.
+    """MPJPE (mm), refined-2D error (px) and the pose-level score of ``model`` over whole sequences, in eval mode.
 
     Each sequence is edge-padded in front (the streaming lifter's track start) and run
-    through the full-sequence form, one output per frame.
+    through the full-sequence form, one output per frame; the pose solver then places the
+    diver from those outputs (:func:`~diverfollow.perception.lifter_validation.pose_score`,
+    every :data:`~diverfollow.perception.lifter_validation.POSE_FRAME_STRIDE`-th frame; a
+    3D-only model's with the detector's 2D, as the pipeline runs it).
     """
     was_training = model.training
     device = next(model.parameters()).device
     model.eval()
     errors_3d, errors_2d, errors_det, ratios = [], [], [], []
+    scored: list[CameraSequence] = []
+    outputs: list[np.ndarray] = []
     try:
         for start in range(0, len(views), batch_size):
             chunk = views[start : start + batch_size]
@@ -367,6 +443,8 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
                 x = torch.as_tensor(np.stack(inputs), dtype=torch.float32, device=device)
                 out = model(pad_edges(x, model.receptive_field, model.causal)).cpu().numpy().astype(np.float64)
                 for i, v in enumerate(group):
+                    scored.append(v)
+                    outputs.append(out[i])
                     errors_3d.append(np.linalg.norm(out[i, ..., :3] - v.joints_3d_root_relative, axis=-1).ravel())
                     ratios.append((limb_lengths(out[i, ..., :3]) / limb_lengths(v.joints_3d_root_relative)).ravel())
                     true_px = v.keypoints_2d_true
@@ -384,6 +462,7 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
         float(np.concatenate(errors_det).mean()),
         int(sum(v.frames for v in views)),
         float(np.concatenate(ratios).mean()),
+        pose_score(scored, outputs, points_2d="refined" if model.out_features == 5 else "detector"),
     )
 
 
@@ -428,7 +507,10 @@ def _resumable_checkpoint(opts: TrainLifterOptions) -> dict[str, Any]:
     payload = read_checkpoint(path)
     if not isinstance(payload["history"], list):
         raise WeightsFileError(path, "its history is not a list", CHECKPOINT)
-    check_resume_options(path, payload["options"], dataclasses.asdict(opts), RESUMABLE_CHANGES, CHECKPOINT)
+    theirs = payload["options"]
+    if isinstance(theirs, dict):
+        theirs = {**OPTIONS_BEFORE_RECORDED, **theirs}
+    check_resume_options(path, theirs, dataclasses.asdict(opts), RESUMABLE_CHANGES, CHECKPOINT)
     if len(payload["history"]) > opts.epochs:
         raise WeightsFileError(path, f"--resume: it has trained {len(payload['history'])} epochs already, more "
                                f"than --epochs {opts.epochs}", CHECKPOINT)  # fmt: skip
@@ -554,6 +636,7 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
     val_views = build_validation_views(opts)
     windows = LifterWindows(train_views, opts.receptive_field, causal=True, frame_stride=opts.frame_stride)
     per_epoch = len(windows) if opts.samples_per_epoch == 0 else min(opts.samples_per_epoch, len(windows))
+    bins = range_bins(windows.target_range_m)
 
     last_epoch_seconds = 0.0
     for epoch in range(first_epoch, opts.epochs + 1):
@@ -562,8 +645,14 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         epoch_start = time.monotonic()
         order_seed, dropout_seed = _epoch_seeds(opts.seed, epoch)
         torch.manual_seed(dropout_seed)  # dropout draws from torch's default generators (CPU and CUDA)
-        sampler = RandomSampler(windows, replacement=False, num_samples=per_epoch,
-                                generator=torch.Generator().manual_seed(order_seed))  # fmt: skip
+        order = torch.Generator().manual_seed(order_seed)
+        sampler: Iterable[int]
+        range_drawn: tuple[int, ...] = ()
+        if not opts.range_balance:
+            sampler = RandomSampler(windows, replacement=False, num_samples=per_epoch, generator=order)
+        else:
+            drawn = range_balanced_draw(bins, per_epoch, order).tolist()
+            sampler, range_drawn = drawn, tuple(int(n) for n in bins.drawn(drawn))
         loader = DataLoader(windows, batch_size=opts.batch_size, sampler=sampler, drop_last=False)
         model.train()
         lr = optimiser.param_groups[0]["lr"]
@@ -589,20 +678,23 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         scheduler.step()
         val = validate(model, val_views)
         last_epoch_seconds = time.monotonic() - epoch_start
-        record = EpochRecord(epoch, total / max(seen, 1), seen, lr, val, last_epoch_seconds, train_seconds)
+        record = EpochRecord(epoch, total / max(seen, 1), seen, lr, val, last_epoch_seconds, train_seconds,
+                             range_drawn)  # fmt: skip
         history.append(record)
         if not opts.quiet:
             tqdm.write(
                 f"epoch {epoch}: loss {record.train_loss:.4f}, val MPJPE {val.mpjpe_mm:.1f} mm, "
                 f"refined 2D {val.refined_2d_px:.2f} px (detector {val.detector_2d_px:.2f} px), "
-                f"limb ratio {val.limb_ratio:.3f}, {record.seconds:.0f} s"
+                f"limb ratio {val.limb_ratio:.3f}, translation {val.pose.median_cm:.1f} cm median "
+                f"(depth {val.pose.depth_error_cm:+.1f} cm), {record.seconds:.0f} s"
             )
         # The file's "training" record: this epoch's figures in checkpoints, the run's in the final file.
         summary: dict[str, Any] = {
             "epoch": epoch, "val_mpjpe_mm": val.mpjpe_mm, "val_refined_2d_px": val.refined_2d_px,
-            "val_limb_ratio": val.limb_ratio, "device": device_name,
+            "val_limb_ratio": val.limb_ratio, "val_translation_cm": val.pose.median_cm,
+            "val_depth_error_cm": val.pose.depth_error_cm, "device": device_name,
         }  # fmt: skip
-        if best is None or val.mpjpe_mm < best.val.mpjpe_mm:
+        if best is None or val.score(opts.select_by) < best.val.score(opts.select_by):
             best = record
             best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
             save_weights(ckpt_dir / "best.pt", weights_payload(best_state, config, opts.camera_rate_hz, summary))
@@ -635,6 +727,9 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         "val_mpjpe_mm": best.val.mpjpe_mm,
         "val_refined_2d_px": best.val.refined_2d_px,
         "val_limb_ratio": best.val.limb_ratio,
+        "val_translation_cm": best.val.pose.median_cm,
+        "val_depth_error_cm": best.val.pose.depth_error_cm,
+        "select_by": opts.select_by,
         "final_val_mpjpe_mm": history[-1].val.mpjpe_mm,
         "wall_seconds": wall,
         "parameters": parameters,
@@ -648,7 +743,7 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
     card = model_card(
         opts, command=command, recipe=recipe, history=history, best=best, wall_seconds=wall, parameters=parameters,
         train_windows=len(windows), weights_name=weights_path.name, stopped_early=stopped_early, lineage=lineage,
-        device=device_names, invocations=invocations,
+        device=device_names, invocations=invocations, range_bins=bins,
     )  # fmt: skip
     card_path = out_dir / "README.md"
     write_atomic(card_path, card.encode())
@@ -676,8 +771,9 @@ def main(argv: list[str] | None = None) -> int:
     stopped = (f"; stopped at the budget after epoch {result.history[-1].epoch} of {opts.epochs}: continue with "
                "the same command and --resume" if result.stopped_early else "")  # fmt: skip
     print(
-        f"wrote {result.weights_path} (best epoch {result.best_epoch}: val MPJPE {best.val.mpjpe_mm:.1f} mm, "
-        f"refined 2D {best.val.refined_2d_px:.2f} px) and {result.card_path} in {result.wall_seconds / 60:.1f} min"
+        f"wrote {result.weights_path} (best epoch {result.best_epoch} by {opts.select_by}: val MPJPE "
+        f"{best.val.mpjpe_mm:.1f} mm, refined 2D {best.val.refined_2d_px:.2f} px, translation "
+        f"{best.val.pose.median_cm:.1f} cm median) and {result.card_path} in {result.wall_seconds / 60:.1f} min"
         f"{stopped}"
     )
     return 0

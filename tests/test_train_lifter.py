@@ -201,6 +201,7 @@ def test_saving_refuses_a_payload_the_loader_would_refuse(tmp_path):
         (["--max-minutes", "-1"], "--max-minutes"),
         (["--bone-weight", "-1"], "--bone-weight must be >= 0"),
         (["--bone-weight", "nan"], "--bone-weight must be >= 0"),
+        (["--range-balance"], "--range-balance needs --samples-per-epoch >= 1"),
     ],
 )
 def test_bad_options_give_clear_errors(argv, message, capsys):
@@ -216,6 +217,134 @@ def test_unknown_augmentation_is_refused(capsys):
     assert "invalid choice" in capsys.readouterr().err
 
 
+def test_unknown_selection_score_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        train_lifter.main(["--select-by", "add"])
+    assert "--select-by: invalid choice: 'add'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=r"^--select-by must be one of mpjpe, translation, got 'add'$"):
+        TrainLifterOptions(select_by="add")
+
+
+#: Windows per range bin of the toy set: skewed as the depth augmentation skews them, few close and most far.
+SKEWED_COUNTS = (100, 300, 600, 1000, 1500, 2500, 4000, 10000)
+
+
+def _skewed_ranges() -> np.ndarray:
+    """Window ranges (m) from 2 to 16 m, SKEWED_COUNTS[b] of them in the b-th of 8 log-spaced bins, shuffled."""
+    ratio = 2.0 ** (3 / 8)
+    ranges = np.concatenate([np.full(n, 2.0 * ratio ** (b + 0.5)) for b, n in enumerate(SKEWED_COUNTS)])
+    ranges[0], ranges[-1] = 2.0, 16.0  # the outer edges
+    return np.random.default_rng(3).permutation(ranges)
+
+
+def test_range_bins_are_log_spaced_between_the_quantiles():
+    from diverfollow.perception.lifter_windows import range_bins
+
+    ranges = _skewed_ranges()
+    bins = range_bins(ranges)
+    low, high = np.quantile(ranges, [0.01, 0.99])
+    np.testing.assert_allclose(bins.edges_m, np.geomspace(low, high, 9))
+    assert bins.counts.sum() == len(ranges) and bins.bin_of.min() == 0 and bins.bin_of.max() == 7
+    np.testing.assert_array_equal(range_bins(ranges, quantiles=(0.0, 1.0)).counts, SKEWED_COUNTS)
+    with pytest.raises(ValueError, match="finite range > 0"):
+        range_bins([3.0, -1.0])
+
+
+def test_range_balanced_draw_equalises_the_bins_and_repeats_per_seed_and_epoch():
+    from diverfollow.perception.lifter_windows import range_balanced_draw, range_bins
+
+    bins = range_bins(_skewed_ranges(), quantiles=(0.0, 1.0))
+    assert bins.shares.max() == 100 * bins.shares.min()  # a uniform draw would keep this skew
+
+    def draw(seed: int, epoch: int, n: int):
+        return range_balanced_draw(bins, n, torch.Generator().manual_seed(train_lifter._epoch_seeds(seed, epoch)[0]))
+
+    drawn = draw(0, 1, 800)
+    assert len(set(drawn.tolist())) == 800  # without replacement
+    np.testing.assert_array_equal(bins.drawn(drawn), 100)  # 800 / 8 from every bin, exactly
+    assert torch.equal(drawn, draw(0, 1, 800)) and not torch.equal(drawn, draw(0, 2, 800))
+    assert not torch.equal(drawn, draw(1, 1, 800))
+    assert np.mean(np.diff(bins.bin_of[drawn.numpy()]) != 0) > 0.5  # shuffled, not bin after bin
+    # The close bin has fewer windows than its share of 1600: it gives all 100, the others share the rest.
+    counts = bins.drawn(draw(0, 1, 1600))
+    assert counts[0] == 100 and counts.sum() == 1600 and set(counts[1:]) <= {214, 215}
+
+
+def test_windows_know_their_target_frame_range():
+    from diverfollow.camera import CameraIntrinsics, project_to_pixels
+    from diverfollow.perception.lifter_windows import LifterWindows
+    from diverfollow.perception.sequences import CameraSequence
+
+    rng = np.random.default_rng(0)
+    joints = rng.normal(scale=0.3, size=(11, 16, 3)) + np.array([0.5, -0.2, 6.0])
+    K = CameraIntrinsics(640, 480, 64.0)
+    windows = LifterWindows([CameraSequence(joints, project_to_pixels(joints, K), K, 10.0, "a", 0)], 3,
+                            frame_stride=2)  # fmt: skip
+    np.testing.assert_allclose(windows.target_range_m, np.linalg.norm(joints[::2, 7], axis=-1))
+    assert len(windows.target_range_m) == len(windows) == 6
+
+
+def test_validation_reports_the_pose_level_score(tiny_run):
+    history = train_lifter.read_checkpoint(tiny_run / "checkpoints" / "last.pt")["history"]
+    for record in history:
+        pose = record["val"]["pose"]
+        assert pose["frames"] == 4 * 8  # 4 validation divers, every 5th of 40 frames
+        assert 0.0 <= pose["valid_share"] <= 1.0 and pose["close_frames"] >= 0
+    card = (tiny_run / "README.md").read_text()
+    assert "| t median (cm) | t mean (cm) | t median close / medium / long (cm) |" in card
+    assert "val t median (cm) | val t mean (cm) | val t close / medium / long (cm) | val z error (cm)" in card
+    assert "best epoch by validation MPJPE (`--select-by mpjpe`)" in card
+    assert "### Range bins of the training windows" in card and "drawn uniformly (`--range-balance` off)" in card
+
+
+def test_select_by_translation_ships_the_epoch_of_least_translation_error(tmp_path):
+    out = tmp_path / "t"
+    assert train_lifter.main([*TINY, "--epochs", "3", "--seed", "5", "--select-by", "translation", "--range-balance",
+                              "--samples-per-epoch", "2000", "--out", str(out)]) == 0  # fmt: skip
+    last = train_lifter.read_checkpoint(out / "checkpoints" / "last.pt")
+    medians = [r["val"]["pose"]["median_cm"] for r in last["history"]]
+    expected = 1 + int(np.argmin([m if np.isfinite(m) else np.inf for m in medians]))
+    shipped = read_weights(out / "videopose5ch_c16_w33_10hz.pt")
+    assert last["best_epoch"] == shipped["training"]["best_epoch"] == expected
+    assert shipped["training"]["select_by"] == "translation"
+    assert shipped["training"]["val_translation_cm"] == medians[expected - 1]
+    for path, tensor in last["best_state_dict"].items():
+        assert torch.equal(shipped["state_dict"][path], tensor), path
+    card = (out / "README.md").read_text()
+    assert "(`--select-by translation`)" in card and "share of the windows drawn (%, all epochs)" in card
+    table = card[card.index("### Range bins"):card.index("## Training")]
+    windows = [int(line.split("|")[2]) for line in table.splitlines() if line.startswith(("| <", "| [", "| ≥"))]
+    assert len(windows) == 8
+    for record in last["history"]:  # every bin gives its equal share, or all its windows where it has fewer
+        drawn = record["range_drawn"]
+        assert sum(drawn) == record["samples"] == 2000
+        assert all(d == w or d >= max(drawn) - 1 for d, w in zip(drawn, windows, strict=True)), (drawn, windows)
+
+
+def test_a_score_that_measured_nothing_is_never_the_best():
+    from diverfollow.perception.lifter_validation import NO_POSE_SCORE
+
+    nothing = train_lifter.ValidationResult(100.0, 1.0, 1.0, 10, 1.0, NO_POSE_SCORE)
+    assert nothing.score("translation") == np.inf and nothing.score("mpjpe") == 100.0
+    assert train_lifter.ValidationResult.from_plain(dict(nothing._asdict(), pose=None)) == nothing  # old records
+
+
+def test_a_checkpoint_from_before_the_new_options_resumes_with_their_defaults(tiny_run, tmp_path):
+    payload = train_lifter.read_checkpoint(tiny_run / "checkpoints" / "last.pt")
+    for name in train_lifter.OPTIONS_BEFORE_RECORDED:
+        del payload["options"][name]
+    (tmp_path / "ckpt").mkdir()
+    torch.save(payload, tmp_path / "ckpt" / "last.pt")
+    run = [*TINY, "--seed", "5", "--epochs", "3", "--resume", "--checkpoint-dir", str(tmp_path / "ckpt")]
+
+    def options(*more: str) -> TrainLifterOptions:
+        return train_lifter.parse_options(TrainLifterOptions, [*run, *more], "")
+
+    assert train_lifter._resumable_checkpoint(options())["best_epoch"] == payload["best_epoch"]
+    with pytest.raises(WeightsFileError, match="--select-by 'translation' here, 'mpjpe' there"):
+        train_lifter._resumable_checkpoint(options("--select-by", "translation"))
+
+
 def test_max_minutes_stops_cleanly(tmp_path):
     opts = TrainLifterOptions(channels=16, filter_widths="3,3", train_sequences=6, frames=40, val_sequences=4,
                               epochs=50, batch_size=64, out=str(tmp_path), max_minutes=0.01, quiet=True)  # fmt: skip
@@ -228,9 +357,19 @@ def test_max_minutes_stops_cleanly(tmp_path):
     assert f"stopped after epoch {len(result.history)} of 50 at its wall-time budget" in result.card_path.read_text()
 
 
+def _nan_equal(value):
+    """``value`` with every NaN as the string "nan", so that == holds where the figures are the same (NaN != NaN)."""
+    if isinstance(value, dict):
+        return {k: _nan_equal(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_nan_equal(v) for v in value]
+    return "nan" if isinstance(value, float) and np.isnan(value) else value
+
+
 def _figures(checkpoint: dict) -> list[dict]:
     """A checkpoint's per-epoch history without its wall times: what a resume must repeat exactly."""
-    return [{k: v for k, v in r.items() if k not in ("seconds", "train_seconds")} for r in checkpoint["history"]]
+    return [_nan_equal({k: v for k, v in r.items() if k not in ("seconds", "train_seconds")})
+            for r in checkpoint["history"]]  # fmt: skip
 
 
 def _tensors(state: dict) -> dict[str, torch.Tensor]:
@@ -246,15 +385,19 @@ def _tensors(state: dict) -> dict[str, torch.Tensor]:
     return {f"{k}/{path}": t for k, v in items for path, t in _tensors(v).items()}
 
 
+BALANCED = ["--range-balance", "--samples-per-epoch", "2000", "--select-by", "translation"]
+
+
+@pytest.mark.parametrize("options", [[], BALANCED], ids=["defaults", "range_balanced_by_translation"])
 @pytest.mark.parametrize(
     "device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU"))]
 )
-def test_a_stopped_run_resumed_repeats_an_uninterrupted_one_bit_for_bit(device, tmp_path, capsys):
+def test_a_stopped_run_resumed_repeats_an_uninterrupted_one_bit_for_bit(device, options, tmp_path, capsys):
     name = "videopose5ch_c16_w33_10hz.pt"
     whole, split = tmp_path / "whole", tmp_path / "split"
-    assert train_lifter.main([*TINY, "--epochs", "3", "--device", device, "--out", str(whole)]) == 0
+    assert train_lifter.main([*TINY, *options, "--epochs", "3", "--device", device, "--out", str(whole)]) == 0
     # Stopped by the budget after epoch 1 (the first epoch always runs; a second never fits in 6 ms) ...
-    run = [*TINY, "--device", device, "--out", str(split)]
+    run = [*TINY, *options, "--device", device, "--out", str(split)]
     assert train_lifter.main([*run, "--epochs", "3", "--max-minutes", "0.0001"]) == 0
     assert "stopped at the budget after epoch 1 of 3" in capsys.readouterr().out
     assert train_lifter.read_checkpoint(split / "checkpoints" / "last.pt")["training"]["epoch"] == 1
@@ -278,6 +421,12 @@ def test_a_stopped_run_resumed_repeats_an_uninterrupted_one_bit_for_bit(device, 
     assert [(i["first_epoch"], i["last_epoch"]) for i in invocations] == [(1, 1), (2, 2), (3, 3)]
     assert training["wall_seconds"] == pytest.approx(sum(i["wall_seconds"] for i in invocations), abs=0.1)
     card = (split / "README.md").read_text()
+    if options:  # the card's range table sums the draws of every invocation's epochs: the same as the whole run's
+        assert [r["range_drawn"] for r in ours["history"]] == [r["range_drawn"] for r in theirs["history"]]
+        table = card[card.index("### Range bins"):card.index("## Training")]
+        whole_card = (whole / "README.md").read_text()
+        assert table == whole_card[whole_card.index("### Range bins"):whole_card.index("## Training")]
+        assert "6000 windows over the run's 3 epochs" in table
     assert "stopped and resumed" in card and "The run stopped after" not in card
     assert all(f"`{i['command']}` (epoch {i['first_epoch']}, " in card for i in invocations)
     assert f"Trained on {training['device']}" in card and training["device"].startswith("GPU" if device == "cuda"

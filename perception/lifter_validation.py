@@ -1,0 +1,159 @@
+"""The lifter's pose-level validation score: where the run-time pose solver places the diver from its output.
+
+MPJPE judges the lifted shape joint by joint; what the follower needs is where the diver
+ends up. :func:`pose_score` takes the lifter's output on whole validation sequences and
+places the diver as the run-time stack does
+(:class:`~diverfollow.perception.pipeline.PerceptionPipeline`): the limb-length scale
+correction from the diver's true limb lengths (eqs 4–5), the torso frame (eqs 6–13) and
+RANSAC PnP (:func:`~diverfollow.perception.pose_solver.solve_diver_pose`, a default
+:class:`~diverfollow.perception.pose_solver.PoseSolver` of the view's camera) on the
+lifter's refined 2D — or on the detector's 2D for a 3D-only lifter, as the pipeline's
+``points_2d="detector"``. Each frame is solved on its own (no previous pose: the pipeline
+seeds PnP with the last accepted one, which only picks between near-equal fits).
+
+The score is the translation error ‖t̂ − t‖ (paper eq 22) of the solved torso origin (the
+Spine joint) against the true one, in cm, its median and mean overall and its median per
+range band of the eval (:func:`~diverfollow.perception.metrics.range_band`, by the true
+range ‖t‖), and the signed mean depth error t̂_z − t_z (cm; positive: placed too far) so
+that a depth bias shows. Frames where PnP gives no valid pose are counted
+(:attr:`PoseScore.valid_share`) and left out of the errors.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from diverfollow.camera import CameraIntrinsics, pixels_from_normalised
+from diverfollow.perception.metrics import range_band
+from diverfollow.perception.pose_solver import PoseSolver, solve_diver_pose
+from diverfollow.perception.sequences import CameraSequence
+from diverfollow.skeleton import SPINE, limb_lengths
+
+__all__ = ["POSE_BANDS", "POSE_FRAME_STRIDE", "NO_POSE_SCORE", "PoseScore", "pose_score"]
+
+#: The eval's range bands, as :func:`~diverfollow.perception.metrics.range_band` names them.
+POSE_BANDS = ("close", "medium", "long")
+#: Every n-th validation frame is solved: neighbouring frames of a 10-Hz sequence are nearly the same
+#: pose. Measured with the shipped lifter on the default 64 × 200 validation frames (2-core CPU, busy):
+#: every 5th frame 3.4 s, every frame 16.7 s, medians 37.14 and 37.13 cm.
+POSE_FRAME_STRIDE = 5
+
+
+class PoseScore(NamedTuple):
+    """Where the pose solver places the diver from the lifter's output (:func:`pose_score`).
+
+    frames: frames solved; valid_share: the share of them with a valid PnP pose.
+    median_cm, mean_cm: median and mean translation error ‖t̂ − t‖ (cm) over the valid frames.
+    depth_error_cm: mean signed depth error t̂_z − t_z (cm; positive: placed too far).
+    close_/medium_/long_median_cm, close_/medium_/long_depth_error_cm: the same per range band of
+        the eval (by the true range ‖t‖); NaN for a band without valid frames.
+    close_/medium_/long_frames: the valid frames in each band.
+    """
+
+    frames: int
+    valid_share: float
+    median_cm: float
+    mean_cm: float
+    depth_error_cm: float
+    close_median_cm: float
+    medium_median_cm: float
+    long_median_cm: float
+    close_depth_error_cm: float
+    medium_depth_error_cm: float
+    long_depth_error_cm: float
+    close_frames: int
+    medium_frames: int
+    long_frames: int
+
+    def band_median_cm(self, band: str) -> float:
+        return float(getattr(self, f"{band}_median_cm"))
+
+    def band_depth_error_cm(self, band: str) -> float:
+        return float(getattr(self, f"{band}_depth_error_cm"))
+
+    def band_frames(self, band: str) -> int:
+        return int(getattr(self, f"{band}_frames"))
+
+
+#: The score of no frames (an epoch record written before the score existed).
+NO_POSE_SCORE = PoseScore(
+    frames=0, valid_share=math.nan, median_cm=math.nan, mean_cm=math.nan, depth_error_cm=math.nan,
+    close_median_cm=math.nan, medium_median_cm=math.nan, long_median_cm=math.nan, close_depth_error_cm=math.nan,
+    medium_depth_error_cm=math.nan, long_depth_error_cm=math.nan, close_frames=0, medium_frames=0, long_frames=0,
+)  # fmt: skip
+
+
+def _median(values: np.ndarray) -> float:
+    return float(np.median(values)) if values.size else math.nan
+
+
+def _mean(values: np.ndarray) -> float:
+    return float(np.mean(values)) if values.size else math.nan
+
+
+def pose_score(
+    views: Sequence[CameraSequence],
+    lifted: Sequence[ArrayLike],
+    frame_stride: int = POSE_FRAME_STRIDE,
+    points_2d: str = "refined",
+) -> PoseScore:
+    """Solve the diver's pose on every ``frame_stride``-th frame of each view from the lifter's output.
+
+    Args:
+        views: the validation sequences (camera-frame truth, the detector's 2D, the camera).
+        lifted: per view, the lifter's (T, 16, 5) output on it — root-relative 3D (m), then
+            refined 2D (normalised image coordinates) — or (T, 16, 3) with ``points_2d="detector"``.
+        frame_stride: solve frames 0, n, 2n, … of each view.
+        points_2d: ``"refined"`` (the lifter's, the paper's) or ``"detector"`` (the view's
+            detected 2D, missed joints left out) as PnP's 2D.
+
+    Raises:
+        ValueError: views and outputs that do not match, a camera that is not a
+            :class:`~diverfollow.camera.CameraIntrinsics`, or a bad ``frame_stride`` or ``points_2d``.
+    """
+    if len(views) != len(lifted):
+        raise ValueError(f"got {len(views)} views but {len(lifted)} lifter outputs")
+    if not (isinstance(frame_stride, int) and frame_stride >= 1):
+        raise ValueError(f"frame_stride must be an integer >= 1, got {frame_stride!r}")
+    if points_2d not in ("refined", "detector"):
+        raise ValueError(f"points_2d must be 'refined' or 'detector', got {points_2d!r}")
+    errors, depth_errors, ranges = [], [], []
+    solved = 0
+    for i, (view, output) in enumerate(zip(views, lifted, strict=True)):
+        out = np.asarray(output, dtype=np.float64)
+        channels = 5 if points_2d == "refined" else 3
+        if out.shape[:2] != (view.frames, view.joints_3d.shape[1]) or out.ndim != 3 or out.shape[2] < channels:
+            raise ValueError(f"lifted[{i}] must have shape ({view.frames}, 16, {channels} or more), got {out.shape}")
+        if not isinstance(view.intrinsics, CameraIntrinsics):
+            raise ValueError(f"views[{i}].intrinsics must be a CameraIntrinsics, got {type(view.intrinsics).__name__}")
+        solver = PoseSolver(view.intrinsics)
+        for t in range(0, view.frames, frame_stride):
+            truth = view.joints_3d[t]
+            solved += 1
+            if points_2d == "refined":
+                points_px = pixels_from_normalised(out[t, :, 3:5], view.intrinsics)
+            else:
+                points_px = view.keypoints_2d[t]
+            try:
+                solution = solve_diver_pose(solver, out[t, :, :3], points_px, limb_lengths(truth))
+            except ValueError:  # a shape the scale correction or the torso frame cannot use: no pose
+                continue
+            if not solution.pnp.valid:
+                continue
+            error = solution.pnp.translation - truth[SPINE]
+            errors.append(float(np.linalg.norm(error)))
+            depth_errors.append(float(error[2]))
+            ranges.append(float(np.linalg.norm(truth[SPINE])))
+    e, dz = 100.0 * np.asarray(errors), 100.0 * np.asarray(depth_errors)
+    band = range_band(np.asarray(ranges))
+    per_band = [(_median(e[band == b]), _mean(dz[band == b]), int(np.count_nonzero(band == b))) for b in POSE_BANDS]
+    medians, depth, counts = zip(*per_band, strict=True)
+    return PoseScore(
+        solved, len(errors) / solved if solved else math.nan, _median(e), _mean(e), _mean(dz),
+        *medians, *depth, *counts,
+    )  # fmt: skip
