@@ -56,10 +56,11 @@ and the one safe loader, :func:`~diverfollow.perception.lifter_weights.load_lift
 :mod:`~diverfollow.perception.lifter_card` (the model card). ``--init-weights`` is read
 through that loader and checked before any data is generated.
 
-The shipped lifter's last stage (its card, ``perception/weights/README.md``) fine-tuned on
-range-balanced windows, its shipped epoch chosen by where the solver places the diver, in
-sessions of 45 minutes: the first without ``--resume``, each later one the same command with
-``--resume`` (the data is made again from the seed; the run continues from ``last.pt``)::
+To fine-tune the shipped lifter (its card: ``perception/weights/README.md``; its last stage's
+options) on range-balanced windows, with the shipped epoch chosen by where the solver places the
+diver, over sessions of 45 minutes — the first without ``--resume``, each later one the same
+command with ``--resume`` (the data is made again from the seed; the run continues from
+``last.pt``)::
 
     python -m diverfollow.perception.train_lifter --channels 256 --filter-widths 3,3,3,3,3 \
         --epochs 60 --batch-size 256 --lr 0.00024 --lr-decay 0.95 --beta 0.002 --bone-weight 1.0 \
