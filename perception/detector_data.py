@@ -59,6 +59,7 @@ from diverfollow.perception.detector_scenes import (
     CAMERA_CLEARANCE_M,
     CATEGORIES,
     RANDOM_WATER,
+    SCENE_LIMIT_FIELDS,
     SceneDraw,
     SceneLimits,
     config_bounds,
@@ -340,8 +341,6 @@ def manifest_for(spec: DatasetSpec, command: str) -> dict[str, Any]:
     }
 
 
-#: The DatasetSpec fields that came with the scene limits (absent from older manifests).
-_LIMIT_FIELDS = ("water", "suits", "behaviours", "height_range_m", "follow_share")
 
 
 def check_resumable(out: Path, spec: DatasetSpec) -> None:
@@ -360,7 +359,7 @@ def check_resumable(out: Path, spec: DatasetSpec) -> None:
     ours = spec.to_dict()
     # A manifest written before the scene limits existed has none: the defaults are what it drew.
     defaults = DatasetSpec().to_dict()
-    theirs = {**{key: defaults[key] for key in _LIMIT_FIELDS}, **theirs}
+    theirs = {**{key: defaults[key] for key in SCENE_LIMIT_FIELDS}, **theirs}  # older manifests lack the limits
     differences = [
         f"{key} {ours[key]!r} here, {theirs.get(key)!r} there" for key in ours if theirs.get(key) != ours[key]
     ]

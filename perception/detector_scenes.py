@@ -191,6 +191,11 @@ class SceneLimits:
         return None if self.water == RANDOM_WATER else make_scenario(self.water).water
 
 
+
+#: The scene limits' names: the dataset spec and manifest fields that say what a dataset may show.
+SCENE_LIMIT_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(SceneLimits))
+
+
 def _names(text: str) -> tuple[str, ...]:
     return tuple(name.strip() for name in text.split(",")) if text.strip() else ()
 

@@ -39,6 +39,7 @@ from diverfollow.perception.detector_eval import (
     detect_dataset,
     per_joint_pck,
 )
+from diverfollow.perception.detector_scenes import SCENE_LIMIT_FIELDS
 from diverfollow.perception.keypoint_detector import KeypointDetector
 
 __all__ = ["REPORT_FORMAT", "EvaluateDetectorOptions", "evaluate", "main", "report_markdown"]
@@ -48,7 +49,6 @@ REPORT_FORMAT = "diverfollow.detector-evaluation/1"
 #: The looser PCK threshold reported beside PCK@0.05 (a share of the box diagonal).
 LOOSE_PCK_FRACTION = 0.1
 #: The dataset's scene limits the report repeats beside its seed and size (what the frames show).
-DATASET_KEYS = ("water", "suits", "behaviours", "height_range_m", "follow_share")
 
 
 @dataclass
@@ -125,7 +125,7 @@ def evaluate(
     options = reader.options
     return {
         "format": REPORT_FORMAT,
-        "data": {**reader.describe(), **{key: options.get(key) for key in DATASET_KEYS if key in options},
+        "data": {**reader.describe(), **{key: options.get(key) for key in SCENE_LIMIT_FIELDS if key in options},
                  "usable_frames": len(detections.frame_index)},  # fmt: skip
         "detector": {"name": detector.name, "min_confidence": detector.min_confidence,
                      "flip_test": bool(getattr(detector, "flip_test", False))},
@@ -143,7 +143,7 @@ def report_markdown(report: dict[str, Any]) -> str:
     """The report as Markdown: where it came from, a table per band, and PCK@0.05 per joint and band."""
     data, bands = report["data"], report["bands"]
     held_out = ", ".join(
-        f"{key} {data[key]!r}" for key in DATASET_KEYS if data.get(key)
+        f"{key} {data[key]!r}" for key in SCENE_LIMIT_FIELDS if data.get(key)
     )
     lines = [
         f"# Detector evaluation: `{Path(str(data['folder'])).name}`",
