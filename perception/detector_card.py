@@ -47,6 +47,14 @@ def _dataset_line(name: str, described: dict[str, Any]) -> str:
     )
 
 
+def _training_lines(described: dict[str, Any] | Sequence[dict[str, Any]]) -> str:
+    """The training datasets' lines: one, or one per folder of a set read from several."""
+    sets = [described] if isinstance(described, dict) else list(described)
+    if len(sets) == 1:
+        return _dataset_line("Training", sets[0])
+    return "\n".join(_dataset_line(f"Training ({i} of {len(sets)})", one) for i, one in enumerate(sets, 1))
+
+
 def detector_card(
     opts: TrainDetectorOptions,
     *,
@@ -171,7 +179,7 @@ from `SeedSequence([{opts.seed}, 3, e])`.{resumed}
 
 ## Data
 
-{_dataset_line("Training", data["train"])}
+{_training_lines(data["train"])}
 {_dataset_line("Validation", data["val"])}
 * Training frames used: {data["train_frames_used"]} (skipped: {skipped}); each kept in memory as the
   {data["store_size"]}×{data["store_size"]} region of {data["store_margin"]:g}× the box's longer side around the diver

@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 import math
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -284,7 +284,8 @@ class KeypointCrops:
     """The keypoint-training frames of a dataset, held in memory as stored regions (module docstring).
 
     Args:
-        reader: the dataset.
+        reader: the dataset, or several read in order as one set (a general set and one that
+            adds hard cases, say).
         input_size: side of the network crop (px).
         margin: the network crop's side over the box's longer side (the detector's, at run time).
         store_size: side of each stored region (px).
@@ -297,12 +298,14 @@ class KeypointCrops:
     Attributes:
         skipped: frames left out, by reason ("no diver box", "too few visible joints",
             "beyond the visibility range"); a frame counts under its first reason.
-        frame_index, range_m: (N,) of the kept frames.
+        frame_index, range_m: (N,) of the kept frames (``frame_index`` within its dataset).
+        dataset: (N,) which of the readers each kept frame came from (0 for a single reader).
+        frames_read: frames read from all the readers.
     """
 
     def __init__(
         self,
-        reader: ShardReader,
+        reader: ShardReader | Sequence[ShardReader],
         *,
         input_size: int = 128,
         margin: float = DEFAULT_MARGIN,
@@ -323,8 +326,12 @@ class KeypointCrops:
         self.occluded_weight = float(occluded_weight)
         self.heatmap_size = self.input_size // HEATMAP_STRIDE
         self.skipped = {"no diver box": 0, "too few visible joints": 0, "beyond the visibility range": 0}
+        readers = [reader] if isinstance(reader, ShardReader) else list(reader)
+        if not readers:
+            raise ValueError("KeypointCrops needs at least one dataset reader")
         regions, matrices, joints, in_image, occluded, boxes, index, ranges = [], [], [], [], [], [], [], []
-        for frame in reader.frames():
+        dataset: list[int] = []
+        for number, frame in ((n, f) for n, one in enumerate(readers) for f in one.frames()):
             box = frame.box_px
             if not (np.all(np.isfinite(box)) and box[2] > box[0] and box[3] > box[1]):
                 self.skipped["no diver box"] += 1
@@ -342,9 +349,12 @@ class KeypointCrops:
                 boxes.append(box)
                 index.append(frame.frame_index)
                 ranges.append(frame.range_m)
+                dataset.append(number)
+        self.frames_read = sum(len(one) for one in readers)
         if not regions:
-            raise DatasetError(f"dataset {str(reader.folder)!r}: no frame is usable for keypoint training "
-                               f"(of {len(reader)}: {self.skipped})")  # fmt: skip
+            folders = ", ".join(repr(str(one.folder)) for one in readers)
+            raise DatasetError(f"dataset {folders}: no frame is usable for keypoint training "
+                               f"(of {self.frames_read}: {self.skipped})")  # fmt: skip
         self.regions = np.stack(regions)
         self.region_matrices = np.stack(matrices)
         self.joints_px = np.stack(joints)
@@ -353,7 +363,7 @@ class KeypointCrops:
         self.boxes_px = np.stack(boxes)
         self.frame_index = np.asarray(index, dtype=np.int64)
         self.range_m = np.asarray(ranges, dtype=np.float64)
-        self.frames_read = len(reader)
+        self.dataset = np.asarray(dataset, dtype=np.int64)
 
     def __len__(self) -> int:
         return len(self.regions)

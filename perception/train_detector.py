@@ -100,7 +100,10 @@ RESUMABLE_CHANGES = ("resume", "minutes", "threads", "quiet", "checkpoint")
 class TrainDetectorOptions:
     """Options of ``python -m diverfollow.perception.train_detector``."""
 
-    data: str = option("", "training dataset folder (make_detector_data --out)")
+    data: str = option(
+        "", "training dataset folder (make_detector_data --out); several, comma-separated, are read in order as one "
+        "training set (e.g. a general set and one that adds a hard behaviour)",
+    )
     val_data: str = option("", "validation dataset folder: other seeds than --data")
     out: str = option("perception/weights/detector.pt", "weights file; its model card goes beside it as <out>.md")
     checkpoint: str = option("", "per-epoch checkpoint file; empty: <out without .pt>.ckpt.pt")
@@ -137,7 +140,9 @@ class TrainDetectorOptions:
     aug_flip: float = option(0.5, "probability of a left-right mirror")
     aug_colour: float = option(0.1, "per-channel gain jitter U(1 - k, 1 + k); brightness and contrast scale with it")
     store_size: int = option(160, "side (px) of the region kept in memory per training frame")
-    max_train_frames: int = option(0, "read at most this many training frames (the first); 0: all")
+    max_train_frames: int = option(
+        0, "read at most this many training frames (the first) of each --data folder; 0: all"
+    )
     max_val_frames: int = option(0, "read at most this many validation frames (the first); 0: all")
     val_box_expand: float = option(
         DEFAULT_BOX_EXPAND, "validation box: the true box's sides scaled by this about its centre"
@@ -151,8 +156,9 @@ class TrainDetectorOptions:
     quiet: bool = option(False, "no per-epoch lines")
 
     def __post_init__(self) -> None:
-        if not self.data:
-            raise ValueError("--data is required: a dataset folder written by make_detector_data")
+        if not self.data_folders:
+            raise ValueError("--data is required: a dataset folder written by make_detector_data (or several, "
+                             "comma-separated)")  # fmt: skip
         if not self.val_data:
             raise ValueError("--val-data is required: a dataset folder of other seeds than --data")
         for name in ("epochs", "batch_size", "input_size", "num_modules", "blocks_per_module", "store_size"):
@@ -185,6 +191,11 @@ class TrainDetectorOptions:
             self.augmentation()
         except ValueError as error:
             raise ValueError(f"--aug-*: {error}") from None
+
+    @property
+    def data_folders(self) -> tuple[str, ...]:
+        """``data`` split into its folders (empty entries dropped)."""
+        return tuple(folder.strip() for folder in self.data.split(",") if folder.strip())
 
     @property
     def branch_widths(self) -> tuple[int, ...]:
@@ -325,10 +336,10 @@ def train(opts: TrainDetectorOptions, command: str = "") -> TrainResult:
     command = command or TRAIN_COMMAND
     resumed = _resumable_checkpoint(opts) if opts.resume else None
     initial = load_detector(opts.init_weights) if opts.init_weights and resumed is None else None  # before the data
-    train_reader = ShardReader(opts.data, opts.max_train_frames)
+    train_readers = [ShardReader(folder, opts.max_train_frames) for folder in opts.data_folders]
     val_reader = ShardReader(opts.val_data, opts.max_val_frames)
     crops = KeypointCrops(
-        train_reader, input_size=opts.input_size, store_size=opts.store_size, sigma=opts.sigma,
+        train_readers, input_size=opts.input_size, store_size=opts.store_size, sigma=opts.sigma,
         occluded_weight=opts.occluded_weight,
     )  # fmt: skip
     load_seconds = time.monotonic() - start
@@ -368,7 +379,8 @@ def train(opts: TrainDetectorOptions, command: str = "") -> TrainResult:
     device = describe_device(next(model.parameters()).device)
     threads = torch.get_num_threads()
     data = {
-        "train": train_reader.describe(), "val": val_reader.describe(), "train_frames_used": len(crops),
+        "train": [reader.describe() for reader in train_readers], "val": val_reader.describe(),
+        "train_frames_used": len(crops),
         "train_skipped": dict(crops.skipped), "store_size": opts.store_size, "store_margin": crops.store_margin,
         "load_seconds": load_seconds,
     }  # fmt: skip

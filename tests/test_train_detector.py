@@ -105,6 +105,24 @@ def test_frames_the_detector_cannot_see_are_skipped(tmp_path):
     assert crops.skipped == {"no diver box": 1, "too few visible joints": 1, "beyond the visibility range": 1}
 
 
+def test_several_datasets_are_one_training_set_in_order(tmp_path):
+    rng = np.random.default_rng(6)
+    first, second = [_dotted_frame(rng) for _ in range(3)], [_dotted_frame(rng) for _ in range(2)]
+    second[0]["box_px"][:] = np.nan  # skipped, and counted, in the second set too
+    _write_dataset(tmp_path / "a", first)
+    _write_dataset(tmp_path / "b", second)
+    crops = KeypointCrops([ShardReader(tmp_path / "a"), ShardReader(tmp_path / "b")], input_size=64, store_size=80)
+    assert len(crops) == 4 and crops.frames_read == 5 and crops.skipped["no diver box"] == 1
+    assert crops.dataset.tolist() == [0, 0, 0, 1] and crops.frame_index.tolist() == [0, 1, 2, 1]
+    np.testing.assert_array_equal(crops.joints_px[3], second[1]["joints_px"])
+    alone = KeypointCrops(ShardReader(tmp_path / "b"), input_size=64, store_size=80)
+    np.testing.assert_array_equal(alone.regions[0], crops.regions[3])
+    opts = train_detector.TrainDetectorOptions(data=f"{tmp_path / 'a'}, {tmp_path / 'b'},", val_data="v")
+    assert opts.data_folders == (str(tmp_path / "a"), str(tmp_path / "b"))
+    with pytest.raises(ValueError, match="at least one dataset reader"):
+        KeypointCrops([], input_size=64, store_size=80)
+
+
 def test_reader_refuses_an_incomplete_dataset_in_one_line(tmp_path):
     _write_dataset(tmp_path, [_dotted_frame(np.random.default_rng(0))])
     shard_path(tmp_path, 0).unlink()
@@ -213,6 +231,12 @@ def test_command_end_to_end_and_resume_repeats_an_uninterrupted_run(rendered_dat
     assert _run(rendered_dataset, grown, "--epochs", "1", "--widths", "8,16,32", "--init-weights", str(whole),
                 "--flip-test") == 0  # fmt: skip
     assert load_detector(grown).model.widths == (8, 16, 32) and load_detector(grown).flip_test
+    # Two training folders (here the same one twice): one set, both named in the card.
+    both = tmp_path / "both" / "det.pt"
+    assert train_detector.main([*TINY, "--data", f"{rendered_dataset},{rendered_dataset}", "--val-data",
+                                str(rendered_dataset), "--out", str(both), "--epochs", "1"]) == 0  # fmt: skip
+    card = both.with_suffix(".md").read_text()
+    assert "* Training (1 of 2):" in card and "* Training (2 of 2):" in card
     assert not load_detector(whole).flip_test
     card = grown.with_suffix(".md").read_text()
     assert f"`{whole}` were this run's --init-weights" in card and "(flip test:" in card
