@@ -50,6 +50,7 @@ __all__ = [
     "detect_dataset",
     "expand_box",
     "pck_hits",
+    "per_category_pck",
     "per_joint_pck",
 ]
 
@@ -87,6 +88,8 @@ class DatasetDetections(NamedTuple):
         missing: (N, 16) joints the detector reported missing.
         box_px: (N, 4) the true person boxes (x0, y0, x1, y1), px.
         range_m: (N,) camera-to-Spine ranges (m).
+        scene: (N,) per scene field of the frames' draws (``ShardFrame.scene``: categorical fields as
+            codes into the manifest's ``categories``); fields some frame lacks are left out.
     """
 
     frame_index: NDArray[np.int64]
@@ -96,6 +99,7 @@ class DatasetDetections(NamedTuple):
     missing: NDArray[np.bool_]
     box_px: NDArray[np.float64]
     range_m: NDArray[np.float64]
+    scene: dict[str, NDArray[np.float64]] = {}  # a NamedTuple default: shared, never mutated
 
     def errors_px(self) -> NDArray[np.float64]:
         """(N, 16) pixel error of each visible joint found; NaN for the others."""
@@ -177,6 +181,7 @@ def detect_dataset(
         raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
     index: list[int] = []
     predicted, truth, visible, missing, boxes, ranges = [], [], [], [], [], []
+    scenes: list[dict[str, float]] = []
 
     def run(chunk: list[ShardFrame]) -> None:
         found = _detect(detector, chunk, [expand_box(f.box_px, box_expand) for f in chunk])
@@ -189,6 +194,7 @@ def detect_dataset(
             missing.append(np.asarray(detection.missing, bool) & seen)
             boxes.append(np.asarray(frame.box_px, np.float64))
             ranges.append(frame.range_m)
+            scenes.append(frame.scene)
 
     chunk: list[ShardFrame] = []
     for frame in reader.frames():
@@ -203,9 +209,11 @@ def detect_dataset(
     if not index:
         raise DatasetError(f"dataset {str(reader.folder)!r}: no validation frame is usable (a diver box, "
                            "enough visible joints, within the visibility range)")  # fmt: skip
+    fields = set.intersection(*(set(scene) for scene in scenes))
     return DatasetDetections(
         np.array(index, np.int64), np.stack(predicted), np.stack(truth), np.stack(visible), np.stack(missing),
         np.stack(boxes), np.array(ranges, np.float64),
+        {field: np.array([scene[field] for scene in scenes], np.float64) for field in sorted(fields)},
     )  # fmt: skip
 
 
@@ -234,3 +242,26 @@ def per_joint_pck(detections: DatasetDetections, band: str = "all", fraction: fl
     hits = detections.hits(fraction)[rows].sum(axis=0)
     counts = detections.visible[rows].sum(axis=0)
     return {name: float(h / n) if n else math.nan for name, h, n in zip(JOINT_NAMES, hits, counts, strict=True)}
+
+
+def per_category_pck(
+    detections: DatasetDetections, field: str, names: Sequence[str], fraction: float = PCK_FRACTION
+) -> dict[str, dict[str, float | int]]:
+    """PCK at ``fraction`` over all frames, per category of the scene field ``field`` (e.g. behaviour).
+
+    ``names`` are the field's categories in code order (the manifest's ``categories[field]``).
+    Returns ``{name: {"frames", "joints", "pck"}}`` for the categories that occur (PCK NaN without a
+    visible joint). Raises ValueError when the detections have no such field.
+    """
+    if field not in detections.scene:
+        raise ValueError(f"the detections have no scene field {field!r} (they have {sorted(detections.scene)})")
+    codes = detections.scene[field]
+    hits, visible = detections.hits(fraction).sum(axis=1), detections.visible.sum(axis=1)
+    results: dict[str, dict[str, float | int]] = {}
+    for code, name in enumerate(names):
+        rows = codes == code
+        if rows.any():
+            joints = int(visible[rows].sum())
+            results[name] = {"frames": int(rows.sum()), "joints": joints,
+                             "pck": float(hits[rows].sum() / joints) if joints else math.nan}  # fmt: skip
+    return results

@@ -9,9 +9,10 @@ the full frame and the true diver box grown by --box-expand, the frames usable f
 keypoints only), so the figures here are the ones train_detector reports for the same
 weights and data. Per range band (close, medium, long, all): PCK@0.05 and PCK@0.1 of the box
 diagonal (a missing joint is a miss), the mean pixel error of the visible joints found, the
-missing rate, and PCK@0.05 per joint. Writes --out (JSON) and a Markdown table beside it
-(.md), both atomically. The detector is our weights file (--detector-weights, default the
-shipped one) or any ONNX heatmap model (--detector-onnx, run by onnxruntime).
+missing rate, PCK@0.05 per joint, and PCK@0.05 per behaviour and suit colour. Writes --out
+(JSON) and a Markdown table beside it (.md), both atomically. The detector is our weights
+file (--detector-weights, default the shipped one) or any ONNX heatmap model (--detector-onnx,
+run by onnxruntime).
 
 Held-out sets come from make_detector_data with other seeds and, where the training set
 left them out, other suits, behaviours and body heights (--suits, --behaviours,
@@ -37,6 +38,7 @@ from diverfollow.perception.detector_eval import (
     PCK_FRACTION,
     band_results,
     detect_dataset,
+    per_category_pck,
     per_joint_pck,
 )
 from diverfollow.perception.detector_scenes import SCENE_LIMIT_FIELDS
@@ -48,7 +50,9 @@ __all__ = ["REPORT_FORMAT", "EvaluateDetectorOptions", "evaluate", "main", "repo
 REPORT_FORMAT = "diverfollow.detector-evaluation/1"
 #: The looser PCK threshold reported beside PCK@0.05 (a share of the box diagonal).
 LOOSE_PCK_FRACTION = 0.1
-#: The dataset's scene limits the report repeats beside its seed and size (what the frames show).
+#: The categorical scene fields the report breaks PCK@0.05 down by (all frames): a weak
+#: category (the stage-5 detector's roll views) shows here before it shows in the closed loop.
+CATEGORY_FIELDS: tuple[str, ...] = ("behaviour", "suit_colour")
 
 
 @dataclass
@@ -123,6 +127,12 @@ def evaluate(
             "per_joint_pck": {k: _plain(v) for k, v in per_joint_pck(detections, band, PCK_FRACTION).items()},
         }  # fmt: skip
     options = reader.options
+    categories = reader.manifest.get("categories", {})
+    by_category = {
+        field: {name: {**c, "pck": _plain(float(c["pck"]))} for name, c in
+                per_category_pck(detections, field, categories[field], PCK_FRACTION).items()}
+        for field in CATEGORY_FIELDS if field in categories and field in detections.scene
+    }  # fmt: skip
     return {
         "format": REPORT_FORMAT,
         "data": {**reader.describe(), **{key: options.get(key) for key in SCENE_LIMIT_FIELDS if key in options},
@@ -132,6 +142,7 @@ def evaluate(
         "box_expand": box_expand,
         "pck_fractions": [PCK_FRACTION, LOOSE_PCK_FRACTION],
         "bands": bands,
+        "categories": by_category,
     }
 
 
@@ -172,6 +183,12 @@ def report_markdown(report: dict[str, Any]) -> str:
     for joint in bands["all"]["per_joint_pck"]:
         cells = " | ".join(_figure(bands[band]["per_joint_pck"][joint], 100) for band in bands)
         lines.append(f"| {joint} | {cells} |")
+    for field, found in report.get("categories", {}).items():
+        label = field.replace("_", " ")
+        lines += ["", f"PCK@0.05 (%) per {label}, all frames:", "",
+                  f"| {label} | frames | visible joints | PCK@0.05 (%) |", "| --- | ---: | ---: | ---: |"]  # fmt: skip
+        lines += [f"| {name} | {c['frames']} | {c['joints']} | {_figure(c['pck'], 100)} |"
+                  for name, c in found.items()]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -16,6 +16,7 @@ from diverfollow.perception.detector_net import HeatmapNet
 from diverfollow.perception.detector_weights import detector_payload, save_detector_weights
 from diverfollow.perception.keypoint_detector import KeypointDetection
 from diverfollow.skeleton import JOINT_NAMES, NUM_JOINTS
+from diverfollow.world.motion import BEHAVIOURS
 
 # Frames at 3, 5, 11 and 8 m: close, medium, long and no band (the eval's RANGE_BANDS_M).
 RANGES = (3.0, 5.0, 11.0, 8.0)
@@ -29,6 +30,8 @@ def dotted_dataset(tmp_path: Path) -> tuple[Path, list[dict[str, np.ndarray]]]:
         frame["range_m"] = np.float32(range_m)
     frames[0]["occluded"][9] = True  # not visible: never counted
     frames[4]["box_px"][:] = np.nan  # no diver box: not usable, skipped
+    for frame, behaviour in zip(frames, ("roll", "roll", "swim", "swim", "swim"), strict=True):
+        frame["scene_behaviour"] = np.float32(BEHAVIOURS.index(behaviour))
     folder = tmp_path / "data"
     _write_dataset(folder, frames)
     return folder, frames
@@ -88,6 +91,12 @@ def test_figures_of_known_detections_by_band_and_joint(dotted_dataset):
     # The detector saw each usable frame once, with the true box grown by 1.1 about its centre.
     assert len(detector.boxes) == 4
     np.testing.assert_allclose(detector.boxes[0], expand_box(frames[0]["box_px"], 1.1), atol=1e-5)
+    # Per behaviour (every frame): roll is the close and medium frames, swim the long and the unbanded one.
+    assert report["categories"]["behaviour"] == {
+        "swim": {"frames": 2, "joints": 32, "pck": pytest.approx(16 / 32)},
+        "roll": {"frames": 2, "joints": 31, "pck": pytest.approx(29 / 31)},
+    }
+    assert "| roll | 2 | 31 | 93.5 |" in evaluate_detector.report_markdown(report)
     json.dumps(report, allow_nan=False)  # plain JSON values
 
 
