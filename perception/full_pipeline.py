@@ -6,7 +6,7 @@ Per camera frame (the ``full`` perception mode, DESIGN "The observation an agent
    from the previous frame's confident joints while it tracks, otherwise from the
    whole-frame :class:`~diverfollow.perception.localiser.Localiser` (acquisition and
    re-acquisition); no box means no diver in this frame;
-2. a :class:`~diverfollow.perception.keypoint_detector.KeypointDetector` (ours in PyTorch,
+2. a :class:`~diverfollow.perception.keypoint_detector.KeypointDetector` (ours, run by onnxruntime,
    or any ONNX heatmap model) finds the 16 joints in that box with a confidence each;
    joints below its threshold, and joints placed outside the image (a detector cannot
    have seen them), are *missing* (NaN rows);
@@ -75,7 +75,8 @@ __all__ = [
 
 #: Where the shipped weights live (their cards beside them).
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-#: What runs the keypoint network: our weights file in PyTorch, or an ONNX model in onnxruntime.
+#: Which keypoint network runs: "torch", our weights file (a PyTorch HeatmapNet, run by onnxruntime:
+#: ``TorchKeypointDetector``'s default engine), or "onnx", a user's ONNX model in onnxruntime.
 DETECTOR_BACKENDS: tuple[str, ...] = ("torch", "onnx")
 #: A fresh pose must reproject onto the detected joints within this share of their box's
 #: diagonal (median over joints; PerceptionPipeline's ``max_detection_residual``): a

@@ -16,14 +16,18 @@ averaged with those of the mirrored crop, its left and right joints swapped back
 tests) and differ in what runs the network:
 
 * :class:`TorchKeypointDetector` — our :class:`~diverfollow.perception.detector_net.HeatmapNet`
-  in PyTorch (``from_weights`` loads a weights file safely);
-* :class:`OnnxKeypointDetector` — any ONNX heatmap model run by onnxruntime (the optional
-  ``onnx`` extra: ``pip install 'diverfollow[onnx]'``). The model contract: input
+  (``from_weights`` loads a weights file safely), run by onnxruntime (``engine="onnxruntime"``,
+  the default: the network exported to ONNX in memory when the detector is built; on this
+  project's 2-core CPU it ran the stage-5 network 2.1× faster than PyTorch, same heatmaps
+  to 5e-7) or by PyTorch itself (``engine="torch"``: the live model, for training's
+  validation while the weights change);
+* :class:`OnnxKeypointDetector` — any ONNX heatmap model run by onnxruntime. The model contract: input
   ``(N, 3, S, S)`` float32 RGB crops normalised as :func:`~diverfollow.perception.detector_net.normalise_crops`
   does (or as the model's ``diverfollow.input_mean``/``input_std`` metadata says), output
   ``(N, 16, S/stride, S/stride)`` heatmaps whose peak is the joint's confidence, heatmap
   pixel k centred on crop pixel stride·k + (stride − 1)/2. :func:`export_onnx` writes our
-  network in that form, with the metadata.
+  network in that form, with the metadata (it needs the optional ``onnx`` extra:
+  ``pip install 'diverfollow[onnx]'``).
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ from diverfollow.perception.heatmap_decoding import (
 from diverfollow.skeleton import FLIP_PERMUTATION, JOINT_NAMES, NUM_JOINTS
 
 __all__ = [
+    "ENGINES",
     "ONNX_FORMAT",
     "HeatmapKeypointDetector",
     "KeypointDetection",
@@ -70,7 +75,13 @@ __all__ = [
 ONNX_FORMAT = "diverfollow.heatmap-detector-onnx/1"
 #: The opset :func:`export_onnx` writes (onnxruntime runs it on every platform it ships for).
 ONNX_OPSET = 17
-_INSTALL_HINT = "install the optional dependency: pip install 'diverfollow[onnx]' (onnx and onnxruntime)"
+#: How to get each package the ONNX paths import: onnxruntime is a dependency (it runs our
+#: detector), onnx the optional ``onnx`` extra (writing ONNX files).
+_INSTALL_HINTS = {
+    "onnxruntime": "it is one of diverfollow's dependencies: reinstall them (pip install -e .) or pip install "
+                   "onnxruntime",
+    "onnx": "install the optional dependency: pip install 'diverfollow[onnx]'",
+}
 
 
 class KeypointDetection(NamedTuple):
@@ -224,13 +235,27 @@ class HeatmapKeypointDetector(ABC):
         return results
 
 
+#: What runs our network in :class:`TorchKeypointDetector`.
+ENGINES: tuple[str, ...] = ("onnxruntime", "torch")
+
+
 class TorchKeypointDetector(HeatmapKeypointDetector):
-    """Our :class:`~diverfollow.perception.detector_net.HeatmapNet` run by PyTorch on the CPU.
+    """Our :class:`~diverfollow.perception.detector_net.HeatmapNet` on the CPU, run by onnxruntime or PyTorch.
+
+    With ``engine="onnxruntime"`` the network, as it is when the detector is built, is
+    exported to ONNX in memory (PyTorch's TorchScript exporter: the ``onnx`` package is not
+    needed) and run by an onnxruntime session; later changes to ``model`` do not reach it.
+    ``engine="torch"`` runs ``model`` itself. Both give the same heatmaps to float32 rounding.
 
     Args:
         model: the network (put in eval mode here).
         sigma, min_confidence, margin, flip_test: as :class:`HeatmapKeypointDetector`.
-        num_threads: torch intra-op threads to set (None: leave torch's setting).
+        num_threads: intra-op threads: torch's to set (None: leave torch's setting), and
+            onnxruntime's session (None: torch's current setting).
+        engine: "onnxruntime" (default) or "torch" (:data:`ENGINES`).
+
+    Raises:
+        ValueError: an unknown engine, or a network onnxruntime cannot run.
     """
 
     def __init__(
@@ -241,39 +266,99 @@ class TorchKeypointDetector(HeatmapKeypointDetector):
         margin: float = DEFAULT_MARGIN,
         num_threads: int | None = None,
         flip_test: bool = False,
+        engine: str = "onnxruntime",
     ) -> None:
-        super().__init__(model.input_size, model.stride, "heatmapnet-torch", sigma, min_confidence, margin,
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+        super().__init__(model.input_size, model.stride, f"heatmapnet-{engine}", sigma, min_confidence, margin,
                          flip_test=flip_test)  # fmt: skip
         self.model = model.eval()
+        self.engine = engine
         if num_threads is not None:
             torch.set_num_threads(num_threads)
+        self._threads = num_threads if num_threads is not None else torch.get_num_threads()
+        self._session: Any = None
+        self._start_session()
+
+    def _start_session(self) -> None:
+        if self.engine == "onnxruntime":
+            self._session = _onnx_session(_onnx_bytes(self.model), self._threads, "our HeatmapNet")
+            self._input_name = self._session.get_inputs()[0].name
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Copies and pickles (gymnasium's env checks deep-copy the env's arguments) leave the session out ..."""
+        return {key: value for key, value in self.__dict__.items() if key != "_session"}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """... and start their own from the copied network."""
+        self.__dict__.update(state)
+        self._session = None
+        self._start_session()
 
     @classmethod
     def from_weights(
         cls, path: str | Path, margin: float = DEFAULT_MARGIN, num_threads: int | None = None,
-        flip_test: bool | None = None,
+        flip_test: bool | None = None, engine: str = "onnxruntime",
     ) -> TorchKeypointDetector:  # fmt: skip
         """The detector of a weights file (safe load; sigma, threshold and flip test as the file records them;
-        ``flip_test`` True or False overrides the file's).
+        ``flip_test`` True or False overrides the file's; ``engine`` as the constructor).
 
         Raises:
             WeightsFileError: the file cannot be used (one line naming it and the problem).
         """
         loaded = load_detector(path)
         flip = loaded.flip_test if flip_test is None else flip_test
-        return cls(loaded.model, loaded.sigma, loaded.min_confidence, margin, num_threads, flip_test=flip)
+        return cls(loaded.model, loaded.sigma, loaded.min_confidence, margin, num_threads, flip_test=flip,
+                   engine=engine)  # fmt: skip
 
     def heatmaps(self, crops: NDArray[np.float32]) -> NDArray[np.float32]:
+        if self._session is not None:
+            (out,) = self._session.run(None, {self._input_name: np.ascontiguousarray(crops, dtype=np.float32)})
+            return np.asarray(out, dtype=np.float32)
         with torch.inference_mode():
             return self.model(torch.from_numpy(crops)).numpy()
+
+
+def _onnx_session(model: str | bytes, num_threads: int, what: str) -> Any:
+    """An onnxruntime CPU session of an ONNX file path or serialised model; ValueError naming ``what`` if it fails."""
+    ort = _require("onnxruntime")
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = int(num_threads)
+    options.inter_op_num_threads = 1
+    try:
+        return ort.InferenceSession(model, sess_options=options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own unrelated types for bad files
+        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"ONNX detector {what}: onnxruntime cannot load it ({first})") from None
+
+
+def _onnx_bytes(model: HeatmapNet) -> bytes:
+    """``model`` in eval mode as a serialised ONNX graph (dynamic batch), its train/eval mode restored after."""
+    was_training = model.training
+    model.eval()
+    example = torch.zeros(1, 3, model.input_size, model.input_size)
+    try:
+        with warnings.catch_warnings(), tempfile.TemporaryDirectory(prefix="diverfollow-onnx-") as scratch:
+            # The TorchScript exporter (no onnxscript needed) is deprecated in favour of the
+            # torch.export one; tracing notes on the shape check at the model's door say nothing.
+            warnings.simplefilter("ignore")
+            raw = Path(scratch) / "model.onnx"
+            torch.onnx.export(
+                model, (example,), raw, dynamo=False, opset_version=ONNX_OPSET,
+                input_names=["crops"], output_names=["heatmaps"],
+                dynamic_axes={"crops": {0: "batch"}, "heatmaps": {0: "batch"}},
+            )  # fmt: skip
+            return raw.read_bytes()
+    finally:
+        model.train(was_training)
 
 
 def _require(module: str) -> Any:
     try:
         return importlib.import_module(module)
     except ImportError:
-        raise ImportError(f"the ONNX detector needs the {module} package, which is not installed; "
-                          f"{_INSTALL_HINT}") from None  # fmt: skip
+        raise ImportError(f"the detector needs the {module} package, which is not installed; "
+                          f"{_INSTALL_HINTS[module]}") from None  # fmt: skip
 
 
 class OnnxKeypointDetector(HeatmapKeypointDetector):
@@ -304,18 +389,11 @@ class OnnxKeypointDetector(HeatmapKeypointDetector):
         sigma: float | None = None,
         flip_test: bool | None = None,
     ) -> None:
-        ort = _require("onnxruntime")
         path = Path(path)
         if not path.is_file():
+            _require("onnxruntime")  # a missing runtime is said first
             raise ValueError(f"ONNX detector {str(path)!r}: no such file")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = int(num_threads)
-        options.inter_op_num_threads = 1
-        try:
-            session = ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own unrelated types for bad files
-            first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
-            raise ValueError(f"ONNX detector {str(path)!r}: onnxruntime cannot load it ({first})") from None
+        session = _onnx_session(str(path), num_threads, repr(str(path)))
         inputs, outputs = session.get_inputs(), session.get_outputs()
         if len(inputs) != 1 or len(outputs) < 1:
             raise ValueError(f"ONNX detector {str(path)!r}: expected one input and a heatmap output, got "
@@ -359,23 +437,7 @@ def export_onnx(model: HeatmapNet, path: str | Path, sigma: float = DEFAULT_SIGM
         ImportError: onnx is not installed (the message says how to install it).
     """
     onnx = _require("onnx")
-    was_training = model.training
-    model.eval()
-    example = torch.zeros(1, 3, model.input_size, model.input_size)
-    try:
-        with warnings.catch_warnings(), tempfile.TemporaryDirectory(prefix="diverfollow-onnx-") as scratch:
-            # The TorchScript exporter (no onnxscript needed) is deprecated in favour of the
-            # torch.export one; tracing notes on the shape check at the model's door say nothing.
-            warnings.simplefilter("ignore")
-            raw = Path(scratch) / "model.onnx"
-            torch.onnx.export(
-                model, (example,), raw, dynamo=False, opset_version=ONNX_OPSET,
-                input_names=["crops"], output_names=["heatmaps"],
-                dynamic_axes={"crops": {0: "batch"}, "heatmaps": {0: "batch"}},
-            )  # fmt: skip
-            proto = onnx.load(str(raw))
-    finally:
-        model.train(was_training)
+    proto = onnx.load_model_from_string(_onnx_bytes(model))
     metadata = {
         "diverfollow.format": ONNX_FORMAT,
         "diverfollow.input_mean": json.dumps(list(INPUT_MEAN)),

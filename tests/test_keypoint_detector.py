@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import importlib
 import zipfile
 from pathlib import Path
@@ -118,6 +119,28 @@ def test_torch_detector_batch_equals_single_frames() -> None:
         np.testing.assert_allclose(together.keypoints_px, alone.keypoints_px, atol=1e-4)
         np.testing.assert_allclose(together.confidence, alone.confidence, atol=1e-6)
         assert np.all(np.isfinite(alone.keypoints_px)) and np.all((alone.confidence >= 0) & (alone.confidence <= 1))
+
+
+def test_onnxruntime_engine_gives_pytorchs_joints_and_is_a_snapshot_of_the_net() -> None:
+    net = _tiny_net(seed=5)
+    frame, box = _frame(2), (25.0, 8.0, 75.0, 105.0)
+    fast = TorchKeypointDetector(net, flip_test=True, min_confidence=0.0)
+    live = TorchKeypointDetector(net, flip_test=True, min_confidence=0.0, engine="torch")
+    assert (fast.engine, fast.name, live.name) == ("onnxruntime", "heatmapnet-onnxruntime", "heatmapnet-torch")
+    ours, theirs = fast.detect(frame, box), live.detect(frame, box)
+    np.testing.assert_allclose(ours.keypoints_px, theirs.keypoints_px, atol=1e-3)
+    np.testing.assert_allclose(ours.confidence, theirs.confidence, atol=1e-5)
+    np.testing.assert_array_equal(fast.detect(frame, box).keypoints_px, ours.keypoints_px)  # same frame, same answer
+    copied = copy.deepcopy(fast)  # gymnasium's check_env deep-copies the env's arguments: a fresh session
+    assert copied._session is not fast._session
+    np.testing.assert_array_equal(copied.detect(frame, box).keypoints_px, ours.keypoints_px)
+    with torch.no_grad():  # the session keeps the weights it was built with; the torch engine follows the net
+        for parameter in net.parameters():
+            parameter.mul_(0.5)
+    np.testing.assert_array_equal(fast.detect(frame, box).keypoints_px, ours.keypoints_px)
+    assert np.abs(live.detect(frame, box).confidence - theirs.confidence).max() > 1e-3
+    with pytest.raises(ValueError, match=r"engine must be one of \('onnxruntime', 'torch'\), got 'jax'"):
+        TorchKeypointDetector(net, engine="jax")
 
 
 def test_flip_test_is_mirror_symmetric_and_averages_both_views() -> None:
@@ -266,7 +289,10 @@ def test_missing_onnxruntime_says_how_to_install(monkeypatch: pytest.MonkeyPatch
         return real(name, package)
 
     monkeypatch.setattr(importlib, "import_module", without_onnx)
-    with pytest.raises(ImportError, match=r"needs the onnxruntime package.*pip install 'diverfollow\[onnx\]'"):
+    with pytest.raises(ImportError, match=r"needs the onnxruntime package.*one of diverfollow's dependencies"):
         OnnxKeypointDetector(tmp_path / "model.onnx")
-    with pytest.raises(ImportError, match=r"needs the onnx package"):
+    with pytest.raises(ImportError, match=r"needs the onnxruntime package"):
+        TorchKeypointDetector(_tiny_net())  # our network runs in onnxruntime by default ...
+    assert TorchKeypointDetector(_tiny_net(), engine="torch").engine == "torch"  # ... PyTorch needs none
+    with pytest.raises(ImportError, match=r"needs the onnx package.*pip install 'diverfollow\[onnx\]'"):
         export_onnx(_tiny_net(), tmp_path / "model.onnx")
