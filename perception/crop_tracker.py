@@ -17,6 +17,14 @@ Per frame, the caller does::
         tracker.update(detection)         # the detector's joints steer the next box
     else:
         tracker.update(None)              # nothing seen in this frame
+    tracker.confirm(accepted)             # whether the pose pipeline used this frame's joints
+
+A track must also be *confirmed*: after ``max_unconfirmed_frames`` frames in a row whose
+joints gave the pose pipeline no accepted measurement, the track is dropped and the
+localiser looks at the whole frame again. The detector puts confident joints on whatever
+its box holds, so a box left on empty water (the diver swept out of it by a fast turn) or
+on a wrong part of the diver keeps itself alive on joints alone; the localiser, which
+finds no diver in empty water, ends such a phantom track.
 
 :attr:`CropTracker.state` says where the tracker stands, for the ``full`` perception mode
 to report (:class:`TrackState`): ``tracking`` (the box follows confident joints),
@@ -84,6 +92,8 @@ class CropTrackerConfig:
             and the diver is leaving the view: re-acquire.
         lost_after_frames: frames without a confident detection after which the state is
             ``lost`` rather than ``acquiring`` (10 = 1 s at the default 10 Hz camera).
+        max_unconfirmed_frames: frames in a row without an accepted measurement (:meth:`CropTracker.confirm`)
+            after which the track is dropped and the localiser asked (0: the joints alone keep a track).
     """
 
     min_joints: int = 6
@@ -94,12 +104,16 @@ class CropTrackerConfig:
     beta: float = 0.3
     min_inside: float = 0.3
     lost_after_frames: int = 10
+    max_unconfirmed_frames: int = 3
 
     def __post_init__(self) -> None:
         if not (isinstance(self.min_joints, int) and 2 <= self.min_joints <= 16):
             raise ValueError(f"crop_tracker.min_joints must be an integer in [2, 16], got {self.min_joints!r}")
         if not (isinstance(self.lost_after_frames, int) and self.lost_after_frames >= 1):
             raise ValueError(f"crop_tracker.lost_after_frames must be an integer >= 1, got {self.lost_after_frames!r}")
+        if not (isinstance(self.max_unconfirmed_frames, int) and self.max_unconfirmed_frames >= 0):
+            raise ValueError("crop_tracker.max_unconfirmed_frames must be an integer >= 0, "
+                             f"got {self.max_unconfirmed_frames!r}")  # fmt: skip
         for name, low, high in (("min_confidence", 0.0, 1.0), ("margin", 0.0, 2.0), ("alpha", 0.0, 1.0),
                                 ("beta", 0.0, 1.0), ("min_inside", 0.0, 1.0)):  # fmt: skip
             value = getattr(self, name)
@@ -145,6 +159,7 @@ class CropTracker:
         self._last_box: FloatArray | None = None
         self.source = BoxSource.NONE
         self.frames_since_confident = 0
+        self.unconfirmed_frames = 0
         self.state = TrackState.ACQUIRING
 
     @property
@@ -230,3 +245,15 @@ class CropTracker:
         self.frames_since_confident = 0
         self.state = TrackState.TRACKING
         return self.state
+
+    def confirm(self, accepted: bool) -> None:
+        """Whether the pose pipeline accepted a measurement from this frame's joints (module docstring).
+
+        ``max_unconfirmed_frames`` unaccepted frames in a row while the tracker holds a track
+        drop it: the next :meth:`box_for` asks the localiser.
+        """
+        limit = self.config.max_unconfirmed_frames
+        self.unconfirmed_frames = 0 if accepted or not self.has_track else self.unconfirmed_frames + 1
+        if limit and self.unconfirmed_frames >= limit:
+            self._drop_track()
+            self.unconfirmed_frames = 0

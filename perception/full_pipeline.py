@@ -18,10 +18,13 @@ What keeps a wrong estimate out: no box (empty frame, murky water, diver out of 
 the detector is not run and the filter coasts; fewer than
 :data:`~diverfollow.perception.pipeline.MIN_DETECTED_JOINTS` confident joints → no
 detection; PnP's inlier, RMS, depth and jump checks → no measurement; the Kalman gate →
-no update. In each case the frame's estimate is flagged invalid, and the tracker goes back
-to the localiser. After :data:`~diverfollow.perception.pipeline.RESTART_AFTER_FRAMES` frames
-without a detection the pipeline starts a new track with the next one, so that the lifter
-does not mix the diver before and after the gap.
+no update. In each case the frame's estimate is flagged invalid; the tracker goes back to
+the localiser when too few joints were confident, or after
+``CropTrackerConfig.max_unconfirmed_frames`` frames in a row without an accepted measurement
+(a box on empty water keeps itself alive on the detector's joints alone). After
+:data:`~diverfollow.perception.pipeline.RESTART_AFTER_FRAMES` frames without a detection
+the pipeline starts a new track with the next one, so that the lifter does not mix the
+diver before and after the gap.
 
 Everything here is deterministic: the networks run in eval mode, and the same frames give
 the same estimates. ``stage_ms`` times each stage of the frame (ms) for reports and
@@ -288,6 +291,7 @@ class FullPipeline:
         confidence = None if detection is None else np.clip(
             np.nan_to_num(np.asarray(detection.confidence, dtype=np.float64)), 0.0, 1.0)  # a plug-in's scale too
         step = self.pipeline.push(keypoints, dt, camera_pose=camera_pose, keypoint_confidence=confidence)
+        self.tracker.confirm(step.filtered.accepted)
         localiser_ms = self._localiser.elapsed_ms
         stage_ms = {
             "tracker": 1e3 * ((boxed - started) + (tracked - detected)) - localiser_ms,

@@ -114,6 +114,40 @@ def test_a_diver_leaving_the_image_drops_the_track_and_no_box_is_ever_outside():
     assert tracker.state in (TrackState.ACQUIRING, TrackState.LOST)
 
 
+def test_a_track_the_pipeline_never_confirms_is_dropped_for_the_localiser():
+    # A fast turn sweeps the diver out of the box; the detector keeps finding "joints" in the empty water
+    # there, which would hold the track forever. Unconfirmed by the pose pipeline, it lasts 3 frames.
+    localiser = ScriptedLocaliser()
+    centre = np.array([320.0, 240.0])
+    localiser.box = np.array([*(centre - [40, 75]), *(centre + [40, 75])])
+    tracker = CropTracker(localiser)
+    tracker.box_for(FRAME)
+    tracker.update(detection_at(centre))
+    tracker.confirm(True)
+    localiser.box = None  # where the box is, there is no diver to find
+    for frame in range(1, 4):
+        assert tracker.box_for(FRAME) is not None and tracker.source is BoxSource.TRACK
+        tracker.update(detection_at(centre))  # confident joints on nothing ...
+        tracker.confirm(False)  # ... that give no accepted measurement
+        assert tracker.has_track is (frame < 3)
+    calls = localiser.calls
+    assert tracker.box_for(FRAME) is None and localiser.calls == calls + 1 and tracker.source is BoxSource.NONE
+    # A confirmed frame resets the count; max_unconfirmed_frames 0 keeps a track on joints alone.
+    found = ScriptedLocaliser()
+    found.box = np.array([*(centre - [40, 75]), *(centre + [40, 75])])
+    kept = CropTracker(found, CropTrackerConfig(max_unconfirmed_frames=0))
+    kept.box_for(FRAME)
+    kept.update(detection_at(centre))
+    for _ in range(10):
+        kept.confirm(False)
+    assert kept.has_track
+    tracker.box_for(FRAME)  # nothing found: no track, so nothing to confirm
+    tracker.confirm(False)
+    assert tracker.unconfirmed_frames == 0
+    with pytest.raises(ValueError, match=r"crop_tracker.max_unconfirmed_frames must be an integer >= 0, got -1"):
+        CropTrackerConfig(max_unconfirmed_frames=-1)
+
+
 def test_random_streams_never_give_a_box_outside_the_image():
     rng = np.random.default_rng(7)
     localiser = ScriptedLocaliser()
