@@ -145,6 +145,7 @@ class PerceptionPipeline:
         self.limb_lengths_m = _limb_lengths(limb_lengths_m)
         self._last_seen = np.full((NUM_JOINTS, 2), np.nan)
         self._previous: PnPResult | None = None
+        self._previous_camera: tuple[FloatArray, FloatArray] | None = None
         self._misses = 0
         self._frames_without_detection = 0
 
@@ -194,6 +195,7 @@ class PerceptionPipeline:
         self.filter.reset()
         self._last_seen[:] = np.nan
         self._previous = None
+        self._previous_camera = None
         self._misses = 0
         self._frames_without_detection = 0
 
@@ -237,7 +239,7 @@ class PerceptionPipeline:
             self.lifter.push(None)
             lifted_at = time.perf_counter()
             filtered = self.filter.update(None, dt)
-            self._track_previous(None, False)
+            self._track_previous(None, False, camera_pose)
             stage_ms = _stage_ms(started, lifted_at, lifted_at, time.perf_counter())
             return PipelineStep(filtered, None, None, stage_ms)
         found = np.all(np.isfinite(detected), axis=1)
@@ -258,13 +260,14 @@ class PerceptionPipeline:
             joints_3d = with_bone_lengths(joints_3d, true_bones_3d)
         # "detected": NaN rows (missed joints) are left out of PnP.
         points_px = pixels_from_normalised(lifted[:, 3:5], self.intrinsics) if self.points_2d == "refined" else detected
+        previous = self._previous_now(camera_pose)
         solution = solve_diver_pose(
-            self.solver, joints_3d, points_px, self.limb_lengths_m, previous=self._previous,
+            self.solver, joints_3d, points_px, self.limb_lengths_m, previous=previous,
             correct_scale=self.scale_correction == "limbs",
         )  # fmt: skip
         if self.shape_refinement == "bones" and true_joints_3d is None and true_bones_3d is None:
             solution = self._refined(solution, np.asarray(lifted[:, 0:3], np.float64), detected, points_px,
-                                     keypoint_confidence)  # fmt: skip
+                                     keypoint_confidence, previous)  # fmt: skip
         solved_at = time.perf_counter()
         measurement = None
         if solution.pnp.valid:
@@ -278,12 +281,12 @@ class PerceptionPipeline:
         if measurement is not None and not self._explains_detection(solution, detected):
             measurement = None
         filtered = self.filter.update(measurement, dt)
-        self._track_previous(solution.pnp, filtered.accepted)
+        self._track_previous(solution.pnp, filtered.accepted, camera_pose)
         return PipelineStep(filtered, solution, lifted, _stage_ms(started, lifted_at, solved_at, time.perf_counter()))
 
     def _refined(
         self, solution: DiverPoseSolution, lifted_3d: FloatArray, detected: FloatArray, points_px: FloatArray,
-        confidence: ArrayLike | None = None,
+        confidence: ArrayLike | None = None, previous: PnPResult | None = None,
     ) -> DiverPoseSolution:
         """``solution`` with its shape fitted to the bone lengths and the detected 2D, PnP run again on it.
 
@@ -304,7 +307,7 @@ class PerceptionPipeline:
             return solution
         joints = fitted.joints_camera
         again = solve_diver_pose(self.solver, joints - joints[0], points_px, self.limb_lengths_m,
-                                 previous=self._previous, correct_scale=False)  # fmt: skip
+                                 previous=previous, correct_scale=False)  # fmt: skip
         return again._replace(scale=solution.scale) if again.pnp.valid else solution
 
     def _explains_detection(self, solution: DiverPoseSolution, detected: FloatArray) -> bool:
@@ -336,8 +339,10 @@ class PerceptionPipeline:
         limit = max(self.max_detection_residual * extent, self.solver.reprojection_threshold_px)
         return bool(np.median(residual) <= limit)
 
-    def _track_previous(self, pnp: PnPResult | None, accepted: bool) -> None:
-        """Keep the last solution the filter accepted as PnP's seed and jump reference.
+    def _track_previous(
+        self, pnp: PnPResult | None, accepted: bool, camera_pose: tuple[FloatArray, FloatArray] | None
+    ) -> None:
+        """Keep the last solution the filter accepted as PnP's seed and jump reference, with its frame's camera pose.
 
         After ``MAX_MISSES_WITH_PREVIOUS`` frames in a row without an accepted solution it
         is dropped, so that a wrong reference (a bad first solution, a diver who moved
@@ -345,10 +350,30 @@ class PerceptionPipeline:
         """
         if accepted and pnp is not None:
             self._previous, self._misses = pnp, 0
+            self._previous_camera = None if camera_pose is None else (
+                np.asarray(camera_pose[0], np.float64), np.asarray(camera_pose[1], np.float64))  # fmt: skip
             return
         self._misses += 1
         if self._misses >= MAX_MISSES_WITH_PREVIOUS:
             self._previous = None
+
+    def _previous_now(self, camera_pose: tuple[FloatArray, FloatArray] | None) -> PnPResult | None:
+        """The kept solution in this frame's camera frame: the camera's own motion since then taken out.
+
+        PnP's seed and jump test compare poses in the camera frame; a camera that turned
+        (the follower's turn, a search sweep) moves the diver there though the diver stayed
+        put (a 30° yaw at 5.5 m: 2.8 m, past the 2 m jump limit). With both frames' camera
+        poses in the navigation frame, the kept pose is carried through it; without them it
+        is used as it is.
+        """
+        previous, then = self._previous, self._previous_camera
+        if previous is None or then is None or camera_pose is None or not previous.valid:
+            return previous
+        R_then, p_then = then
+        R_now, p_now = np.asarray(camera_pose[0], np.float64), np.asarray(camera_pose[1], np.float64)
+        rotation = R_now.T @ R_then @ previous.rotation
+        translation = R_now.T @ (R_then @ previous.translation + p_then - p_now)
+        return previous._replace(rotation=rotation, translation=translation)
 
     @staticmethod
     def _detected(keypoints_px: ArrayLike | None) -> FloatArray | None:

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from diverfollow.camera import project_to_pixels
 from diverfollow.config import make_scenario
 from diverfollow.geometry import rotation_angle
 from diverfollow.perception.lifter import TemporalLifter
@@ -52,6 +53,27 @@ def test_a_perfect_lifter_gives_the_true_pose_through_scale_pnp_and_filter():
     assert step.filtered.valid
     assert np.linalg.norm(step.filtered.translation - pose.translation) < 0.05
     assert np.degrees(rotation_angle(step.filtered.rotation, pose.rotation)) < 3.0
+
+
+def test_the_jump_check_takes_the_cameras_own_turn_out():
+    # A still diver; between two frames the camera yaws 35 deg on the spot (a search sweep, a fast turn back).
+    # In the camera frame the diver moved 3.3 m (past PnP's 2 m jump limit); in the navigation frame, not at all.
+    world, frames = true_frames(steps=1)
+    joints_nav, pixels, _ = frames[0]  # the first camera pose is the navigation frame
+    angle = np.radians(35.0)
+    turn = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    joints_turned = joints_nav @ turn  # rows: turn.T @ joint, the joints in the turned camera's frame
+    turned = (joints_turned, project_to_pixels(joints_turned, world.intrinsics), None)
+    assert np.linalg.norm(joints_turned[0] - joints_nav[0]) > 3.0
+    poses = [(np.eye(3), np.zeros(3)), (turn, np.zeros(3))]
+    for camera_poses, expected in ((poses, True), ([None, None], False)):
+        pipeline = PerceptionPipeline(TruthLifter([frames[0], turned], scale=1.0), world.intrinsics,
+                                      world.diver_limb_lengths())  # fmt: skip
+        first = pipeline.push(pixels, dt=0.1, camera_pose=camera_poses[0])
+        assert first.filtered.accepted
+        second = pipeline.push(turned[1], dt=0.1, camera_pose=camera_poses[1])
+        assert second.solution.pnp.valid is expected, second.solution.pnp.reason
+    assert second.solution.pnp.reason.startswith("jump_from_previous")  # without the camera's poses
 
 
 def test_missed_frames_coast_and_sparse_frames_count_as_missed():
