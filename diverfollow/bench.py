@@ -12,7 +12,10 @@ detector and localiser weights; without them ``full_unavailable`` says why and t
 still measured. ``render_fps`` is the onboard frame
 rate (MuJoCo render + water model) at the scenario's resolution; ``reset_ms`` the time of
 one reset (a new diver model is compiled); ``lifter_ms_per_frame`` the VideoPose5CH
-lifter at the paper's size on one thread, streaming vs recomputing the window. Step
+lifter at the paper's size on one thread, streaming vs recomputing the window;
+``detector_ms_by_engine`` the shipped keypoint detector's ``detect`` (one box, its flip
+test as the weights say) on one thread per engine (onnxruntime, the default, and PyTorch),
+the median of ``--lifter-frames`` calls each, the engines alternated call by call. Step
 figures time ``step`` alone, resets are outside the clock. By default the process is pinned
 to one CPU core.
 
@@ -240,6 +243,29 @@ def _full_figures(options: BenchOptions) -> dict[str, Any]:
     }
 
 
+def detector_ms_by_engine(calls: int, seed: int = 0) -> dict[str, float]:
+    """The shipped detector's ``detect`` time (ms, median of ``calls``) per engine, alternated call by call.
+
+    One thread each, one 640×480 frame of seeded noise and a diver-sized box: the network's
+    work does not depend on what the crop shows. Raises what loading the weights raises.
+    """
+    from diverfollow.perception.full_pipeline import shipped_weights
+    from diverfollow.perception.keypoint_detector import ENGINES, TorchKeypointDetector
+
+    frame = np.random.default_rng(seed).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    box = (280.0, 200.0, 360.0, 300.0)
+    detectors = {e: TorchKeypointDetector.from_weights(shipped_weights("detector"), num_threads=1, engine=e)
+                 for e in ENGINES}  # fmt: skip
+    times: dict[str, list[float]] = {engine: [] for engine in ENGINES}
+    for call in range(calls + 3):  # three untimed calls each first
+        for engine, detector in detectors.items():
+            started = time.perf_counter()
+            detector.detect(frame, box)
+            if call >= 3:
+                times[engine].append(1e3 * (time.perf_counter() - started))
+    return {engine: statistics.median(series) for engine, series in times.items()}
+
+
 def run(options: BenchOptions) -> dict[str, Any]:
     """All the figures as one dict (what ``--out`` holds); the process's core pinning is restored after."""
     pinnable = options.cores > 0 and hasattr(os, "sched_setaffinity")
@@ -277,6 +303,8 @@ def _figures(options: BenchOptions) -> dict[str, Any]:
 
     timing = time_streaming_step(repeats=options.lifter_frames, threads=1, seed=options.seed)
     figures["lifter_ms_per_frame"] = {"stream": timing.streaming_ms, "window": timing.window_ms}
+    if "full_unavailable" not in figures:
+        figures["detector_ms_by_engine"] = detector_ms_by_engine(options.lifter_frames, options.seed)
     figures["machine"] = {
         "cpu_cores_used": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "cpu_cores": os.cpu_count(),
@@ -319,6 +347,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{'stage_ms.' + stage:<28}{quantiles['p50']:>12.2f}  (p95 {quantiles['p95']:.2f})")
     for key, value in figures["lifter_ms_per_frame"].items():
         print(f"{'lifter_ms_per_frame.' + key:<28}{value:>12.2f}  (243 frames, 1024 channels, 1 thread)")
+    for key, value in figures.get("detector_ms_by_engine", {}).items():
+        print(f"{'detector_ms_by_engine.' + key:<28}{value:>12.2f}  (shipped detector, one box, 1 thread)")
     load = figures["machine"]["load_average"]
     print(f"{'load_average (1 min)':<28}{load['start'][0]:>12.2f}  (start; {load['end'][0]:.2f} at the end)")
     if options.out:

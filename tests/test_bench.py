@@ -78,3 +78,9 @@ def test_interleaved_timing_refuses_bad_arguments_by_name(modes, rounds, steps, 
 def test_bench_cli_refuses_zero_rounds_in_one_line():
     with pytest.raises(SystemExit, match=r"^error: --rounds must be at least 1, got 0$"):
         bench.main(["--rounds", "0"])
+
+
+def test_detector_engines_are_timed_alternately_and_both_reported():
+    figures = bench.detector_ms_by_engine(calls=3)
+    assert set(figures) == {"onnxruntime", "torch"}
+    assert all(math.isfinite(ms) and ms > 0 for ms in figures.values())
