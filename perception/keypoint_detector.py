@@ -18,7 +18,7 @@ tests) and differ in what runs the network:
 * :class:`TorchKeypointDetector` — our :class:`~diverfollow.perception.detector_net.HeatmapNet`
   (``from_weights`` loads a weights file safely), run by onnxruntime (``engine="onnxruntime"``,
   the default: the network exported to ONNX in memory when the detector is built; on this
-  project's 2-core CPU it ran the stage-5 network 2.1× faster than PyTorch, same heatmaps
+  project's 2-core CPU it ran the stage-5 network 1.8–2.1× faster than PyTorch, same heatmaps
   to 5e-7) or by PyTorch itself (``engine="torch"``: the live model, for training's
   validation while the weights change);
 * :class:`OnnxKeypointDetector` — any ONNX heatmap model run by onnxruntime. The model contract: input
