@@ -3,7 +3,9 @@
 Per camera frame (paper steps 2–5, then the smoother):
 
 1. the 2D joints (pixels) are normalised through the camera's K, missing joints are
-   filled with their last seen position, and the frame is pushed into the streaming
+   filled with their last seen position carried along by the found joints' mean image
+   motion since (a joint missed while the vehicle turns moves with the body, not left
+   where it was), and the frame is pushed into the streaming
    lifter, which returns root-relative 3D joints and refined 2D joints for this frame;
 2. the 3D pose is scaled by the diver's known limb lengths (eqs 4–5) and re-expressed in
    its torso frame (eqs 6–13);
@@ -243,6 +245,11 @@ class PerceptionPipeline:
             stage_ms = _stage_ms(started, lifted_at, lifted_at, time.perf_counter())
             return PipelineStep(filtered, None, None, stage_ms)
         found = np.all(np.isfinite(detected), axis=1)
+        # Joints missed now keep their last place, moved by the mean image motion of the joints found in
+        # both frames: the diver's image can sweep 100+ px a frame while the vehicle turns.
+        both = found & np.all(np.isfinite(self._last_seen), axis=1)
+        if both.any():
+            self._last_seen[~found] += (detected[both] - self._last_seen[both]).mean(axis=0)
         self._last_seen[found] = detected[found]
         filled = np.where(found[:, None], detected, self._last_seen)
         # Joints never seen in this track take the mean of the others (the lifter needs all 16).

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from diverfollow.camera import project_to_pixels
+from diverfollow.camera import normalise_pixels, project_to_pixels
 from diverfollow.config import make_scenario
 from diverfollow.geometry import rotation_angle
 from diverfollow.perception.lifter import TemporalLifter
 from diverfollow.perception.pipeline import RESTART_AFTER_FRAMES, PerceptionPipeline
 from diverfollow.perception.streaming import StreamingLifter, StreamingOutput
-from diverfollow.skeleton import HIP
+from diverfollow.skeleton import HIP, JOINT_INDEX
 from diverfollow.world.world import World
 
 
@@ -74,6 +74,27 @@ def test_the_jump_check_takes_the_cameras_own_turn_out():
         second = pipeline.push(turned[1], dt=0.1, camera_pose=camera_poses[1])
         assert second.solution.pnp.valid is expected, second.solution.pnp.reason
     assert second.solution.pnp.reason.startswith("jump_from_previous")  # without the camera's poses
+
+
+def test_a_missed_joint_is_filled_where_the_body_moved_not_where_it_was():
+    # The diver's image sweeps 120 px a frame (the vehicle turning); the right wrist is missed in the second
+    # frame. The lifter is given the wrist's last place moved with the other joints: exactly the truth here.
+    world, frames = true_frames(steps=1)
+    pixels = frames[0][1]
+    seen: list[np.ndarray] = []
+
+    class Recording(TruthLifter):
+        def push(self, keypoints):
+            seen.append(np.asarray(keypoints, np.float64).copy())
+            return super().push(keypoints)
+
+    pipeline = PerceptionPipeline(Recording(frames, scale=1.0), world.intrinsics, world.diver_limb_lengths())
+    pipeline.push(pixels, dt=0.1)
+    moved = pixels + np.array([120.0, 0.0])
+    missed = moved.copy()
+    missed[JOINT_INDEX["RWrist"]] = np.nan
+    pipeline.push(missed, dt=0.1)
+    np.testing.assert_allclose(seen[1], normalise_pixels(moved, world.intrinsics), atol=1e-9)
 
 
 def test_missed_frames_coast_and_sparse_frames_count_as_missed():
