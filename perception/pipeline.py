@@ -40,7 +40,7 @@ from numpy.typing import ArrayLike
 
 from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised, project_to_pixels
 from diverfollow.config import SCALE_CORRECTIONS, SHAPE_REFINEMENTS
-from diverfollow.geometry import FloatArray
+from diverfollow.geometry import FloatArray, frame_to_world, world_to_frame
 from diverfollow.perception.kalman import (
     DiverPoseFilter,
     FilterConfig,
@@ -146,8 +146,8 @@ class PerceptionPipeline:
         self.filter = DiverPoseFilter(filter_config)
         self.limb_lengths_m = _limb_lengths(limb_lengths_m)
         self._last_seen = np.full((NUM_JOINTS, 2), np.nan)
-        self._previous: PnPResult | None = None
-        self._previous_camera: tuple[FloatArray, FloatArray] | None = None
+        # The last accepted PnP solution and its frame's camera pose (None without navigation).
+        self._previous: tuple[PnPResult, tuple[FloatArray, FloatArray] | None] | None = None
         self._misses = 0
         self._frames_without_detection = 0
 
@@ -197,7 +197,6 @@ class PerceptionPipeline:
         self.filter.reset()
         self._last_seen[:] = np.nan
         self._previous = None
-        self._previous_camera = None
         self._misses = 0
         self._frames_without_detection = 0
 
@@ -356,9 +355,9 @@ class PerceptionPipeline:
         while unseen) cannot lock every later solution out as a jump.
         """
         if accepted and pnp is not None:
-            self._previous, self._misses = pnp, 0
-            self._previous_camera = None if camera_pose is None else (
-                np.asarray(camera_pose[0], np.float64), np.asarray(camera_pose[1], np.float64))  # fmt: skip
+            then = None if camera_pose is None else (np.array(camera_pose[0], np.float64),
+                                                     np.array(camera_pose[1], np.float64))  # a copy  # fmt: skip
+            self._previous, self._misses = (pnp, then), 0
             return
         self._misses += 1
         if self._misses >= MAX_MISSES_WITH_PREVIOUS:
@@ -373,13 +372,14 @@ class PerceptionPipeline:
         poses in the navigation frame, the kept pose is carried through it; without them it
         is used as it is.
         """
-        previous, then = self._previous, self._previous_camera
-        if previous is None or then is None or camera_pose is None or not previous.valid:
+        if self._previous is None:
+            return None
+        previous, then = self._previous
+        if then is None or camera_pose is None or not previous.valid:
             return previous
-        R_then, p_then = then
-        R_now, p_now = np.asarray(camera_pose[0], np.float64), np.asarray(camera_pose[1], np.float64)
-        rotation = R_now.T @ R_then @ previous.rotation
-        translation = R_now.T @ (R_then @ previous.translation + p_then - p_now)
+        (R_then, p_then), (R_now, p_now) = then, camera_pose
+        rotation = np.asarray(R_now, np.float64).T @ np.asarray(R_then, np.float64) @ previous.rotation
+        translation = world_to_frame(frame_to_world(previous.translation, R_then, p_then), R_now, p_now)
         return previous._replace(rotation=rotation, translation=translation)
 
     @staticmethod
