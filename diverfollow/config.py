@@ -135,6 +135,9 @@ SCALE_CORRECTIONS: tuple[str, ...] = ("limbs", "none")
 #: Whether the placed lifted shape is fitted to the diver's bone lengths and the detected 2D
 #: before a second PnP (beyond the paper: :mod:`diverfollow.perception.shape_refinement`).
 SHAPE_REFINEMENTS: tuple[str, ...] = ("none", "bones")
+#: How the ``full`` mode's keypoint detector cuts its crop: turned with the diver's roll, so
+#: that he is seen level (:mod:`diverfollow.perception.crop_orientation`), or always upright.
+CROP_ORIENTATIONS: tuple[str, ...] = ("roll", "upright")
 
 
 @dataclass(frozen=True)
@@ -156,6 +159,10 @@ class PerceptionConfig:
     shape_refinement: str = _field(
         "none", "fit the placed lifted shape to the diver's bone lengths and the detected 2D, then PnP again: "
         "bones, or none (the paper's stack)", choices=SHAPE_REFINEMENTS,
+    )
+    crop_orientation: str = _field(
+        "roll", "full mode: the detector's crop turns with the diver's roll (roll) or stays upright (upright)",
+        choices=CROP_ORIENTATIONS,
     )
     filter_accel_psd: float = _field(
         0.1, "Kalman filter: spectral density of the diver's acceleration (m²/s³)", (1e-4, 100.0)

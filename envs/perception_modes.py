@@ -458,6 +458,7 @@ class FullPerception:
         self._period = 0.0
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
+        from diverfollow.perception.crop_orientation import CropOrientationConfig
         from diverfollow.perception.full_pipeline import DETECTION_RESIDUAL, SCALE_RANGE, FullPipeline
 
         self._period = 1.0 / world.scenario.camera.rate_hz
@@ -467,7 +468,8 @@ class FullPerception:
         )  # fmt: skip
         if self.full is None or self.full.pipeline is not pipeline:
             self.full = FullPipeline(self.detector, self.localiser, pipeline)
-        self.full.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths())
+        orientation = CropOrientationConfig(enabled=world.scenario.perception.crop_orientation == "roll")
+        self.full.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths(), orientation)
         self._hold.reset(world.time)
         self.last_step = None
         self.frame_info = {}
@@ -485,6 +487,7 @@ class FullPerception:
             "box_source": step.box_source,
             "box_px": None if step.box_px is None else step.box_px.copy(),
             "joints_found": step.joints_found,
+            "crop_rotation_deg": float(np.degrees(step.crop_rotation_rad)),
         }
         if self.stage_timings:
             self.frame_info["stage_ms"] = dict(step.stage_ms)

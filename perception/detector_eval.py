@@ -8,7 +8,10 @@ and the held-out evaluation command (:mod:`~diverfollow.perception.evaluate_dete
    visible joints, within the water's visibility range) with the full frame and the true
    diver box grown by ``box_expand`` about its centre, as a tracker's box would be
    (``detect_batch`` where the detector has it, else ``detect`` per frame), and keeps the
-   detected and true joints, the visible and missing flags, the box and the range.
+   detected and true joints, the visible and missing flags, the box and the range. With a
+   crop orientation (:mod:`~diverfollow.perception.crop_orientation`) each frame is taken as
+   the ``full`` mode takes a new track: the detector runs on the acquisition turns, the
+   surest answer is kept, and the joints given are those of one more crop, levelled from it.
 2. :func:`band_results` turns them into figures per range band (the eval's ``RANGE_BANDS_M``
    and all frames): PCK of the box diagonal over the visible joints (a joint reported
    missing counts as a miss), the mean pixel error of the found visible joints, and the
@@ -29,6 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from diverfollow.config import RANGE_BANDS_M
+from diverfollow.perception.crop_orientation import CropOrientation, CropOrientationConfig
 from diverfollow.perception.detector_dataset import (
     DatasetError,
     ShardFrame,
@@ -36,7 +40,7 @@ from diverfollow.perception.detector_dataset import (
     usable_for_keypoints,
     visible_joints,
 )
-from diverfollow.perception.keypoint_detector import KeypointDetection, KeypointDetector
+from diverfollow.perception.keypoint_detector import HeatmapKeypointDetector, KeypointDetection, KeypointDetector
 from diverfollow.skeleton import JOINT_NAMES
 
 __all__ = [
@@ -156,9 +160,12 @@ def band_of(range_m: NDArray[np.floating]) -> NDArray[np.str_]:
 
 
 def _detect(
-    detector: KeypointDetector, frames: Sequence[ShardFrame], boxes: Sequence[ArrayLike]
-) -> list[KeypointDetection]:
+    detector: KeypointDetector, frames: Sequence[ShardFrame], boxes: Sequence[ArrayLike],
+    orientation: CropOrientationConfig | None = None,
+) -> list[KeypointDetection]:  # fmt: skip
     images = [f.image for f in frames]
+    if orientation is not None and orientation.enabled and isinstance(detector, HeatmapKeypointDetector):
+        return _detect_levelled(detector, images, boxes, orientation)
     batch = getattr(detector, "detect_batch", None)
     if batch is not None:
         detections: list[KeypointDetection] = batch(images, boxes)
@@ -166,10 +173,28 @@ def _detect(
     return [detector.detect(image, box) for image, box in zip(images, boxes, strict=True)]
 
 
+def _detect_levelled(
+    detector: HeatmapKeypointDetector, images: Sequence[NDArray[np.uint8]], boxes: Sequence[ArrayLike],
+    config: CropOrientationConfig,
+) -> list[KeypointDetection]:  # fmt: skip
+    """Each frame as a new track of the ``full`` mode: the surest acquisition turn, then a crop levelled from it."""
+    orientations = [CropOrientation(config) for _ in images]
+    turns = orientations[0].candidates(new_track=True)
+    tried = detector.detect_batch([i for i in images for _ in turns], [b for b in boxes for _ in turns],
+                                  turns * len(images))  # fmt: skip
+    levelled = []
+    for k, orientation in enumerate(orientations):
+        options = tried[k * len(turns) : (k + 1) * len(turns)]
+        best = orientation.choose(options)
+        levelled.append(orientation.update(options[best], turns[best]))
+    return detector.detect_batch(images, boxes, levelled)
+
+
 def detect_dataset(
-    detector: KeypointDetector, reader: ShardReader, *, box_expand: float = DEFAULT_BOX_EXPAND, batch_size: int = 32
+    detector: KeypointDetector, reader: ShardReader, *, box_expand: float = DEFAULT_BOX_EXPAND, batch_size: int = 32,
+    orientation: CropOrientationConfig | None = None,
 ) -> DatasetDetections:
-    """Run ``detector`` on ``reader``'s usable frames (module docstring, step 1).
+    """Run ``detector`` on ``reader``'s usable frames (module docstring, step 1); ``orientation``: levelled crops.
 
     Raises:
         ValueError: ``box_expand`` not a positive number or ``batch_size`` below 1.
@@ -184,7 +209,7 @@ def detect_dataset(
     scenes: list[dict[str, float]] = []
 
     def run(chunk: list[ShardFrame]) -> None:
-        found = _detect(detector, chunk, [expand_box(f.box_px, box_expand) for f in chunk])
+        found = _detect(detector, chunk, [expand_box(f.box_px, box_expand) for f in chunk], orientation)
         for frame, detection in zip(chunk, found, strict=True):
             seen = visible_joints(frame.in_image, frame.occluded)
             index.append(frame.frame_index)

@@ -32,6 +32,7 @@ from typing import Any
 
 from diverfollow.cli import command_name, error_exit, option, parse_options
 from diverfollow.io import OutputPathError, check_output_file, write_atomic, write_json
+from diverfollow.perception.crop_orientation import CropOrientationConfig
 from diverfollow.perception.detector_eval import (
     BANDS,
     DEFAULT_BOX_EXPAND,
@@ -67,6 +68,10 @@ class EvaluateDetectorOptions:
     max_frames: int = option(0, "read at most this many frames (the first); 0: all")
     batch_size: int = option(32, "frames per detector call")
     threads: int = option(0, "CPU threads for the network; 0: the library's setting")
+    crop_orientation: str = option(
+        "upright", "upright crops (as training validates), or roll: each frame as the full mode's new track "
+        "(the surest of the acquisition turns, then a crop levelled from its joints)", choices=("upright", "roll"),
+    )
     flip_test: str = option(
         "model", "model (as the weights file or ONNX metadata says), on or off: the flip test "
         "(heatmaps averaged with the mirrored crop's)", choices=("model", "on", "off"),
@@ -101,9 +106,12 @@ def _plain(value: float) -> float | None:
 
 def evaluate(
     detector: KeypointDetector, data: str | Path, *, box_expand: float = DEFAULT_BOX_EXPAND, max_frames: int = 0,
-    batch_size: int = 32,
+    batch_size: int = 32, crop_orientation: str = "upright",
 ) -> dict[str, Any]:  # fmt: skip
     """The report of ``detector`` on the dataset ``data`` (module docstring), as plain JSON values.
+
+    ``crop_orientation`` "roll" levels each crop as the ``full`` mode does on a new track
+    (:func:`~diverfollow.perception.detector_eval.detect_dataset`); "upright" cuts them upright.
 
     ``report["bands"][band]`` holds frames, joints, pck (PCK@0.05), pck_0_1 (PCK@0.1), mean_px,
     missing_rate and per_joint_pck (PCK@0.05 by joint name); NaN figures (no visible joint) are null.
@@ -115,7 +123,11 @@ def evaluate(
     from diverfollow.perception.detector_dataset import ShardReader
 
     reader = ShardReader(data, max_frames)
-    detections = detect_dataset(detector, reader, box_expand=box_expand, batch_size=batch_size)
+    if crop_orientation not in ("upright", "roll"):
+        raise ValueError(f"crop_orientation must be upright or roll, got {crop_orientation!r}")
+    orientation = CropOrientationConfig(enabled=crop_orientation == "roll")
+    detections = detect_dataset(detector, reader, box_expand=box_expand, batch_size=batch_size,
+                                orientation=orientation)  # fmt: skip
     strict, loose = band_results(detections, PCK_FRACTION), band_results(detections, LOOSE_PCK_FRACTION)
     bands = {}
     for band in BANDS:
@@ -140,6 +152,7 @@ def evaluate(
         "detector": {"name": detector.name, "min_confidence": detector.min_confidence,
                      "flip_test": bool(getattr(detector, "flip_test", False))},
         "box_expand": box_expand,
+        "crop_orientation": crop_orientation,
         "pck_fractions": [PCK_FRACTION, LOOSE_PCK_FRACTION],
         "bands": bands,
         "categories": by_category,
@@ -166,6 +179,9 @@ def report_markdown(report: dict[str, Any]) -> str:
         f"- path: the full frame and the true diver box x{report['box_expand']:g} through the detector, "
         "visible joints only; a missing joint is a miss",
     ]
+    if report.get("crop_orientation") == "roll":
+        lines.append("- crops levelled as the full mode's new track does: the surest of the acquisition turns, "
+                     "then one crop levelled from its joints")
     if report.get("command"):
         lines.append(f"- command: `{report['command']}`")
     lines += [
@@ -216,7 +232,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         check_output_file(options.markdown_path, "--out's .md")
         detector, source = _detector(options)
         report = evaluate(detector, options.data, box_expand=options.box_expand, max_frames=options.max_frames,
-                          batch_size=options.batch_size)  # fmt: skip
+                          batch_size=options.batch_size, crop_orientation=options.crop_orientation)  # fmt: skip
     except (ValueError, OutputPathError, OSError, ImportError, FileNotFoundError) as error:
         raise error_exit(error) from None
     report["detector"] = {**report["detector"], **source}

@@ -9,7 +9,10 @@ Per camera frame (the ``full`` perception mode, DESIGN "The observation an agent
 2. a :class:`~diverfollow.perception.keypoint_detector.KeypointDetector` (ours, run by onnxruntime,
    or any ONNX heatmap model) finds the 16 joints in that box with a confidence each;
    joints below its threshold, and joints placed outside the image (a detector cannot
-   have seen them), are *missing* (NaN rows);
+   have seen them), are *missing* (NaN rows). A heatmap detector's crop is turned with the
+   diver's roll (:mod:`~diverfollow.perception.crop_orientation`: the angle followed from
+   its own joints, and on a new track the best of several turns); a plug-in detector with
+   only ``detect(frame, box)`` gets upright crops;
 3. :class:`~diverfollow.perception.pipeline.PerceptionPipeline` lifts, scales, builds the
    torso frame, solves RANSAC PnP and filters (in a navigation frame when given the
    camera's pose there).
@@ -46,9 +49,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from diverfollow.camera import CameraIntrinsics
 from diverfollow.geometry import FloatArray
+from diverfollow.perception.crop_orientation import CropOrientation, CropOrientationConfig
 from diverfollow.perception.crop_tracker import BoxSource, CropTracker, CropTrackerConfig, FrameLocaliser
 from diverfollow.perception.kalman import FilterConfig
 from diverfollow.perception.keypoint_detector import (
+    HeatmapKeypointDetector,
     KeypointDetection,
     KeypointDetector,
     OnnxKeypointDetector,
@@ -129,6 +134,7 @@ class FullStep(NamedTuple):
         detection: the detector's answer on that box, None when it did not run.
         joints_found: joints passed to the pipeline (confident and inside the image).
         tracker_state: the crop tracker's state after this frame ("tracking", "acquiring", "lost").
+        crop_rotation_rad: the angle the detector's crop was turned by (0 when it did not run).
         stage_ms: this frame's wall time per stage of :data:`STAGES` (ms; 0 for a stage that did not run).
     """
 
@@ -138,6 +144,7 @@ class FullStep(NamedTuple):
     detection: KeypointDetection | None
     joints_found: int
     tracker_state: str
+    crop_rotation_rad: float
     stage_ms: dict[str, float]
 
 
@@ -171,6 +178,8 @@ class FullPipeline:
             or any object with ``locate(frame) -> LocatedDiver | None``).
         pipeline: the lifter → PnP → Kalman pipeline of the camera the frames come from.
         tracker_config: the crop tracker's settings (default: its own).
+        orientation_config: how the detector's crop turns with the diver's roll (default: its own;
+            only a :class:`~diverfollow.perception.keypoint_detector.HeatmapKeypointDetector` turns crops).
     """
 
     def __init__(
@@ -179,6 +188,7 @@ class FullPipeline:
         localiser: FrameLocaliser,
         pipeline: PerceptionPipeline,
         tracker_config: CropTrackerConfig | None = None,
+        orientation_config: CropOrientationConfig | None = None,
     ) -> None:
         if not isinstance(detector, KeypointDetector):
             raise ValueError(f"detector must be a KeypointDetector (name, min_confidence, detect), "
@@ -187,6 +197,7 @@ class FullPipeline:
         self.pipeline = pipeline
         self._localiser = _TimedLocaliser(localiser)
         self.tracker = CropTracker(self._localiser, tracker_config)
+        self.orientation = CropOrientation(orientation_config)
 
     @property
     def localiser(self) -> FrameLocaliser:
@@ -248,11 +259,24 @@ class FullPipeline:
 
     def reset(
         self, limb_lengths_m: ArrayLike | None = None, filter_config: FilterConfig | None = None,
-        bone_lengths_m: ArrayLike | None = None,
+        bone_lengths_m: ArrayLike | None = None, orientation_config: CropOrientationConfig | None = None,
     ) -> None:  # fmt: skip
-        """Start a new track: the tracker forgets its box, the pipeline its history (optionally new diver, filter)."""
+        """Start a new track: the tracker forgets its box and angle, the pipeline its history (optionally new diver,
+        filter, crop orientation settings)."""
         self.tracker.reset()
+        if orientation_config is not None:
+            self.orientation.config = orientation_config
+        self.orientation.reset()
         self.pipeline.reset(limb_lengths_m, filter_config, bone_lengths_m)
+
+    def _detect(self, frame: NDArray[np.uint8], box: FloatArray) -> tuple[KeypointDetection, float]:
+        """The detection on ``box`` and the crop rotation it was found at (:mod:`.crop_orientation`)."""
+        if not isinstance(self.detector, HeatmapKeypointDetector):
+            return self.detector.detect(frame, box), 0.0
+        turns = self.orientation.candidates(new_track=self.tracker.source is BoxSource.LOCALISER)
+        found = self.detector.detect_batch([frame] * len(turns), [box] * len(turns), turns)
+        best = self.orientation.choose(found) if len(found) > 1 else 0
+        return found[best], turns[best]
 
     def push(
         self, frame_rgb: NDArray[np.uint8], dt: float, camera_pose: tuple[FloatArray, FloatArray] | None = None
@@ -278,8 +302,10 @@ class FullPipeline:
         detection: KeypointDetection | None = None
         keypoints: FloatArray | None = None
         found = 0
+        turn = 0.0
         if box is not None:
-            detection = self.detector.detect(frame, box)
+            detection, turn = self._detect(frame, box)
+            self.orientation.update(detection, turn)
             usable = ~np.asarray(detection.missing, dtype=bool) & _inside_image(detection.keypoints_px, width, height)
             found = int(np.count_nonzero(usable))
             keypoints = np.where(usable[:, None], detection.keypoints_px, np.nan)
@@ -299,7 +325,7 @@ class FullPipeline:
             "detector": 1e3 * (detected - boxed),
             **step.stage_ms,
         }
-        return FullStep(step, box, source, detection, found, state.value, stage_ms)
+        return FullStep(step, box, source, detection, found, state.value, turn, stage_ms)
 
     def no_frame(self, dt: float, camera_pose: tuple[FloatArray, FloatArray] | None = None) -> PipelineStep:
         """A camera frame that did not arrive: the tracker keeps its state; lifter and filter see no detection.

@@ -191,27 +191,53 @@ class HeatmapKeypointDetector(ABC):
     def heatmaps(self, crops: NDArray[np.float32]) -> NDArray[np.float32]:
         """(N, 16, S/stride, S/stride) heatmaps of (N, 3, S, S) normalised crops."""
 
-    def transform_for(self, frame_shape: tuple[int, ...], box_px: ArrayLike | None) -> CropTransform:
-        """The crop transform for a frame of ``frame_shape`` and a box (None: the whole frame)."""
-        if box_px is None:
-            return CropTransform.full_frame(frame_shape[1], frame_shape[0], self.input_size)
-        return CropTransform.from_box(box_px, self.input_size, margin=self.margin)
+    def transform_for(
+        self, frame_shape: tuple[int, ...], box_px: ArrayLike | None, rotation_rad: float = 0.0
+    ) -> CropTransform:
+        """The crop transform for a frame of ``frame_shape`` and a box (None: the whole frame), turned by
+        ``rotation_rad`` about the box centre (:meth:`CropTransform.from_box`).
 
-    def detect(self, frame_rgb: NDArray[np.uint8], box_px: ArrayLike | None = None) -> KeypointDetection:
-        """The 16 joints in ``frame_rgb`` (:meth:`KeypointDetector.detect`)."""
-        return self.detect_batch([frame_rgb], [box_px])[0]
+        Raises:
+            ValueError: a rotation that is not a finite number, or one asked of the whole frame.
+        """
+        if not np.isfinite(rotation_rad):
+            raise ValueError(f"crop rotation_rad must be a finite angle (rad), got {rotation_rad!r}")
+        if box_px is None:
+            if rotation_rad != 0.0:
+                raise ValueError(f"a crop rotation ({rotation_rad!r} rad) needs a box: the whole frame is not turned")
+            return CropTransform.full_frame(frame_shape[1], frame_shape[0], self.input_size)
+        return CropTransform.from_box(box_px, self.input_size, margin=self.margin, rotation_rad=float(rotation_rad))
+
+    def detect(
+        self, frame_rgb: NDArray[np.uint8], box_px: ArrayLike | None = None, rotation_rad: float = 0.0
+    ) -> KeypointDetection:
+        """The 16 joints in ``frame_rgb`` (:meth:`KeypointDetector.detect`).
+
+        ``rotation_rad`` turns the crop about the box centre (:meth:`CropTransform.from_box`):
+        the network sees the diver turned counter-clockwise by that angle, and the joints come
+        back in frame pixels. :mod:`~diverfollow.perception.crop_orientation` chooses it so that
+        a rolled diver is seen level, as the training crops mostly show him.
+        """
+        return self.detect_batch([frame_rgb], [box_px], [rotation_rad])[0]
 
     def detect_batch(
-        self, frames_rgb: Sequence[NDArray[np.uint8]], boxes_px: Sequence[ArrayLike | None]
+        self,
+        frames_rgb: Sequence[NDArray[np.uint8]],
+        boxes_px: Sequence[ArrayLike | None],
+        rotations_rad: Sequence[float] | None = None,
     ) -> list[KeypointDetection]:
-        """:meth:`detect` for several frames (or several boxes in one frame) in one network call."""
+        """:meth:`detect` for several frames (or several boxes or crop rotations in one frame) in one network call."""
         if len(frames_rgb) != len(boxes_px):
             raise ValueError(f"detect_batch needs one box (or None) per frame, got {len(frames_rgb)} frames "
                              f"and {len(boxes_px)} boxes")  # fmt: skip
+        turns = [0.0] * len(boxes_px) if rotations_rad is None else list(rotations_rad)
+        if len(turns) != len(boxes_px):
+            raise ValueError(f"detect_batch needs one crop rotation per frame, got {len(frames_rgb)} frames "
+                             f"and {len(turns)} rotations")  # fmt: skip
         if not frames_rgb:
             return []
         frames = [_check_frame(f) for f in frames_rgb]
-        transforms = [self.transform_for(f.shape, b) for f, b in zip(frames, boxes_px, strict=True)]
+        transforms = [self.transform_for(f.shape, b, r) for f, b, r in zip(frames, boxes_px, turns, strict=True)]
         crops = np.stack([t.crop(f) for t, f in zip(transforms, frames, strict=True)])
         normalised = normalise_crops(crops, self.input_mean, self.input_std)
         if self.flip_test:  # the mirrored crops in the same call; heatmap column k mirrors to S/stride - 1 - k

@@ -14,8 +14,9 @@ from diverfollow.perception.detector_dataset import ShardReader
 from diverfollow.perception.detector_eval import expand_box
 from diverfollow.perception.detector_net import HeatmapNet
 from diverfollow.perception.detector_weights import detector_payload, save_detector_weights
-from diverfollow.perception.keypoint_detector import KeypointDetection
-from diverfollow.skeleton import JOINT_NAMES, NUM_JOINTS
+from diverfollow.perception.heatmap_decoding import CropTransform, crop_to_heatmap, gaussian_heatmaps
+from diverfollow.perception.keypoint_detector import HeatmapKeypointDetector, KeypointDetection
+from diverfollow.skeleton import JOINT_NAMES, LHIP, LSHOULDER, NUM_JOINTS, RHIP, RSHOULDER
 from diverfollow.world.motion import BEHAVIOURS
 
 # Frames at 3, 5, 11 and 8 m: close, medium, long and no band (the eval's RANGE_BANDS_M).
@@ -186,3 +187,62 @@ def test_help_reads_as_a_user_meets_it(capsys):
     text = capsys.readouterr().out
     assert text.startswith("usage: python -m diverfollow.perception.evaluate_detector ")
     assert "``" not in text and "--detector-onnx" in text and "(default: )" not in text
+
+
+class _SeesLevelDivers(HeatmapKeypointDetector):
+    """Draws each frame's true joints, up to 3 heatmap px off and less sure the less level the diver is in the crop."""
+
+    def __init__(self, frames: list[dict[str, np.ndarray]]) -> None:
+        super().__init__(input_size=64, stride=4, name="sees-level", min_confidence=0.2)
+        self.truth = {f["images"].tobytes(): f["joints_px"].astype(np.float64) for f in frames}
+        self.calls: list[list[tuple[CropTransform, np.ndarray]]] = []
+
+    def detect_batch(self, frames_rgb, boxes_px, rotations_rad=None):  # type: ignore[no-untyped-def]
+        self.calls.append([])
+        self._joints = [self.truth[f.tobytes()] for f in frames_rgb]
+        return super().detect_batch(frames_rgb, boxes_px, rotations_rad)
+
+    def transform_for(self, frame_shape, box_px, rotation_rad=0.0):  # type: ignore[no-untyped-def]
+        transform = super().transform_for(frame_shape, box_px, rotation_rad)
+        self.calls[-1].append((transform, self._joints[len(self.calls[-1])]))
+        return transform
+
+    def heatmaps(self, crops: np.ndarray) -> np.ndarray:
+        maps = []
+        for transform, joints in self.calls[-1]:
+            crop = transform.to_crop(joints)
+            side = 0.5 * (crop[LSHOULDER] - crop[RSHOULDER] + crop[LHIP] - crop[RHIP])
+            level = 0.5 * (1.0 - np.cos(np.arctan2(side[1], side[0])))  # 1: level, his left on the crop's left
+            peaks = crop_to_heatmap(crop, self.stride) + 3.0 * (1.0 - level)
+            maps.append(gaussian_heatmaps(peaks, 16) * (0.3 + 0.65 * level))
+        return np.stack(maps).astype(np.float32)
+
+
+def test_levelled_crops_are_cut_as_the_full_modes_new_track_cuts_them(tmp_path):
+    rng = np.random.default_rng(5)
+    frames = []
+    for roll_deg in (20.0, 100.0, 200.0, 290.0):  # divers seen from behind, rolled clockwise on screen
+        frame = _dotted_frame(rng)
+        centre = 0.5 * (frame["box_px"][:2] + frame["box_px"][2:]).astype(np.float64)
+        body = rng.uniform([-8.0, -25.0], [8.0, 25.0], (NUM_JOINTS, 2))
+        body[[LSHOULDER, RSHOULDER, LHIP, RHIP]] = [(-12.0, -15.0), (12.0, -15.0), (-8.0, 10.0), (8.0, 10.0)]
+        c, s = np.cos(np.radians(roll_deg)), np.sin(np.radians(roll_deg))
+        frame["joints_px"] = (centre + body @ np.array([[c, s], [-s, c]])).astype(np.float32)
+        frames.append(frame)
+    folder = tmp_path / "rolled"
+    _write_dataset(folder, frames)
+    upright = evaluate_detector.evaluate(_SeesLevelDivers(frames), folder, box_expand=1.1)
+    detector = _SeesLevelDivers(frames)
+    levelled = evaluate_detector.evaluate(detector, folder, box_expand=1.1, crop_orientation="roll")
+    assert levelled["crop_orientation"] == "roll" and upright["crop_orientation"] == "upright"
+    assert levelled["bands"]["all"]["pck"] > upright["bands"]["all"]["pck"]
+    assert levelled["bands"]["all"]["mean_px"] < 0.3 * upright["bands"]["all"]["mean_px"]
+    # One batch: the 4 acquisition turns of the 4 usable frames; then the kept one, levelled from its joints.
+    acquisition, kept = detector.calls
+    assert len(acquisition) == 16 and len(kept) == 4
+    for transform, joints in kept:
+        crop = transform.to_crop(joints)
+        side = 0.5 * (crop[LSHOULDER] - crop[RSHOULDER] + crop[LHIP] - crop[RHIP])
+        assert abs(abs(np.degrees(np.arctan2(side[1], side[0]))) - 180.0) < 1.0  # level, the right way up
+    with pytest.raises(ValueError, match="crop_orientation must be upright or roll, got 'tilted'"):
+        evaluate_detector.evaluate(detector, folder, crop_orientation="tilted")

@@ -57,8 +57,10 @@ class _OracleHeatmaps(HeatmapKeypointDetector):
         self.joints_px, self.amplitude = joints_px, amplitude
         self.transforms: list[CropTransform] = []
 
-    def transform_for(self, frame_shape: tuple[int, ...], box_px: ArrayLike | None) -> CropTransform:
-        self.transforms.append(super().transform_for(frame_shape, box_px))
+    def transform_for(
+        self, frame_shape: tuple[int, ...], box_px: ArrayLike | None, rotation_rad: float = 0.0
+    ) -> CropTransform:
+        self.transforms.append(super().transform_for(frame_shape, box_px, rotation_rad))
         return self.transforms[-1]
 
     def heatmaps(self, crops: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -89,6 +91,20 @@ def test_detect_returns_frame_pixels_with_missing_joints_as_nan() -> None:
     np.testing.assert_array_equal(detection.box_px, box)
 
 
+def test_a_turned_crop_gives_the_joints_back_in_frame_pixels() -> None:
+    rng = np.random.default_rng(2)
+    box = np.array([40.0, 10.0, 90.0, 110.0])
+    joints = rng.uniform([55.0, 40.0], [75.0, 80.0], size=(NUM_JOINTS, 2))  # inside the crop at any turn
+    for turn in (0.0, 0.7, np.pi, -2.0):
+        detector = _OracleHeatmaps(joints, np.ones(NUM_JOINTS))
+        detection = detector.detect(_frame(), box, rotation_rad=turn)
+        assert np.abs(detection.keypoints_px - joints).max() < 0.06
+        # The crop really turned: a half turn mirrors each joint's crop position through the crop centre.
+        if turn == np.pi:
+            upright = CropTransform.from_box(box, 128).to_crop(joints)
+            np.testing.assert_allclose(upright + detector.transforms[0].to_crop(joints), 127.0, atol=1e-9)
+
+
 def test_detect_without_a_box_searches_the_whole_frame() -> None:
     # Joints near the frame's corners, 3 heatmap px or more inside the crop's edge.
     joints = np.array([[18.0, 9.0], [141.0, 108.0]] * (NUM_JOINTS // 2))
@@ -107,6 +123,12 @@ def test_bad_frames_and_batches_are_refused_with_the_field_named() -> None:
         detector.detect_batch([_frame(), _frame()], [None])
     with pytest.raises(ValueError, match=r"box_px must be finite \(x0, y0, x1, y1\)"):
         detector.detect(_frame(), (10, 10, 5, 20))
+    with pytest.raises(ValueError, match=r"one crop rotation per frame, got 2 frames and 1 rotations"):
+        detector.detect_batch([_frame(), _frame()], [None, None], [0.0])
+    with pytest.raises(ValueError, match=r"crop rotation_rad must be a finite angle \(rad\), got nan"):
+        detector.detect(_frame(), (10, 10, 50, 60), rotation_rad=float("nan"))
+    with pytest.raises(ValueError, match=r"a crop rotation \(0.5 rad\) needs a box"):
+        detector.detect(_frame(), None, rotation_rad=0.5)
 
 
 def test_torch_detector_batch_equals_single_frames() -> None:
