@@ -14,8 +14,10 @@ limit:
    100° (well outside the camera's ±40°), then holds its heading, until the diver has been
    out of view (``info["in_view"]`` false) for ``--away-s`` seconds — long enough that the
    track is gone, not coasting (the filter's ``perception.filter_max_coast_s`` is 2 s);
-3. **turn back** towards the diver on the TRUE bearing (the harness drives the vehicle;
-   the perception is what is measured) until the diver is *fully in view*: all 16 joints
+3. **turn back** towards the diver on the TRUE bearing with the scripted follower's heading
+   loop (its bearing gain damped by the vehicle's yaw rate: the turn settles on the diver
+   rather than swinging him across the image; the harness drives the vehicle, the
+   perception is what is measured) until the diver is *fully in view*: all 16 joints
    inside the image and the diver within the water's visibility range;
 4. **re-acquire**: the vehicle keeps turning towards the diver on the true bearing (the
    follower, without an estimate yet, would search elsewhere), and the clock runs from the
@@ -47,8 +49,10 @@ import numpy as np
 import diverfollow  # noqa: F401  (registers the environments)
 from diverfollow.cli import error_exit, option, parse_options
 from diverfollow.config import make_scenario, parse_scenario_names, parse_set_args
+from diverfollow.envs.observation import controller_view
 from diverfollow.envs.perception_modes import PERCEPTION_MODES
 from diverfollow.io import check_output_dir, write_json
+from diverfollow.policies.scripted import FollowGains
 
 #: The issue's target: a fresh valid estimate within this long of the diver being fully in view (s).
 TARGET_S = 1.0
@@ -56,8 +60,6 @@ TARGET_S = 1.0
 ACCURATE_SHARE = 0.1
 #: ... or this many metres, whichever is larger.
 ACCURATE_MIN_M = 0.3
-#: Yaw command (normalised) towards the true bearing: full rate beyond this many radians off.
-_TURN_GAIN_RAD = 0.3
 #: Looking away, the vehicle turns until the diver's bearing is beyond this (rad); the camera
 #: sees ±40° across (640×480 at 64° vertical).
 _AWAY_BEARING_RAD = math.radians(100.0)
@@ -103,9 +105,28 @@ def _fully_in_view(world: Any) -> bool:
     return bool(np.all(world.diver_projection().in_image)) and world.diver_within_visibility()
 
 
+def _elapsed(start_s: float, now_s: float) -> float:
+    """Seconds from ``start_s`` to ``now_s``, to the microsecond: the env's clock adds up 0.1 s steps, and ten
+    of them must read 1.0 s, not 1.0000000000000142 (which would miss the 1 s target)."""
+    return round(now_s - start_s, 6)
+
+
+def _turn_towards(bearing_rad: float, observation: np.ndarray, gains: FollowGains) -> float:
+    """Normalised yaw towards the diver's true bearing: the scripted follower's PD heading loop (its bearing
+    gain, damped by the vehicle's own yaw rate), so that the turn back settles on the diver instead of
+    swinging it across the image."""
+    yaw_rate = controller_view(np.asarray(observation, dtype=np.float64)).yaw_rate
+    return float(np.clip(gains.bearing_gain * bearing_rad - gains.yaw_rate_damping * yaw_rate, -1.0, 1.0))
+
+
 def run_cycles(env: gym.Env, policy: Any, seed: int, options: ReacquisitionOptions) -> list[dict[str, Any]]:
-    """One episode of follow / look away / turn back / re-acquire cycles (module docstring); one record per cycle."""
+    """One episode of follow / look away / turn back / re-acquire cycles (module docstring); one record per cycle.
+
+    The turn back uses ``policy.gains`` (a :class:`~diverfollow.policies.scripted.ScriptedFollower`'s) where it
+    has them, else the scripted follower's default gains."""
     from diverfollow.envs.perception_modes import OraclePerception
+
+    gains = getattr(policy, "gains", None) or FollowGains()
 
     observation, info = env.reset(seed=seed)
     policy.reset()
@@ -124,9 +145,8 @@ def run_cycles(env: gym.Env, policy: Any, seed: int, options: ReacquisitionOptio
         elif phase == "away":  # turn until the diver is well behind the camera's field of view, then hold
             turn = 1.0 if abs(info["bearing_rad"]) < _AWAY_BEARING_RAD else 0.0
             action = np.array([0.0, 0.0, 0.0, turn], dtype=np.float32)
-        else:  # "back" and "reacquire": yaw towards the true bearing
-            turn = float(np.clip(info["bearing_rad"] / _TURN_GAIN_RAD, -1.0, 1.0))
-            action = np.array([0.0, 0.0, 0.0, turn], dtype=np.float32)
+        else:  # "back" and "reacquire": the follower's heading loop on the true bearing
+            action = np.array([0.0, 0.0, 0.0, _turn_towards(info["bearing_rad"], observation, gains)], dtype=np.float32)
         observation, _, terminated, truncated, info = env.step(action)
         now = info["time_s"]
         if phase == "follow" and now - since >= options.settle_s and _fully_in_view(world):
@@ -140,10 +160,10 @@ def run_cycles(env: gym.Env, policy: Any, seed: int, options: ReacquisitionOptio
         if phase == "reacquire":
             fresh = info["estimate_valid"] and info["estimate_age_s"] < period - 1e-9
             if fresh and cycle.get("latency_s") is None:
-                cycle["latency_s"] = now - back_at
+                cycle["latency_s"] = _elapsed(back_at, now)
             limit = max(ACCURATE_MIN_M, ACCURATE_SHARE * float(np.linalg.norm(info["true_diver_position_camera"])))
             if fresh and info["estimate_position_error_m"] <= limit:
-                cycle["accurate_latency_s"] = now - back_at
+                cycle["accurate_latency_s"] = _elapsed(back_at, now)
             if "accurate_latency_s" in cycle or now - back_at > options.timeout_s:
                 cycles.append({"seed": seed, "fully_in_view_s": back_at, "latency_s": cycle.get("latency_s"),
                                "accurate_latency_s": cycle.get("accurate_latency_s")})  # fmt: skip

@@ -54,3 +54,45 @@ def test_bad_options_are_refused_with_one_line(tmp_path, args, message):
         main([*args, "--out", str(tmp_path / "x")])
     text = str(exit_info.value.code)
     assert text.startswith(message) and "\n" not in text, text
+
+
+def test_the_turn_back_settles_on_the_diver_instead_of_swinging_him_across_the_image():
+    import gymnasium as gym
+    import numpy as np
+
+    from diverfollow.config import make_scenario
+    from diverfollow.policies.scripted import FollowGains
+    from diverfollow.reacquisition import _turn_towards
+
+    env = gym.make("diverfollow/Follow-v0", perception="oracle", scenario=make_scenario("medium", {}))
+    try:
+        observation, info = env.reset(seed=2)
+        while abs(info["bearing_rad"]) < np.radians(35.0):  # look away until the diver is at the image's edge
+            observation, *_, info = env.step(np.array([0.0, 0.0, 0.0, 1.0], dtype=np.float32))
+        start = np.sign(info["bearing_rad"])
+        bearings = []
+        for _ in range(30):  # 3 s of the harness's turn back
+            turn = _turn_towards(info["bearing_rad"], observation, FollowGains())
+            observation, *_, info = env.step(np.array([0.0, 0.0, 0.0, turn], dtype=np.float32))
+            bearings.append(np.degrees(info["bearing_rad"]) * start)
+    finally:
+        env.close()
+    bearings = np.array(bearings)
+    # A P-only loop (full rate beyond 0.3 rad) swung the diver between -17 and +17 deg, 18 deg a frame.
+    assert bearings.min() > -5.0, bearings  # no overshoot past the centre
+    assert np.abs(np.diff(bearings[10:])).max() < 4.0, bearings  # after 1 s the image holds still
+    assert np.abs(bearings[10:]).max() < 20.0, bearings  # with the diver well inside the +-40 deg view
+
+
+def test_ten_camera_frames_read_one_second_and_meet_the_target():
+    from diverfollow.reacquisition import TARGET_S, _elapsed
+
+    clock = []
+    time_s = 0.0
+    for _ in range(362):  # the env's clock adds up its 0.1 s steps
+        time_s += 0.1
+        clock.append(time_s)
+    start, now = clock[351], clock[361]  # 35.20000000000023 and ten frames later
+    assert now - start > TARGET_S  # the raw difference would miss the target by 1e-14
+    assert _elapsed(start, now) == TARGET_S
+    assert summarise([{"latency_s": _elapsed(start, now), "accurate_latency_s": None}])["valid"]["within_target"] == 1.0
