@@ -27,7 +27,9 @@ the localiser when too few joints were confident, or after
 (a box on empty water keeps itself alive on the detector's joints alone). After
 :data:`~diverfollow.perception.pipeline.RESTART_AFTER_FRAMES` frames without a detection
 the pipeline starts a new track with the next one, so that the lifter does not mix the
-diver before and after the gap.
+diver before and after the gap; so does a box from the localiser that does not overlap the
+previous frame's crop (the track had followed something else, or the view swung: the
+lifter's window and the filter hold what was seen there, not this diver).
 
 Everything here is deterministic: the networks run in eval mode, and the same frames give
 the same estimates. ``stage_ms`` times each stage of the frame (ms) for reports and
@@ -59,7 +61,7 @@ from diverfollow.perception.keypoint_detector import (
     OnnxKeypointDetector,
     TorchKeypointDetector,
 )
-from diverfollow.perception.localiser import Localiser, LocatedDiver
+from diverfollow.perception.localiser import Localiser, LocatedDiver, box_iou
 from diverfollow.perception.pipeline import (
     DEFAULT_LIFTER_WEIGHTS,
     MIN_DETECTED_JOINTS,
@@ -198,6 +200,7 @@ class FullPipeline:
         self._localiser = _TimedLocaliser(localiser)
         self.tracker = CropTracker(self._localiser, tracker_config)
         self.orientation = CropOrientation(orientation_config)
+        self._last_box: FloatArray | None = None  # the previous frame's crop
 
     @property
     def localiser(self) -> FrameLocaliser:
@@ -264,10 +267,15 @@ class FullPipeline:
         """Start a new track: the tracker forgets its box and angle, the pipeline its history (optionally new diver,
         filter, crop orientation settings)."""
         self.tracker.reset()
+        self._last_box = None
         if orientation_config is not None:
             self.orientation.config = orientation_config
         self.orientation.reset()
         self.pipeline.reset(limb_lengths_m, filter_config, bone_lengths_m)
+
+    def _moved_elsewhere(self, box: FloatArray) -> bool:
+        """Whether a localiser's ``box`` shares no pixel with the previous frame's crop (none: not elsewhere)."""
+        return self._last_box is not None and float(box_iou(box, self._last_box)) <= 0.0
 
     def _detect(self, frame: NDArray[np.uint8], box: FloatArray) -> tuple[KeypointDetection, float]:
         """The detection on ``box`` and the crop rotation it was found at (:mod:`.crop_orientation`)."""
@@ -299,6 +307,9 @@ class FullPipeline:
         box = None if featureless else self.tracker.box_for(frame)
         boxed = time.perf_counter()
         source = BoxSource.NONE.value if featureless else self.tracker.source.value
+        if box is not None and source == BoxSource.LOCALISER.value and self._moved_elsewhere(box):
+            self.pipeline.reset()
+        self._last_box = None if box is None else np.array(box, dtype=np.float64)
         detection: KeypointDetection | None = None
         keypoints: FloatArray | None = None
         found = 0

@@ -265,3 +265,43 @@ def test_onnx_backend_runs_the_exported_detector_like_torch(tmp_path: Path) -> N
         difference = np.linalg.norm(by_onnx.keypoints_px - by_torch.keypoints_px, axis=1)  # px
         assert np.median(difference) < 0.01 and difference.max() < 1.0
         np.testing.assert_allclose(by_onnx.confidence, by_torch.confidence, atol=1e-4)
+
+
+def test_a_relocalised_box_elsewhere_starts_a_new_track_and_one_in_place_does_not() -> None:
+    from diverfollow.camera import CameraIntrinsics
+
+    intrinsics = CameraIntrinsics(160, 120, 60.0)
+    pipeline = PerceptionPipeline.from_weights(intrinsics, np.full(8, 0.3), 10.0)
+    boxes = {"left": np.array([5.0, 30.0, 55.0, 110.0]), "left_again": np.array([10.0, 28.0, 60.0, 108.0]),
+             "right": np.array([100.0, 30.0, 150.0, 110.0])}  # fmt: skip
+
+    class Scripted:
+        place = "left"
+
+        def locate(self, frame_rgb: NDArray[np.uint8]) -> LocatedDiver | None:
+            box = boxes[self.place]
+            return LocatedDiver(box, 1.0, 0.5 * (box[:2] + box[2:]))
+
+    class FillsTheBox:
+        name, min_confidence = "fills-the-box", 0.5
+
+        def detect(self, frame_rgb: NDArray[np.uint8], box_px: ArrayLike | None = None) -> KeypointDetection:
+            box = np.asarray(box_px, dtype=np.float64)
+            grid = np.random.default_rng(0).uniform(0.1, 0.9, (NUM_JOINTS, 2))
+            points = box[:2] + grid * (box[2:] - box[:2])
+            return KeypointDetection(points, np.ones(NUM_JOINTS), np.zeros(NUM_JOINTS, bool), box)
+
+    localiser = Scripted()
+    full = FullPipeline(FillsTheBox(), localiser, pipeline)
+    starts: list[int] = []
+    reset = pipeline.reset
+    pipeline.reset = lambda *a, **k: (starts.append(1), reset(*a, **k))[1]  # type: ignore[method-assign]
+    frame = np.random.default_rng(1).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    for place, new_track in (("left", False), ("left_again", False), ("right", True), ("right", False)):
+        full.push(frame, 0.1)  # tracks the box it was given
+        full.tracker.reset()  # the tracker gives the track up (unconfirmed, too few joints) ...
+        localiser.place = place  # ... and the localiser finds the diver here
+        before = len(starts)
+        step = full.push(frame, 0.1)
+        assert step.box_source == "localiser" and np.array_equal(step.box_px, boxes[place])
+        assert len(starts) - before == int(new_track), place  # a box sharing no pixel with the last crop
