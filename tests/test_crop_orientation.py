@@ -6,13 +6,14 @@ import math
 
 import numpy as np
 import pytest
-from numpy.typing import ArrayLike, NDArray
+from detector_doubles import CropDrawingDetector, levelness
+from numpy.typing import NDArray
 
 from diverfollow.camera import CameraIntrinsics
 from diverfollow.perception.crop_orientation import CropOrientation, CropOrientationConfig, side_vector
 from diverfollow.perception.full_pipeline import FullPipeline
 from diverfollow.perception.heatmap_decoding import CropTransform, crop_to_heatmap, gaussian_heatmaps
-from diverfollow.perception.keypoint_detector import HeatmapKeypointDetector, KeypointDetection
+from diverfollow.perception.keypoint_detector import KeypointDetection
 from diverfollow.perception.localiser import LocatedDiver
 from diverfollow.perception.pipeline import PerceptionPipeline
 from diverfollow.skeleton import LHIP, LSHOULDER, NUM_JOINTS, RHIP, RSHOULDER
@@ -97,29 +98,16 @@ def test_bad_settings_are_refused_with_the_field_named(field: str, value: object
         CropOrientationConfig(**{field: value})  # type: ignore[arg-type]
 
 
-class _SeesLevelDivers(HeatmapKeypointDetector):
+class _SeesLevelDivers(CropDrawingDetector):
     """Draws the true joints through each crop's transform, surer the more level and upright he is in the crop."""
 
     def __init__(self, joints_px: NDArray[np.float64]) -> None:
         super().__init__(input_size=64, stride=4, name="sees-level", min_confidence=0.2)
         self.joints_px = joints_px
-        self.transforms: list[CropTransform] = []
 
-    def transform_for(
-        self, frame_shape: tuple[int, ...], box_px: ArrayLike | None, rotation_rad: float = 0.0
-    ) -> CropTransform:
-        self.transforms.append(super().transform_for(frame_shape, box_px, rotation_rad))
-        return self.transforms[-1]
-
-    def heatmaps(self, crops: NDArray[np.float32]) -> NDArray[np.float32]:
-        transforms, self.transforms = self.transforms[-len(crops):], []
-        maps = []
-        for transform in transforms:
-            crop_points = transform.to_crop(self.joints_px)
-            side = 0.5 * (crop_points[LSHOULDER] - crop_points[RSHOULDER] + crop_points[LHIP] - crop_points[RHIP])
-            level = 0.5 * (1.0 - math.cos(math.atan2(side[1], side[0])))  # 1 with the left side on the left
-            maps.append(gaussian_heatmaps(crop_to_heatmap(crop_points, self.stride), 16) * (0.3 + 0.65 * level))
-        return np.stack(maps).astype(np.float32)
+    def draw(self, index: int, transform: CropTransform) -> NDArray[np.floating]:
+        crop_points = transform.to_crop(self.joints_px)
+        return gaussian_heatmaps(crop_to_heatmap(crop_points, self.stride), 16) * (0.3 + 0.65 * levelness(crop_points))
 
 
 class _Everywhere:

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from detector_doubles import CropDrawingDetector, levelness
 from test_train_detector import _dotted_frame, _write_dataset
 
 from diverfollow.perception import evaluate_detector, train_detector
@@ -15,7 +16,7 @@ from diverfollow.perception.detector_eval import expand_box
 from diverfollow.perception.detector_net import HeatmapNet
 from diverfollow.perception.detector_weights import detector_payload, save_detector_weights
 from diverfollow.perception.heatmap_decoding import CropTransform, crop_to_heatmap, gaussian_heatmaps
-from diverfollow.perception.keypoint_detector import HeatmapKeypointDetector, KeypointDetection
+from diverfollow.perception.keypoint_detector import KeypointDetection
 from diverfollow.skeleton import JOINT_NAMES, LHIP, LSHOULDER, NUM_JOINTS, RHIP, RSHOULDER
 from diverfollow.world.motion import BEHAVIOURS
 
@@ -189,33 +190,23 @@ def test_help_reads_as_a_user_meets_it(capsys):
     assert "``" not in text and "--detector-onnx" in text and "(default: )" not in text
 
 
-class _SeesLevelDivers(HeatmapKeypointDetector):
+class _SeesLevelDivers(CropDrawingDetector):
     """Draws each frame's true joints, up to 3 heatmap px off and less sure the less level the diver is in the crop."""
 
     def __init__(self, frames: list[dict[str, np.ndarray]]) -> None:
         super().__init__(input_size=64, stride=4, name="sees-level", min_confidence=0.2)
         self.truth = {f["images"].tobytes(): f["joints_px"].astype(np.float64) for f in frames}
-        self.calls: list[list[tuple[CropTransform, np.ndarray]]] = []
+        self.calls: list[list[np.ndarray]] = []  # per detect_batch call, the true joints of each crop
 
     def detect_batch(self, frames_rgb, boxes_px, rotations_rad=None):  # type: ignore[no-untyped-def]
-        self.calls.append([])
-        self._joints = [self.truth[f.tobytes()] for f in frames_rgb]
+        self.calls.append([self.truth[f.tobytes()] for f in frames_rgb])
         return super().detect_batch(frames_rgb, boxes_px, rotations_rad)
 
-    def transform_for(self, frame_shape, box_px, rotation_rad=0.0):  # type: ignore[no-untyped-def]
-        transform = super().transform_for(frame_shape, box_px, rotation_rad)
-        self.calls[-1].append((transform, self._joints[len(self.calls[-1])]))
-        return transform
-
-    def heatmaps(self, crops: np.ndarray) -> np.ndarray:
-        maps = []
-        for transform, joints in self.calls[-1]:
-            crop = transform.to_crop(joints)
-            side = 0.5 * (crop[LSHOULDER] - crop[RSHOULDER] + crop[LHIP] - crop[RHIP])
-            level = 0.5 * (1.0 - np.cos(np.arctan2(side[1], side[0])))  # 1: level, his left on the crop's left
-            peaks = crop_to_heatmap(crop, self.stride) + 3.0 * (1.0 - level)
-            maps.append(gaussian_heatmaps(peaks, 16) * (0.3 + 0.65 * level))
-        return np.stack(maps).astype(np.float32)
+    def draw(self, index: int, transform: CropTransform) -> np.ndarray:
+        crop = transform.to_crop(self.calls[-1][index])
+        level = levelness(crop)
+        peaks = crop_to_heatmap(crop, self.stride) + 3.0 * (1.0 - level)
+        return gaussian_heatmaps(peaks, 16) * (0.3 + 0.65 * level)
 
 
 def test_levelled_crops_are_cut_as_the_full_modes_new_track_cuts_them(tmp_path):
@@ -239,8 +230,8 @@ def test_levelled_crops_are_cut_as_the_full_modes_new_track_cuts_them(tmp_path):
     assert levelled["bands"]["all"]["mean_px"] < 0.3 * upright["bands"]["all"]["mean_px"]
     # One batch: the 4 acquisition turns of the 4 usable frames; then the kept one, levelled from its joints.
     acquisition, kept = detector.calls
-    assert len(acquisition) == 16 and len(kept) == 4
-    for transform, joints in kept:
+    assert len(acquisition) == 16 and len(kept) == 4 and len(detector.transforms) == 20
+    for transform, joints in zip(detector.transforms[-4:], kept, strict=True):
         crop = transform.to_crop(joints)
         side = 0.5 * (crop[LSHOULDER] - crop[RSHOULDER] + crop[LHIP] - crop[RHIP])
         assert abs(abs(np.degrees(np.arctan2(side[1], side[0]))) - 180.0) < 1.0  # level, the right way up

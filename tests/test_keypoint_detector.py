@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from numpy.typing import ArrayLike, NDArray
+from detector_doubles import CropDrawingDetector
+from numpy.typing import NDArray
 
 from diverfollow.perception.detector_net import HEATMAP_STRIDE, HeatmapNet
 from diverfollow.perception.detector_weights import (
@@ -24,7 +25,6 @@ from diverfollow.perception.detector_weights import (
 from diverfollow.perception.heatmap_decoding import CropTransform, crop_to_heatmap, gaussian_heatmaps
 from diverfollow.perception.keypoint_detector import (
     ONNX_FORMAT,
-    HeatmapKeypointDetector,
     KeypointDetector,
     OnnxKeypointDetector,
     TorchKeypointDetector,
@@ -49,24 +49,20 @@ def _frame(seed: int = 0) -> NDArray[np.uint8]:
     return np.random.default_rng(seed).integers(0, 256, size=(120, 160, 3), dtype=np.uint8)
 
 
-class _OracleHeatmaps(HeatmapKeypointDetector):
+class _OracleHeatmaps(CropDrawingDetector):
     """Draws the targets of known frame joints as its "network output": tests the frame plumbing alone."""
 
     def __init__(self, joints_px: NDArray[np.float64], amplitude: NDArray[np.float64]) -> None:
         super().__init__(input_size=128, stride=HEATMAP_STRIDE, name="oracle", min_confidence=0.3)
         self.joints_px, self.amplitude = joints_px, amplitude
-        self.transforms: list[CropTransform] = []
-
-    def transform_for(
-        self, frame_shape: tuple[int, ...], box_px: ArrayLike | None, rotation_rad: float = 0.0
-    ) -> CropTransform:
-        self.transforms.append(super().transform_for(frame_shape, box_px, rotation_rad))
-        return self.transforms[-1]
 
     def heatmaps(self, crops: NDArray[np.float32]) -> NDArray[np.float32]:
         assert crops.shape == (len(self.transforms), 3, 128, 128) and crops.dtype == np.float32
-        points = np.stack([crop_to_heatmap(t.to_crop(self.joints_px), HEATMAP_STRIDE) for t in self.transforms])
-        return gaussian_heatmaps(points, 32) * self.amplitude[:, None, None].astype(np.float32)
+        return super().heatmaps(crops)
+
+    def draw(self, index: int, transform: CropTransform) -> NDArray[np.floating]:
+        points = crop_to_heatmap(transform.to_crop(self.joints_px), HEATMAP_STRIDE)
+        return gaussian_heatmaps(points, 32) * self.amplitude[:, None, None]
 
 
 # --------------------------------------------------------------------------- the interface
