@@ -281,18 +281,22 @@ def test_blackout_frames_are_invalid_and_the_diver_is_seen_again_after():
 
 @pytest.mark.slow
 def test_synthetic_stack_moves_on_through_frames_that_give_it_nothing():
-    env = _make("synthetic", frame_drop_probability=0.3, blackout_every_s=3.0, blackout_s=0.5)
-    records = _follow(env, seed=4, steps=40)
-    camera = [info for _, info in records if info["camera_frame"]]
-    nothing = [i["faults"]["frame_dropped"] or i["faults"]["blackout"] for i in camera]
-    assert 5 <= sum(nothing) < len(camera)
-    assert not any(info["estimate_valid"] for info, none in zip(camera, nothing, strict=True) if none)
-    fresh = [info for info, none in zip(camera, nothing, strict=True) if not none and info["estimate_valid"]]
-    # The filter's clock ran on through the gaps: its fresh estimates still sit on the diver. (Their largest
-    # error is one noisy draw: 1.06 m on this seed on one machine, below 1 m on another, 0.6-2.2 m over
-    # seeds 0-5; the median, 0.3-0.6 m, is the steady figure.)
-    errors = [i["estimate_position_error_m"] for i in fresh[3:]]
-    assert len(fresh) >= 10 and np.median(errors) < 0.6 and max(errors) < 1.5
+    relative_errors = []
+    for seed in range(6):
+        env = _make("synthetic", frame_drop_probability=0.3, blackout_every_s=3.0, blackout_s=0.5)
+        records = _follow(env, seed=seed, steps=40)
+        camera = [info for _, info in records if info["camera_frame"]]
+        nothing = [i["faults"]["frame_dropped"] or i["faults"]["blackout"] for i in camera]
+        assert 5 <= sum(nothing) < len(camera)
+        assert not any(info["estimate_valid"] for info, none in zip(camera, nothing, strict=True) if none)
+        fresh = [info for info, none in zip(camera, nothing, strict=True) if not none and info["estimate_valid"]]
+        assert len(fresh) >= 10, seed
+        relative_errors += [i["estimate_position_error_m"] / np.linalg.norm(i["true_diver_position_camera"])
+                            for i in fresh[3:]]  # fmt: skip
+    # The filter's clock ran on through the gaps: its fresh estimates still sit on the diver. Pooled over six
+    # seeds (one seed's errors are a chaotic loop's few noisy draws: its median moved 0.60 -> 0.63 m between two
+    # machines), the median is 8 % of the range and the 90th percentile 18 % (2026-12-23).
+    assert np.median(relative_errors) < 0.12 and np.percentile(relative_errors, 90) < 0.3
 
 
 def test_every_fault_on_the_scripted_follower_runs_without_crash_nan_or_collision():
