@@ -468,7 +468,7 @@ class FullPerception:
         )  # fmt: skip
         if self.full is None or self.full.pipeline is not pipeline:
             self.full = FullPipeline(self.detector, self.localiser, pipeline)
-        orientation = CropOrientationConfig(enabled=world.scenario.perception.crop_orientation == "roll")
+        orientation = CropOrientationConfig.named(world.scenario.perception.crop_orientation)
         self.full.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths(), orientation)
         self._hold.reset(world.time)
         self.last_step = None

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from diverfollow.config import CROP_ORIENTATIONS
 from diverfollow.perception.keypoint_detector import KeypointDetection
 from diverfollow.skeleton import LHIP, LSHOULDER, RHIP, RSHOULDER
 
@@ -71,6 +72,18 @@ class CropOrientationConfig:
     min_side_share: float = 0.2
     max_step_deg: float = 50.0
     choose_margin: float = 0.02
+
+    @classmethod
+    def named(cls, mode: str) -> CropOrientationConfig:
+        """The settings of a scenario's ``perception.crop_orientation`` (:data:`~diverfollow.config.CROP_ORIENTATIONS`):
+        "roll" turns crops with the diver, "upright" never does.
+
+        Raises:
+            ValueError: another name.
+        """
+        if mode not in CROP_ORIENTATIONS:
+            raise ValueError(f"crop_orientation must be upright or roll, got {mode!r}")
+        return cls(enabled=mode == "roll")
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):

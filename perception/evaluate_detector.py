@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from diverfollow.cli import command_name, error_exit, option, parse_options
+from diverfollow.config import CROP_ORIENTATIONS
 from diverfollow.io import OutputPathError, check_output_file, write_atomic, write_json
 from diverfollow.perception.crop_orientation import CropOrientationConfig
 from diverfollow.perception.detector_eval import (
@@ -70,7 +71,7 @@ class EvaluateDetectorOptions:
     threads: int = option(0, "CPU threads for the network; 0: the library's setting")
     crop_orientation: str = option(
         "upright", "upright crops (as training validates), or roll: each frame as the full mode's new track "
-        "(the surest of the acquisition turns, then a crop levelled from its joints)", choices=("upright", "roll"),
+        "(the surest of the acquisition turns, then a crop levelled from its joints)", choices=CROP_ORIENTATIONS,
     )
     flip_test: str = option(
         "model", "model (as the weights file or ONNX metadata says), on or off: the flip test "
@@ -123,9 +124,7 @@ def evaluate(
     from diverfollow.perception.detector_dataset import ShardReader
 
     reader = ShardReader(data, max_frames)
-    if crop_orientation not in ("upright", "roll"):
-        raise ValueError(f"crop_orientation must be upright or roll, got {crop_orientation!r}")
-    orientation = CropOrientationConfig(enabled=crop_orientation == "roll")
+    orientation = CropOrientationConfig.named(crop_orientation)
     detections = detect_dataset(detector, reader, box_expand=box_expand, batch_size=batch_size,
                                 orientation=orientation)  # fmt: skip
     strict, loose = band_results(detections, PCK_FRACTION), band_results(detections, LOOSE_PCK_FRACTION)
