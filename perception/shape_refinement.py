@@ -21,6 +21,17 @@ an analytic Jacobian) to three kinds of residual, each divided by its standard d
    plane, which the 2D alone cannot (a bone seen foreshortened could point towards or
    away from the camera).
 
+The 2D residual of a joint (its x and y together) and the direction residual of a bone
+(its three components together) each enter through a Cauchy loss on their norm in σ units,
+ρ(s) = c²·log(1 + s/c²) of s = ‖r‖² with c = ``robust_scale``: a joint or a bone that
+disagrees by a few σ pulls little more than one that disagrees by c. The lifter gets a
+bone's direction badly wrong now and then (a swimmer's shins 50° off, measured with the
+true 2D), and a detector misplaces a joint now and then; with squared residuals the fit
+then moved the whole skeleton to share the disagreement out — with the exact 2D, 0.7 m
+nearer at 5.3 m, where the paper's PnP, whose RANSAC drops such joints, placed it within
+2 cm. The loss is applied in residual form (each group's residual scaled by √(ρ(s)/s), its
+Jacobian by the chain rule), so MINPACK's Levenberg–Marquardt minimises Σρ directly.
+
 The fit starts from the lifted shape where the paper's PnP put it, so it refines that
 solution rather than searching; with the known lengths, the 2D fixes how far each bone
 reaches out of the image plane and hence the depth. The result is checked (finite, in
@@ -68,12 +79,17 @@ class RefinementConfig:
     Measured on the error-budget frames of ``synthetic`` (close, medium, long): the
     translation error falls over a wide plateau of pixel_sigma_px 3–6 px with
     direction_sigma 0.1–0.2; a weaker shape prior (0.3 and above) lets detector noise
-    bend the limbs and is worse than no refinement at long range.
+    bend the limbs and is worse than no refinement at long range. ``robust_scale`` (σ units,
+    the Cauchy loss's c): on the held-out error-budget frames (seeds 100–102) the overall
+    translation error is the same for 0.5, 1, 2 and a quadratic loss (34.5, 34.1, 33.9,
+    34.1 cm); with the exact 2D and a lifted shape whose shins are 50° off, 1 moves the
+    diver half as far as the quadratic loss (``tests/test_shape_refinement.py``).
     """
 
     pixel_sigma_px: float = 6.0
     bone_sigma_m: float = 0.01
     direction_sigma: float = 0.15
+    robust_scale: float = 1.0
     max_evaluations: int = 30
     max_bone_error_m: float = 0.05
 
@@ -103,6 +119,21 @@ class RefinedShape(NamedTuple):
     bone_error_max_m: float
     valid: bool
     reason: str
+
+
+def _cauchy_gain(s: FloatArray, c2: float) -> tuple[FloatArray, FloatArray]:
+    """g(s) = √(ρ(s)/s) and g'(s) for the Cauchy loss ρ(s) = c²·log(1 + s/c²), s = ‖r‖² ≥ 0.
+
+    A residual group r scaled by g(‖r‖²) has the squared norm ρ(‖r‖²). Below s = 1e-6·c²
+    the series ρ/s = 1 − s/(2c²) + s²/(3c⁴) is used, where the closed form loses digits.
+    """
+    t = s / c2
+    small = t < 1e-6
+    safe = np.where(small, 1.0, t)
+    h = np.where(small, 1.0 - t / 2.0 + t * t / 3.0, np.log1p(safe) / safe)  # ρ(s)/s
+    dh = np.where(small, (-0.5 + 2.0 * t / 3.0) / c2, (safe / (1.0 + safe) - np.log1p(safe)) / (safe * safe * c2))
+    gain = np.sqrt(h)
+    return gain, dh / (2.0 * gain)
 
 
 def _check(name: str, value: ArrayLike, shape: tuple[int, ...], allow_nan: bool = False) -> FloatArray:
@@ -168,13 +199,16 @@ def refine_shape(
     s_px, s_bone, s_dir = config.pixel_sigma_px, config.bone_sigma_m, config.direction_sigma
     n_px = 2 * len(seen)
     n_res = n_px + 4 * NUM_BONES
+    c2 = config.robust_scale**2
+    # The robust loss's groups: each seen joint's (x, y) and each bone's direction (3 components).
+    groups = ((slice(0, n_px), 2), (slice(n_px + NUM_BONES, n_res), 3))
 
     def geometry(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         X = x.reshape(NUM_JOINTS, 3)
         bones = X[_CHILD] - X[_PARENT]
         return X, bones, np.maximum(np.linalg.norm(bones, axis=1), 1e-9)
 
-    def residuals(x: FloatArray) -> FloatArray:
+    def raw_residuals(x: FloatArray) -> FloatArray:
         X, bones, norm = geometry(x)
         P = X[seen]
         z = np.maximum(P[:, 2], 1e-6)
@@ -182,7 +216,26 @@ def refine_shape(
         return np.concatenate([root_weight * pixel.ravel() / s_px, (norm - lengths) / s_bone,
                                ((bones / norm[:, None] - direction_prior) * has_direction[:, None]).ravel() / s_dir])
 
+    def residuals(x: FloatArray) -> FloatArray:
+        r = raw_residuals(x)
+        for rows, width in groups:
+            block = r[rows].reshape(-1, width)
+            r[rows] = (block * _cauchy_gain(np.sum(block * block, axis=1), c2)[0][:, None]).ravel()
+        return r
+
     def jacobian(x: FloatArray) -> FloatArray:
+        r, J = raw_residuals(x), raw_jacobian(x)
+        for rows, width in groups:
+            block = r[rows].reshape(-1, width)
+            gain, slope = _cauchy_gain(np.sum(block * block, axis=1), c2)
+            Jb = J[rows].reshape(len(block), width, -1)
+            # d(g(s)·r)/dx = g·dr/dx + 2·g'(s)·r·(rᵀ·dr/dx), s = ‖r‖²
+            Jb = gain[:, None, None] * Jb + 2.0 * slope[:, None, None] * block[:, :, None] * np.einsum(
+                "gw,gwk->gk", block, Jb)[:, None, :]
+            J[rows] = Jb.reshape(len(block) * width, -1)
+        return J
+
+    def raw_jacobian(x: FloatArray) -> FloatArray:
         X, bones, norm = geometry(x)
         J = np.zeros((n_res, 3 * NUM_JOINTS))
         P = X[seen]

@@ -77,6 +77,40 @@ def test_refinement_keeps_an_exact_shape_exact():
     np.testing.assert_allclose(fitted.joints_camera, truth, atol=1e-6)
 
 
+def _bent(joints: np.ndarray, child: int, degrees: float) -> np.ndarray:
+    """``joints`` with the bone into ``child`` (and joints below it) turned by ``degrees`` about the camera x axis."""
+    out = joints.copy()
+    a = np.radians(degrees)
+    R = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    below = [child] + [j for j in range(NUM_JOINTS) if PARENTS[j] == child]
+    pivot = joints[PARENTS[child]]
+    out[below] = (joints[below] - pivot) @ R.T + pivot
+    return out
+
+
+def test_a_lifted_bone_far_off_does_not_move_the_whole_diver():
+    """The exact 2D and an exact shape but for both shins 50° off (as the lifter gets a swimmer's shins now and then).
+
+    The robust loss lets the two shins disagree; squared residuals (a robust scale so large
+    that the loss is quadratic) move the whole skeleton to share the disagreement out.
+    Measured at 5 m over these 6 attitudes: median 0.10 m, max 0.24 m robust; median 0.23 m,
+    max 0.65 m squared.
+    """
+    moved: dict[float, list[float]] = {1.0: [], 1e6: []}
+    for seed in range(6):
+        truth, pixels = scene(seed, 5.0)
+        lifted = _bent(_bent(truth, 3, 50.0), 6, 50.0) - truth[0]  # knee → ankle on both legs
+        for scale, out in moved.items():
+            config = RefinementConfig(robust_scale=scale)
+            fitted = refine_shape(truth, pixels, bone_lengths(truth), lifted, CAMERA, config)
+            assert fitted.valid
+            out.append(float(np.linalg.norm(fitted.joints_camera[SPINE] - truth[SPINE])))
+    assert RefinementConfig().robust_scale == 1.0
+    robust, squared = np.median(moved[1.0]), np.median(moved[1e6])
+    assert robust < 0.15 and max(moved[1.0]) < 0.3, moved
+    assert robust < 0.5 * squared, moved
+
+
 def test_a_zero_confidence_joint_counts_as_missing_and_a_doubtful_one_pulls_less():
     truth, pixels = scene(4, 4.0)
     lifted = flattened(truth, 0.7) - truth[0]
