@@ -157,8 +157,9 @@ class PerceptionConfig:
         choices=SCALE_CORRECTIONS,
     )
     shape_refinement: str = _field(
-        "none", "fit the placed lifted shape to the diver's bone lengths and the detected 2D, then PnP again: "
-        "bones, or none (the paper's stack)", choices=SHAPE_REFINEMENTS,
+        "bones", "fit the placed lifted shape to the diver's bone lengths and the detected 2D, then PnP again: "
+        "bones (beyond the paper; the default since it measured better closed loop), or none (the paper's stack)",
+        choices=SHAPE_REFINEMENTS,
     )
     crop_orientation: str = _field(
         "roll", "full mode: the detector's crop turns with the diver's roll (roll) or stays upright (upright)",

@@ -4,7 +4,7 @@ Each variant replaces ONE stage of the shipped ``synthetic`` stack (calibrated d
 noise → VideoPose5CH lifter → scale correction → torso frame → RANSAC PnP → Kalman) by
 the truth:
 
-* ``paper`` — the shipped stack as it is;
+* ``paper`` — the paper's stack (the shipped one without the shape refinement that is now its default);
 * ``true_3d`` — the pose solver gets the diver's true 3D joints (the lifted shape made perfect);
 * ``true_scale`` — the lifted shape with every bone given its true length (the scale
   correction made perfect; :func:`~diverfollow.perception.pose_solver.with_bone_lengths`);
@@ -18,18 +18,19 @@ the truth:
 Every variant runs with the shape refinement as named here (``refined`` on, the others off),
 whatever the scenario's ``perception.shape_refinement`` says.
 
-The variants are scored open-loop on one recorded trajectory: the scripted follower acts
-on the ``paper`` variant's estimate (so ``paper`` is exactly ``python -m diverfollow.eval
---perception synthetic`` on the same seeds), and every other variant's pipeline runs beside
-it on the same world state at every camera frame, with the same detector-noise draws (a copy
-of the paper's noise generator; ``true_2d`` has its own, noise-free model). In closed loop
-each variant would drive the vehicle elsewhere and see other frames; here the differences
-are the stages' alone. The figures (the paper's Table 2: translation, RTE, orientation,
-ADD(0.5), and X/Y/Z) are taken per band on the camera frames on which EVERY variant has a
-fresh estimate, so all variants are scored on the same frames; each variant's coverage (its
-own share of the in-view frames with a fresh estimate) is reported beside them. A stage's
-share of the error is the paper's translation error minus that of the variant which
-replaces the stage by the truth (cm, and as a percentage of the paper's).
+The variants are scored open-loop on one recorded trajectory: the scripted follower acts on
+the ``paper`` variant's estimate (so ``paper`` is exactly ``python -m diverfollow.eval
+--perception synthetic --set perception.shape_refinement=none`` on the same seeds), and
+every other variant's pipeline runs beside it on the same world state at every camera frame,
+with the same detector-noise draws (a copy of the paper's noise generator; ``true_2d`` has
+its own, noise-free model). In closed loop each variant would drive the vehicle elsewhere
+and see other frames; here the differences are the stages' alone. The figures (the paper's
+Table 2: translation, RTE, orientation, ADD(0.5), and X/Y/Z) are taken per band on the
+camera frames on which EVERY variant has a fresh estimate, so all variants are scored on the
+same frames; each variant's coverage (its own share of the in-view frames with a fresh
+estimate) is reported beside them. A stage's share of the error is the paper's translation
+error minus that of the variant which replaces the stage by the truth (cm, and as a
+percentage of the paper's).
 
 Writes ``OUT/report.json`` (options, per-band figures of every variant on the common
 frames and on its own frames, the shares, coverage, wall time) and ``OUT/README.md`` (the
@@ -63,7 +64,7 @@ from diverfollow.world.world import World
 
 #: Variant → the stage it replaces by the truth (``paper``: none).
 VARIANTS: dict[str, str] = {
-    "paper": "— (the shipped stack)",
+    "paper": "— (the paper's stack)",
     "true_3d": "lifted 3D shape",
     "true_scale": "scale correction",
     "true_2d": "detector noise",

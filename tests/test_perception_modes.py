@@ -139,20 +139,20 @@ def test_scenario_filter_keys_default_to_the_filters_own_defaults():
     env = make("synthetic")
     env.reset(seed=0)
     assert env.unwrapped.perception.pipeline.filter.config == FilterConfig()
-    assert env.unwrapped.perception.pipeline.shape_refinement == "none"
+    assert env.unwrapped.perception.pipeline.shape_refinement == "bones"
 
 
 def test_scenario_perception_keys_reach_the_detector_and_filter():
     env = make("synthetic", overrides={"perception.detector_dropout_probability": 1.0, "follow.lost_timeout_s": 1.0,
                                        "perception.filter_accel_psd": 0.02, "perception.filter_gate_probability": 0.99,
                                        "perception.filter_depth_noise_per_m": 0.1,
-                                       "perception.shape_refinement": "bones"})  # fmt: skip
+                                       "perception.shape_refinement": "none"})  # fmt: skip
     env.reset(seed=0)
     pipeline = env.unwrapped.perception.pipeline
     assert pipeline.filter.config.position_accel_psd == 0.02
     assert pipeline.filter.config.gate_probability == 0.99
     assert pipeline.filter.config.translation_noise_per_m == (0.015, 0.010, 0.1)
-    assert pipeline.shape_refinement == "bones"
+    assert pipeline.shape_refinement == "none"
     np.testing.assert_allclose(pipeline.bone_lengths_m, bone_lengths(env.unwrapped.world.diver_joints_camera()))
     for _ in range(30):
         _, _, terminated, _, info = env.step(np.zeros(4, dtype=np.float32))
