@@ -203,7 +203,7 @@ def card(
     model, defaults = fit.model, DetectorNoiseModel()
     parameters = []
     for f in dataclasses.fields(DetectorNoiseModel):
-        if f.name != "joint_sigma_factors":
+        if f.name not in ("joint_sigma_factors", "bone_bias_limbs"):  # per joint: the joints' table
             fitted, default = getattr(model, f.name), getattr(defaults, f.name)
             if isinstance(fitted, tuple):  # the left/right pairs': hips, knees, ankles, shoulders, elbows, wrists
                 fitted, default = (", ".join(f"{v:.3g}" for v in value) for value in (fitted, default))
@@ -215,8 +215,8 @@ def card(
     found = frames.in_image & ~frames.occluded & np.isfinite(frames.detected_px).all(axis=-1)
     joints = [
         f"| {JOINT_NAMES[j]} | {int(found[:, j].sum())} | {model.joint_sigma_factors[j]:.3f} | "
-        f"{defaults.joint_sigma_factors[j]:.2f} | {_figure(100 * bias[j, 0], 1, '+')} | "
-        f"{_figure(100 * bias[j, 1], 1, '+')} |"
+        f"{defaults.joint_sigma_factors[j]:.2f} | {_figure(100 * model.bone_bias_limbs[j], 1, '+')} | "
+        f"{_figure(100 * bias[j, 0], 1, '+')} | {_figure(100 * bias[j, 1], 1, '+')} |"
         for j in range(NUM_JOINTS)
     ]
     header = (
@@ -244,7 +244,8 @@ def card(
 Written by `python -m diverfollow.calibrate_detector` with `{Path(options.out).name}` beside it; do not edit by
 hand. The model is described in `diverfollow.perception.detector_noise`, the fit in
 `diverfollow.perception.detector_noise_fit`. Use it with
-`python -m diverfollow.eval --perception synthetic --detector-noise {options.out}`.
+`python -m diverfollow.eval --perception synthetic --detector-noise {options.out}`; the one shipped as
+`perception/weights/detector_noise.json` is `synthetic`'s default (`perception.detector_noise=calibrated`).
 
 ## What it was fitted to
 
@@ -269,13 +270,17 @@ hand. The model is described in `diverfollow.perception.detector_noise`, the fit
 | --- | --- | --- |
 {nl.join(parameters)}
 
-| joint | visible detections | c_j (fitted) | c_j (default) | mean offset x (% of L) | mean offset y (% of L) |
-| --- | --- | --- | --- | --- | --- |
+| joint | visible detections | c_j (fitted) | c_j (default) | bone bias b_j (% of L) | mean offset x (% of L) \
+| mean offset y (% of L) |
+| --- | --- | --- | --- | --- | --- | --- |
 {nl.join(joints)}
 
-A joint without visible detections keeps the mean factor. The mean offsets are the detector's
-constant displacement of a joint from its label (visible joints found); the model has no term
-for them, so they show as persistence in the fitted AR coefficient and as spread.
+A joint without visible detections keeps the mean factor. The bone bias (the model's step 0) is
+the detector's mean displacement of the joint along its bone, from its reference joint (parent;
+the Spine for the Hip) to it, negative towards the reference. The mean offsets are the
+detector's constant displacement of a joint from its label in image axes (visible joints
+found); the part the bone bias does not take shows as persistence in the fitted AR coefficient
+and as spread.
 
 ## Measured errors
 

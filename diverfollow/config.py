@@ -135,6 +135,15 @@ SCALE_CORRECTIONS: tuple[str, ...] = ("limbs", "none")
 #: Whether the placed lifted shape is fitted to the diver's bone lengths and the detected 2D
 #: before a second PnP (beyond the paper: :mod:`diverfollow.perception.shape_refinement`).
 SHAPE_REFINEMENTS: tuple[str, ...] = ("none", "bones")
+#: Which detector-noise model the ``synthetic`` mode draws from: the one fitted to the shipped
+#: detector's measured errors (``perception/weights/detector_noise.json``, written by
+#: ``python -m diverfollow.calibrate_detector``) or the parametric ``perception.detector_*`` keys.
+DETECTOR_NOISE_SOURCES: tuple[str, ...] = ("calibrated", "keys")
+#: The keys of the parametric detector-noise model (``perception.detector_noise=keys``).
+DETECTOR_NOISE_KEYS: tuple[str, ...] = (
+    "detector_jitter_px", "detector_jitter_size_fraction", "detector_swap_probability",
+    "detector_outlier_probability", "detector_dropout_probability", "detector_occluded_dropout",
+)  # fmt: skip
 #: How the ``full`` mode's keypoint detector cuts its crop: turned with the diver's roll, so
 #: that he is seen level (:mod:`diverfollow.perception.crop_orientation`), or always upright.
 CROP_ORIENTATIONS: tuple[str, ...] = ("roll", "upright")
@@ -142,16 +151,30 @@ CROP_ORIENTATIONS: tuple[str, ...] = ("roll", "upright")
 
 @dataclass(frozen=True)
 class PerceptionConfig:
-    """The synthetic perception's detector-noise model and filter (``synthetic`` mode only)."""
+    """The perception stack's settings: the synthetic mode's detector-noise model, the shape, the crop, the filter."""
 
-    detector_jitter_px: float = _field(1.0, "detector jitter floor, std per axis (px)", (0.0, 20.0))
-    detector_jitter_size_fraction: float = _field(
-        0.04, "detector jitter growing with the diver's image size: std per px of mean limb length", (0.0, 0.5)
+    detector_noise: str = _field(
+        "calibrated", "synthetic mode's detector noise: calibrated (fitted to the shipped detector's measured 2D "
+        "errors, perception/weights/detector_noise.json) or keys (the parametric perception.detector_* keys)",
+        choices=DETECTOR_NOISE_SOURCES,
     )
-    detector_swap_probability: float = _field(0.01, "chance per frame that left and right are swapped", (0.0, 1.0))
-    detector_outlier_probability: float = _field(0.005, "chance per joint and frame of a gross outlier", (0.0, 1.0))
-    detector_dropout_probability: float = _field(0.01, "chance per joint and frame that it is not found", (0.0, 1.0))
-    detector_occluded_dropout: float = _field(0.25, "chance per frame that an occluded joint is not found", (0.0, 1.0))
+    detector_jitter_px: float = _field(1.0, "keys model: detector jitter floor, std per axis (px)", (0.0, 20.0))
+    detector_jitter_size_fraction: float = _field(
+        0.04, "keys model: detector jitter growing with the diver's image size: std per px of mean limb length",
+        (0.0, 0.5),
+    )
+    detector_swap_probability: float = _field(
+        0.01, "keys model: chance per frame that left and right are swapped", (0.0, 1.0)
+    )
+    detector_outlier_probability: float = _field(
+        0.005, "keys model: chance per joint and frame of a gross outlier", (0.0, 1.0)
+    )
+    detector_dropout_probability: float = _field(
+        0.01, "keys model: chance per joint and frame that it is not found", (0.0, 1.0)
+    )
+    detector_occluded_dropout: float = _field(
+        0.25, "keys model: chance per frame that an occluded joint is not found", (0.0, 1.0)
+    )
     scale_correction: str = _field(
         "limbs", "scale of the lifted pose: limbs (the diver's limb lengths, paper eqs 4–5) or none (the lifter's)",
         choices=SCALE_CORRECTIONS,
@@ -365,6 +388,15 @@ def _check_consistency(s: Scenario) -> None:
             f"station.vertical_offset_m ({s.station.vertical_offset_m:g}) must be smaller in size than "
             f"station.distance_m ({s.station.distance_m:g}): the offset is one leg of the distance"
         )
+    if s.perception.detector_noise != "keys":
+        defaults = PerceptionConfig()
+        changed = [f"perception.{k}={getattr(s.perception, k)!r}" for k in DETECTOR_NOISE_KEYS
+                   if getattr(s.perception, k) != getattr(defaults, k)]  # fmt: skip
+        if changed:
+            raise ValueError(
+                f"{', '.join(changed)} set the parametric detector-noise model, which perception.detector_noise="
+                f"{s.perception.detector_noise!r} does not use; set perception.detector_noise=keys as well"
+            )
     faults = s.faults
     if (faults.blackout_s > 0.0) != (faults.blackout_every_s > 0.0):
         raise ValueError(

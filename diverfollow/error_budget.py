@@ -8,8 +8,8 @@ the truth:
 * ``true_3d`` — the pose solver gets the diver's true 3D joints (the lifted shape made perfect);
 * ``true_scale`` — the lifted shape with every bone given its true length (the scale
   correction made perfect; :func:`~diverfollow.perception.pose_solver.with_bone_lengths`);
-* ``true_2d`` — no detector noise: zero jitter, swaps, outliers and dropouts (joints out of
-  the image or occluded and dropped by ``perception.detector_occluded_dropout`` stay missing);
+* ``true_2d`` — no detector noise: zero jitter, bias, swaps, outliers and dropouts (joints out of
+  the image, and occluded joints the scenario's detector-noise model drops, stay missing);
 * ``no_filter`` — the paper stack's per-frame PnP solution scored instead of the Kalman output;
 * ``refined`` — not a stage made perfect but one added beyond the paper: the shape fitted to
   the diver's bone lengths and the detected 2D before a second PnP
@@ -55,7 +55,7 @@ import numpy as np
 import diverfollow  # noqa: F401  (registers the environments)
 from diverfollow.cli import error_exit, option, parse_options
 from diverfollow.config import make_scenario, parse_scenario_names, parse_set_args
-from diverfollow.envs.perception_modes import DiverEstimate, SyntheticPerception
+from diverfollow.envs.perception_modes import DiverEstimate, SyntheticPerception, scenario_detector_noise
 from diverfollow.io import check_output_dir, write_atomic, write_json
 from diverfollow.perception.metrics import BANDS
 from diverfollow.rollout import EpisodeLog, run_episode
@@ -125,18 +125,16 @@ class ErrorBudgetOptions:
 
 
 def noise_free_detector(world: World) -> Any:
-    """The scenario's detector-noise model with zero jitter, swaps, outliers and dropouts.
+    """The scenario's detector-noise model with zero jitter, bias, swaps, outliers and dropouts.
 
-    Joints outside the image are missing as ever, and occluded joints are still dropped with
-    the scenario's ``perception.detector_occluded_dropout``: what the detector cannot see
-    stays unseen; only its errors go.
+    Joints outside the image are missing as ever, and occluded joints are still dropped as
+    the scenario's model drops them (:func:`~diverfollow.envs.perception_modes.scenario_detector_noise`):
+    what the detector cannot see stays unseen; only its errors go.
     """
     from diverfollow.perception.detector_noise import DetectorNoiseModel
 
-    return DetectorNoiseModel(
-        sigma0_px=0.0, sigma_limb_fraction=0.0, swap_probability=0.0, outlier_probability=0.0,
-        dropout_probability=0.0, occluded_dropout_probability=world.scenario.perception.detector_occluded_dropout,
-    )  # fmt: skip
+    dropped = scenario_detector_noise(world.scenario).occluded_dropout_probability
+    return dataclasses.replace(DetectorNoiseModel.noiseless(), occluded_dropout_probability=dropped)
 
 
 class BudgetPerception:

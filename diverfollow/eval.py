@@ -107,7 +107,7 @@ class EvalOptions:
     detector_noise: str = option(
         "",
         "synthetic: a fitted detector-noise model JSON (python -m diverfollow.calibrate_detector; "
-        "default: the scenario's perception.detector_* keys)",
+        "default: the scenario's perception.detector_noise, the shipped calibrated model or the keys)",
     )
     error_model: str = option("", "noise: error model JSON (default: the shipped one)")
     fit_error_model: str = option(
@@ -315,7 +315,8 @@ def evaluate(options: EvalOptions, command: str) -> dict[str, Any]:
             [episode.log.errors() for episode in every_episode],
             scenarios[names[0]].camera.rate_hz,
             source={"command": report["command"], "lifter_weights": perception.weights.name,
-                    "detector_noise": options.detector_noise or "the scenario's perception.detector_* keys",
+                    "detector_noise": options.detector_noise or "the scenario's perception.detector_noise "
+                                      f"({scenarios[names[0]].perception.detector_noise})",
                     "scenarios": names, "episodes_per_scenario": options.episodes, "seed": options.seed,
                     "wall_time_s": summary["wall_time_s"]},
         )  # fmt: skip

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
-from diverfollow.config import SHAPE_REFINEMENTS
+from diverfollow.config import SHAPE_REFINEMENTS, Scenario
 from diverfollow.geometry import FloatArray, world_to_frame
 from diverfollow.world.world import World
 
@@ -143,6 +143,26 @@ def _world_filter_estimate(world: World, f: FilteredPose, hold: _HeldEstimate) -
     return hold.keep(estimate, world.time - f.age_s)
 
 
+def scenario_detector_noise(scenario: Scenario) -> DetectorNoiseModel:
+    """The ``synthetic`` mode's detector-noise model for the scenario's ``perception.detector_noise``.
+
+    ``calibrated``: the model fitted to the shipped detector
+    (:func:`~diverfollow.perception.detector_noise.calibrated_detector_noise`); ``keys``: the
+    parametric model of the ``perception.detector_*`` keys (every other field at its default).
+    """
+    from diverfollow.perception.detector_noise import DetectorNoiseModel, calibrated_detector_noise
+
+    keys = scenario.perception
+    if keys.detector_noise == "calibrated":
+        return calibrated_detector_noise()
+    return DetectorNoiseModel(
+        sigma0_px=keys.detector_jitter_px, sigma_limb_fraction=keys.detector_jitter_size_fraction,
+        swap_probability=keys.detector_swap_probability, outlier_probability=keys.detector_outlier_probability,
+        dropout_probability=keys.detector_dropout_probability,
+        occluded_dropout_probability=keys.detector_occluded_dropout,
+    )  # fmt: skip
+
+
 def _episode_pipeline(
     world: World, current: PerceptionPipeline | None, weights: Any, filter_config: FilterConfig | None,
     shape_refinement: str | None = None, **options: Any,
@@ -219,8 +239,8 @@ class SyntheticPerception:
             equal the scenario's camera rate.
         detector_noise: the detector-noise model, or the path of a fitted one's JSON
             (``python -m diverfollow.calibrate_detector``; read here, ValueError naming the
-            file if it is unusable); default: built from the scenario's
-            ``perception.detector_*`` keys at each reset.
+            file if it is unusable); default: the scenario's ``perception.detector_noise``
+            (:func:`scenario_detector_noise`) at each reset.
         filter_config: Kalman parameters (default: :class:`~diverfollow.perception.kalman.FilterConfig`
             with the scenario's ``perception.filter_*`` keys).
         points_2d: "refined" (the lifter's refined 2D, the paper's) or "detector" for PnP.
@@ -273,20 +293,12 @@ class SyntheticPerception:
         self._period = 0.0
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
-        from diverfollow.perception.detector_noise import DetectorNoiseModel
-
-        keys = world.scenario.perception
         self._period = 1.0 / world.scenario.camera.rate_hz
         self.pipeline, filter_config = _episode_pipeline(
             world, self.pipeline, self.weights, self.filter_config, self.shape_refinement, points_2d=self.points_2d
         )
         self.pipeline.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths())
-        detector = self.detector_noise or DetectorNoiseModel(
-            sigma0_px=keys.detector_jitter_px, sigma_limb_fraction=keys.detector_jitter_size_fraction,
-            swap_probability=keys.detector_swap_probability, outlier_probability=keys.detector_outlier_probability,
-            dropout_probability=keys.detector_dropout_probability,
-            occluded_dropout_probability=keys.detector_occluded_dropout,
-        )  # fmt: skip
+        detector = self.detector_noise or scenario_detector_noise(world.scenario)
         self._noise = detector.stream(rng)
         self._hold.reset(world.time)
         self.last_step, self.last_detection = None, None

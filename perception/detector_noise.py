@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -32,18 +33,26 @@ from scipy.signal import lfilter
 from diverfollow.geometry import FloatArray
 from diverfollow.io import read_json, write_json
 from diverfollow.perception.sequences import check_joint_array
-from diverfollow.skeleton import FLIP_PERMUTATION, LIMBS, NUM_JOINTS
+from diverfollow.skeleton import FLIP_PERMUTATION, LIMBS, NUM_JOINTS, PARENTS, SPINE
 
-__all__ = ["DETECTOR_NOISE_FORMAT", "LR_PAIRS", "DetectorNoiseModel", "DetectorNoiseStream"]
+__all__ = [
+    "BIAS_REFERENCE", "CALIBRATED_DETECTOR_NOISE", "DETECTOR_NOISE_FORMAT", "LR_PAIRS", "DetectorNoiseModel",
+    "DetectorNoiseStream", "calibrated_detector_noise",
+]  # fmt: skip
 
-DETECTOR_NOISE_FORMAT = "diverfollow.detector_noise_model/2"
+DETECTOR_NOISE_FORMAT = "diverfollow.detector_noise_model/3"
+#: The model fitted to the shipped keypoint detector (its card beside it, ``.md``): ``synthetic``'s default.
+CALIBRATED_DETECTOR_NOISE = Path(__file__).resolve().parent / "weights" / "detector_noise.json"
 #: The 6 left/right joint pairs (hips, knees, ankles, shoulders, elbows, wrists), each (a, b) with a < b.
 LR_PAIRS: tuple[tuple[int, int], ...] = tuple(
     (j, FLIP_PERMUTATION[j]) for j in range(NUM_JOINTS) if FLIP_PERMUTATION[j] > j
 )
 _NUM_PAIRS = len(LR_PAIRS)
+#: The joint each joint's bone bias points away from (step 0): its parent, and for the root (Hip) the Spine.
+BIAS_REFERENCE: tuple[int, ...] = (SPINE, *PARENTS[1:])
 _PAIR_CHAINS = ("pair_swap", "pair_collapse")
-_TUPLE_FIELDS = {"joint_sigma_factors": NUM_JOINTS, **{f"{chain}_{kind}": _NUM_PAIRS for chain in _PAIR_CHAINS
+_TUPLE_FIELDS = {"joint_sigma_factors": NUM_JOINTS, "bone_bias_limbs": NUM_JOINTS,
+                 **{f"{chain}_{kind}": _NUM_PAIRS for chain in _PAIR_CHAINS
                                                        for kind in ("probability", "persistence")}}  # fmt: skip
 
 
@@ -53,6 +62,14 @@ class DetectorNoiseModel:
 
     Per frame t and joint j (all draws from the Generator passed to :meth:`apply`):
 
+    0. **Bias along the bone.** Joint j is moved by ``bone_bias_limbs[j]`` · L_t (L_t of
+       step 1) along the image direction from its :data:`BIAS_REFERENCE` joint (its
+       parent; the Spine for the root) to it: negative draws the bone short. A learned
+       detector places some joints consistently inside the body's outline (fitted to the
+       stage-5 detector, ``perception/weights/detector_noise.md``: the pelvis 8 % of L_t
+       towards the Spine, the hips 4–6 % and the elbows and a wrist 5–7 % towards their
+       parents), which makes the skeleton look smaller and puts PnP too far;
+       the jitter below is about this moved position, and a collapsed pair lands on it.
     1. **Scale.** The frame's apparent size L_t (px) is the mean 2D length of the 8
        :data:`~diverfollow.skeleton.LIMBS` of the true pose; the joint's noise level is
        σ_tj = (sigma0_px + sigma_limb_fraction · L_t) · joint_sigma_factors[j]. A detector's
@@ -79,9 +96,19 @@ class DetectorNoiseModel:
        stage-3 detector in follow episodes, the diver seen from behind: ankles collapsed
        in 82 % of the frames, knees 62 %, wrists 59 %, elbows 45 %). A collapsed pair
        overrides its swap.
-    4. **Gross outliers.** With probability ``outlier_probability`` per joint and frame the
-       joint lands uniformly in a disc of radius ``outlier_radius_limbs`` · L_t around its
-       true position.
+    4. **Gross outliers.** In a share ``outlier_probability`` of the frames a joint lands
+       uniformly in a disc of radius ``outlier_radius_limbs`` · L_t around its true
+       position. With ``outlier_persistence`` a > 0 each joint's outliers form a two-state
+       Markov chain like the pairs' of step 3 (staying an outlier with probability a), and
+       the offset, drawn when the outlier starts, is kept (in units of L_t) while it lasts:
+       a learned detector that misplaces a joint misplaces it the same way for runs of
+       frames (fitted to the stage-5 detector: 0.56), which the lifter's temporal window
+       takes for the pose, where an outlier of one frame is voted down. With a = 0 they are
+       independent per frame and drawn as before the persistence existed. The disc's
+       centre is moved ``outlier_inward_limbs`` · L_t towards the centre of the body (the
+       mean of the true joints in the image): a detector's gross errors land on the body
+       more often than off it (fitted to the stage-5 detector: 0.31 L_t), which shrinks the
+       skeleton and puts PnP too far, where outliers in every direction do not.
     5. **Missing joints** are NaN: joints behind the camera or outside the image, and each
        joint with probability ``dropout_probability`` per frame (a low-confidence
        detection that is discarded).
@@ -104,6 +131,8 @@ class DetectorNoiseModel:
     swap_probability: float = 0.01
     outlier_probability: float = 0.005
     outlier_radius_limbs: float = 2.0
+    outlier_persistence: float = 0.0
+    outlier_inward_limbs: float = 0.0
     dropout_probability: float = 0.01
     occluded_sigma_factor: float = 2.0
     occluded_dropout_probability: float = 0.25
@@ -111,6 +140,7 @@ class DetectorNoiseModel:
     pair_swap_persistence: tuple[float, ...] = (0.0,) * _NUM_PAIRS
     pair_collapse_probability: tuple[float, ...] = (0.0,) * _NUM_PAIRS
     pair_collapse_persistence: tuple[float, ...] = (0.0,) * _NUM_PAIRS
+    bone_bias_limbs: tuple[float, ...] = (0.0,) * NUM_JOINTS
 
     def __post_init__(self) -> None:
         for name in ("sigma0_px", "sigma_limb_fraction", "outlier_radius_limbs", "occluded_sigma_factor"):
@@ -121,11 +151,24 @@ class DetectorNoiseModel:
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 1.0):
                 raise ValueError(f"DetectorNoiseModel.{name} must be a probability in [0, 1], got {value!r}")
+        if not (math.isfinite(self.outlier_inward_limbs) and abs(self.outlier_inward_limbs) <= 1.0):
+            raise ValueError(f"DetectorNoiseModel.outlier_inward_limbs must be in [-1, 1], got "
+                             f"{self.outlier_inward_limbs!r}")  # fmt: skip
+        stay, share = self.outlier_persistence, self.outlier_probability
+        if not (math.isfinite(stay) and 0.0 <= stay < 1.0):
+            raise ValueError(f"DetectorNoiseModel.outlier_persistence must be in [0, 1), got {stay!r}")
+        if stay > 0.0 and share * (1.0 - stay) > (1.0 - share) + 1e-12:
+            raise ValueError(f"DetectorNoiseModel: outliers cannot be a share {share:g} of the frames staying with "
+                             f"probability {stay:g} (needs outlier_probability·(1 − outlier_persistence) <= "
+                             f"1 − outlier_probability)")  # fmt: skip
         if not (math.isfinite(self.ar_coefficient) and 0.0 <= self.ar_coefficient < 1.0):
             raise ValueError(f"DetectorNoiseModel.ar_coefficient must be in [0, 1), got {self.ar_coefficient!r}")
         f = self.joint_sigma_factors
         if len(f) != NUM_JOINTS or not all(math.isfinite(x) and x >= 0.0 for x in f):
             raise ValueError(f"DetectorNoiseModel.joint_sigma_factors must be {NUM_JOINTS} values >= 0, got {f!r}")
+        b = self.bone_bias_limbs
+        if len(b) != NUM_JOINTS or not all(math.isfinite(x) and abs(x) <= 1.0 for x in b):
+            raise ValueError(f"DetectorNoiseModel.bone_bias_limbs must be {NUM_JOINTS} values in [-1, 1], got {b!r}")
         for chain in _PAIR_CHAINS:
             for kind in ("probability", "persistence"):
                 values = getattr(self, f"{chain}_{kind}")
@@ -199,6 +242,29 @@ class DetectorNoiseModel:
         total = np.where(valid, lengths, 0.0).sum(axis=1)
         return np.where(counts > 0, total / np.maximum(counts, 1), 0.0)
 
+    def biased_px(self, keypoints_2d: ArrayLike) -> FloatArray:
+        """(T, 16, 2) the true joints moved by step 0's bias (px); one whose reference is not projected stays."""
+        k = check_joint_array("keypoints_2d", keypoints_2d, 2)
+        if not any(self.bone_bias_limbs):
+            return k.copy()
+        bone = k - k[:, list(BIAS_REFERENCE)]
+        length = np.linalg.norm(bone, axis=-1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            unit = np.nan_to_num(np.where(length > 1e-9, bone / length, 0.0))
+        size = self.apparent_size_px(k)
+        return k + np.asarray(self.bone_bias_limbs)[None, :, None] * size[:, None, None] * unit
+
+    def toward_centre(self, keypoints_2d: ArrayLike) -> FloatArray:
+        """(T, 16, 2) unit image directions from each joint to the mean of the frame's projected joints (0 at it)."""
+        k = check_joint_array("keypoints_2d", keypoints_2d, 2)
+        finite = np.isfinite(k).all(axis=-1, keepdims=True)
+        centre = np.where(finite, k, 0.0).sum(axis=1, keepdims=True) / np.maximum(finite.sum(axis=1, keepdims=True), 1)
+        towards = centre - k
+        length = np.linalg.norm(towards, axis=-1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            unit = towards / length
+        return np.where(np.isfinite(unit) & (length > 1e-9), unit, 0.0)
+
     def sigma_px(self, keypoints_2d: ArrayLike) -> FloatArray:
         """(T, 16) per-joint noise standard deviation σ_tj (px) per axis."""
         size = self.apparent_size_px(keypoints_2d)
@@ -238,12 +304,40 @@ class DetectorNoiseModel:
             state = None
             for t in range(T):
                 state = states[t] = self._pair_step(state, rng)
-        return self._corrupt(k, k + error, rng, image_size, occ, states)
+        outliers = None
+        if self.persistent_outliers:
+            outliers = (np.empty((T, NUM_JOINTS), dtype=bool), np.empty((T, NUM_JOINTS, 2)))
+            step = None
+            for t in range(T):
+                step = self._outlier_step(step, rng)
+                outliers[0][t], outliers[1][t] = step
+        anchor = self.biased_px(k)
+        return self._corrupt(k, anchor + error, rng, image_size, occ, states, anchor, outliers)
 
     @property
     def corrupts_pairs(self) -> bool:
         """Whether any left/right pair swaps or collapses on its own (step 3's chains; none: no draws for them)."""
         return any(p > 0.0 for chain in _PAIR_CHAINS for p in getattr(self, f"{chain}_probability"))
+
+    @property
+    def persistent_outliers(self) -> bool:
+        """Whether the outliers are step 4's chains (``outlier_persistence`` > 0) rather than independent draws."""
+        return self.outlier_persistence > 0.0 and self.outlier_probability > 0.0
+
+    def _outlier_step(
+        self, previous: tuple[np.ndarray, np.ndarray] | None, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(16,) bool, each joint an outlier this frame, and (16, 2) its offset in units of L_t (step 4's chains).
+
+        From the last frame's (None: the stationary law); an outlier that goes on keeps its offset.
+        """
+        share = np.full(NUM_JOINTS, self.outlier_probability)
+        stay = np.full(NUM_JOINTS, self.outlier_persistence)
+        state = _chain_step(share, stay, None if previous is None else previous[0], rng)
+        offset = _disc_offsets(self.outlier_radius_limbs, NUM_JOINTS, rng)
+        if previous is not None:
+            offset = np.where((state & previous[0])[:, None], previous[1], offset)
+        return state, offset
 
     def _pair_step(self, previous: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
         """(3, 6) bool: each pair's [swapped, collapsed, collapsed onto its second joint] this frame.
@@ -266,14 +360,19 @@ class DetectorNoiseModel:
         rng: np.random.Generator,
         image_size: tuple[int, int] | None,
         occluded: np.ndarray | None,
-        pair_states: np.ndarray | None = None,
+        pair_states: np.ndarray | None,
+        anchor: FloatArray,
+        outliers: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> FloatArray:
-        """Steps 3–6 (swaps, outliers, missing joints) on ``out`` = true 2D ``k`` + jitter, (T, 16, 2).
+        """Steps 3–6 (swaps, outliers, missing joints) on ``out`` = ``anchor`` + jitter, (T, 16, 2).
 
-        ``pair_states``: (T, 3, 6) the pairs' chains of step 3 (:meth:`_pair_step`; None: none).
+        ``k`` is the true 2D, ``anchor`` the biased one (:meth:`biased_px`);
+        ``pair_states``: (T, 3, 6) the pairs' chains of step 3 (:meth:`_pair_step`; None: none);
+        ``outliers``: (T, 16) and (T, 16, 2), step 4's chains (:meth:`_outlier_step`; None:
+        independent draws here).
         """
         T = k.shape[0]
-        jitter = out - k
+        jitter = out - anchor
         swap = rng.random(T) < self.swap_probability
         out[swap] = out[swap][:, list(FLIP_PERMUTATION)]
         if pair_states is not None:
@@ -281,15 +380,19 @@ class DetectorNoiseModel:
                 rows = pair_states[:, 0, p]
                 out[rows, a], out[rows, b] = out[rows, b].copy(), out[rows, a].copy()
                 collapsed, onto_b = pair_states[:, 1, p], pair_states[:, 2, p]
-                target = np.where(onto_b[:, None], k[:, b], k[:, a])
+                target = np.where(onto_b[:, None], anchor[:, b], anchor[:, a])
                 out[collapsed, a] = target[collapsed] + jitter[collapsed, a]
                 out[collapsed, b] = target[collapsed] + jitter[collapsed, b]
 
         size = self.apparent_size_px(k)
-        outlier = rng.random((T, NUM_JOINTS)) < self.outlier_probability
-        radius = self.outlier_radius_limbs * size[:, None] * np.sqrt(rng.random((T, NUM_JOINTS)))
-        angle = rng.uniform(0.0, 2.0 * math.pi, (T, NUM_JOINTS))
-        jump = np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=-1)
+        if outliers is None:  # independent per frame
+            outlier = rng.random((T, NUM_JOINTS)) < self.outlier_probability
+            offset = _disc_offsets(self.outlier_radius_limbs, T * NUM_JOINTS, rng).reshape(T, NUM_JOINTS, 2)
+        else:
+            outlier, offset = outliers
+        jump = offset * size[:, None, None]
+        if self.outlier_inward_limbs:
+            jump = jump + self.outlier_inward_limbs * size[:, None, None] * self.toward_centre(k)
         out = np.where(outlier[..., None], k + jump, out)
 
         missing = ~np.isfinite(k).all(axis=-1) | (rng.random((T, NUM_JOINTS)) < self.dropout_probability)
@@ -323,10 +426,12 @@ class DetectorNoiseStream:
         self.rng = rng
         self._error: FloatArray | None = None
         self._pairs: np.ndarray | None = None
+        self._outliers: tuple[np.ndarray, np.ndarray] | None = None
 
     def reset(self) -> None:
         self._error = None
         self._pairs = None
+        self._outliers = None
 
     def __call__(
         self,
@@ -357,22 +462,51 @@ class DetectorNoiseStream:
         if self.model.corrupts_pairs:
             self._pairs = self.model._pair_step(self._pairs, self.rng)
             states = self._pairs[None]
-        return self.model._corrupt(k, k + error[None], self.rng, image_size, None if occ is None else occ[None],
-                                   states)[0]  # fmt: skip
+        outliers = None
+        if self.model.persistent_outliers:
+            self._outliers = self.model._outlier_step(self._outliers, self.rng)
+            outliers = (self._outliers[0][None], self._outliers[1][None])
+        anchor = self.model.biased_px(k)
+        return self.model._corrupt(k, anchor + error[None], self.rng, image_size, None if occ is None else occ[None],
+                                   states, anchor, outliers)[0]  # fmt: skip
 
 
-def _chain_step(
-    share: tuple[float, ...], stay: tuple[float, ...], previous: np.ndarray | None, rng: np.random.Generator
-) -> np.ndarray:
-    """(6,) bool: a two-state Markov chain per pair, one frame on (None: drawn from its stationary law).
+@lru_cache(maxsize=4)
+def calibrated_detector_noise(path: Path = CALIBRATED_DETECTOR_NOISE) -> DetectorNoiseModel:
+    """The fitted model at ``path`` (default: the shipped one), read once (a model is immutable).
+
+    Raises:
+        FileNotFoundError: no such file (one line: how to make one, or how to do without).
+        ValueError: the file is not a valid model (:meth:`DetectorNoiseModel.load`).
+    """
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no calibrated detector-noise model at {path}: fit one with python -m diverfollow.calibrate_detector, "
+            "or set perception.detector_noise=keys for the parametric perception.detector_* keys"
+        )
+    return DetectorNoiseModel.load(path)
+
+
+def _chain_step(share: ArrayLike, stay: ArrayLike, previous: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
+    """(n,) bool: a two-state Markov chain per element, one frame on (None: drawn from its stationary law).
 
     In the state a share ``share`` of the frames; staying with probability ``stay``, so
     entering it with share·(1 − stay)/(1 − share).
     """
-    p, a = np.asarray(share), np.asarray(stay)
+    p, a = np.asarray(share, dtype=np.float64), np.asarray(stay, dtype=np.float64)
+    u = rng.random(p.shape)
     if previous is None:
-        return rng.random(_NUM_PAIRS) < p
-    return rng.random(_NUM_PAIRS) < np.where(previous, a, p * (1.0 - a) / (1.0 - p))
+        return u < p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        enter = np.where(p < 1.0, p * (1.0 - a) / (1.0 - p), 1.0)
+    return u < np.where(previous, a, enter)
+
+
+def _disc_offsets(radius: float, n: int, rng: np.random.Generator) -> FloatArray:
+    """(n, 2) points drawn uniformly in a disc of ``radius`` about the origin."""
+    r = radius * np.sqrt(rng.random(n))
+    angle = rng.uniform(0.0, 2.0 * math.pi, n)
+    return np.stack([r * np.cos(angle), r * np.sin(angle)], axis=-1)
 
 
 def _is_number(value: Any) -> bool:

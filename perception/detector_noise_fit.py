@@ -48,12 +48,20 @@ The fit, in the order the parameters depend on each other (steps of the model's 
    the model lands uniformly in a disc of radius R·L_t, so u = |e|/L_t has u² uniform on
    [a², R²] above the threshold a = τσ/L_t: R² = mean(2u² − a²); and the flagged share
    is p·mean(1 − (a/R)²) (outliers that land inside the threshold pass as inliers), which
-   gives ``outlier_probability`` p.
+   gives ``outlier_probability`` p; R is fitted to the offsets less their mean towards the
+   body's centre, ``outlier_inward_limbs`` (a share of L_t). ``outlier_persistence`` is the
+   share of the joints flagged in one frame that are flagged again in the next frame of the track (found in
+   both), raised where needed to the least the chain allows.
 5. **Temporal correlation** (step 2): ``ar_coefficient`` is the lag-1 correlation of the
    normalised inlier errors e/σ over consecutive camera frames of one track (both frames
    with a detection, the joint an inlier in both). A constant per-joint offset of the
-   detector has no term in the model; it shows as persistence here (and is reported by
-   :func:`joint_bias` for the card).
+   detector beyond step 0's bias along the bone has no term in the model; it shows as
+   persistence here (and is reported by :func:`joint_bias` for the card).
+0. **Bias along the bone** (step 0), inside the rounds of steps 2–4: each joint's mean
+   inlier error along the image direction of its bone (from its
+   :data:`~diverfollow.perception.detector_noise.BIAS_REFERENCE` joint, in frames where
+   that bone is at least :data:`BIAS_MIN_BONE` L_t long) as a share of L_t; the jitter,
+   the outliers and the AR coefficient are measured on the errors with it taken out.
 6. **Missing joints** (steps 5–6): ``dropout_probability`` is the share of visible joints
    reported missing on frames where the detector ran; ``occluded_dropout_probability``
    follows from the occluded joints' missing share m as 1 − (1 − m)/(1 − p_dropout),
@@ -77,7 +85,7 @@ from numpy.typing import NDArray
 from scipy.optimize import lsq_linear
 
 from diverfollow.geometry import FloatArray
-from diverfollow.perception.detector_noise import LR_PAIRS, DetectorNoiseModel
+from diverfollow.perception.detector_noise import BIAS_REFERENCE, LR_PAIRS, DetectorNoiseModel
 from diverfollow.skeleton import NUM_JOINTS
 
 __all__ = [
@@ -102,6 +110,9 @@ SWAP_RATIO = 0.5
 #: A pair's swap is decidable in a frame when its two true joints lie at least this many
 #: apparent sizes L_t apart: closer, a swap is within the jitter.
 SWAP_MIN_SEPARATION = 0.3
+#: A joint's bone carries step 0's bias in a frame where its image length is at least this many L_t
+#: (a bone seen end-on has no direction to be biased along).
+BIAS_MIN_BONE = 0.2
 #: An error beyond this many σ of the jitter is a gross outlier.
 OUTLIER_SIGMAS = 4.0
 #: Apparent sizes spreading less than this share of their mean (std / mean) fit σ ∝ L_t.
@@ -276,6 +287,11 @@ def _chains(
     return tuple(shares), tuple(stays)
 
 
+def _toward_centre(true_px: FloatArray) -> FloatArray:
+    # The model's step-4 direction (an instance method that reads no parameter).
+    return DetectorNoiseModel.noiseless().toward_centre(true_px)
+
+
 def _fit_line(abs_error: FloatArray, size: FloatArray, factor: FloatArray, proportional: bool) -> tuple[float, float]:
     """σ₀, f ≥ 0: least squares of |e|·√(π/2) ≈ (σ₀ + f·L)·c over the given errors (1-D arrays)."""
     target = _SQRT_HALF_PI * abs_error
@@ -329,11 +345,25 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
         on_b, on_a = collapsed[:, p] & onto_second[:, p], collapsed[:, p] & ~onto_second[:, p]
         detected[on_b, a] = frames.detected_px[on_b, a] - k[on_b, b] + k[on_b, a]
         detected[on_a, b] = frames.detected_px[on_a, b] - k[on_a, a] + k[on_a, b]
-    error = detected - frames.true_px
-    found = np.isfinite(error).all(axis=-1) & in_image
-    radius = np.linalg.norm(np.where(found[..., None], error, 0.0), axis=-1)
-    abs_error = np.abs(np.where(found[..., None], error, 0.0))  # (N, 16, 2)
+    raw_error = detected - frames.true_px
+    found = np.isfinite(raw_error).all(axis=-1) & in_image
     size_tj = np.broadcast_to(size[:, None], (n, NUM_JOINTS))
+    # Step 0's bone directions (unit, image) and where they are long enough to carry a bias.
+    bone = k - k[:, list(BIAS_REFERENCE)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        bone_length = np.linalg.norm(bone, axis=-1)
+        unit = np.nan_to_num(bone / bone_length[..., None])
+        directed = np.nan_to_num(bone_length) >= BIAS_MIN_BONE * size_tj
+    along = np.sum(np.where(found[..., None], raw_error, 0.0) * unit, axis=-1) / np.maximum(size_tj, 1e-12)
+    bias = np.zeros(NUM_JOINTS)
+
+    def debiased(bias: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The errors with step 0's bias taken out, their radii and per-axis magnitudes (0 where not found)."""
+        moved = bias[None, :, None] * size_tj[..., None] * unit
+        e = np.where(found[..., None], raw_error - moved, 0.0)
+        return e, np.linalg.norm(e, axis=-1), np.abs(e)
+
+    error, radius, abs_error = debiased(bias)
 
     # Steps 2-4: alternate the jitter line and factors with the outlier rejection.
     spread = float(np.std(size[ran]) / max(float(np.mean(size[ran])), 1e-12))
@@ -351,6 +381,12 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
         rows = vis_found & inlier
         if rows.sum() < 2:
             break
+        # Step 0: each joint's mean inlier error along its bone (a share of L_t), then the rest without it.
+        biased_rows = rows & directed
+        counts = biased_rows.sum(axis=0)
+        bias = np.where(counts > 0, np.where(biased_rows, along, 0.0).sum(axis=0) / np.maximum(counts, 1), 0.0)
+        bias = np.clip(bias, -1.0, 1.0)
+        error, radius, abs_error = debiased(bias)
         joint_of = np.broadcast_to(np.arange(NUM_JOINTS), (n, NUM_JOINTS))[rows]
         e_rows = abs_error[rows]  # (M, 2)
         l_rows = size_tj[rows]
@@ -378,8 +414,12 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
 
     # Step 4: outlier radius and probability.
     defaults = DetectorNoiseModel()
+    inward_unit = _toward_centre(k)
+    outlier_inward = 0.0
     if flagged.any():
-        u2 = (radius[flagged] / size_tj[flagged]) ** 2
+        offsets = error[flagged] / size_tj[flagged][:, None]  # (M, 2) in units of L_t
+        outlier_inward = float(np.clip(np.mean(np.sum(offsets * inward_unit[flagged], axis=1)), -1.0, 1.0))
+        u2 = np.sum((offsets - outlier_inward * inward_unit[flagged]) ** 2, axis=1)
         a2 = (OUTLIER_SIGMAS * sigma[flagged] / size_tj[flagged]) ** 2
         outlier_radius = math.sqrt(max(float(np.mean(2.0 * u2 - a2)), float(np.max(a2))))
         threshold = np.minimum(OUTLIER_SIGMAS * sigma[found] / size_tj[found] / outlier_radius, 1.0)
@@ -388,6 +428,13 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
         outlier_probability = float(np.clip((flagged.sum() / found.sum() - gaussian_false) / seen, 0.0, 1.0))
     else:
         outlier_radius, outlier_probability = defaults.outlier_radius_limbs, 0.0
+    # Step 4's persistence: of the joints flagged in a frame and found in the next, the share flagged again.
+    consecutive = found[1:] & found[:-1] & (frames.track[1:] == frames.track[:-1])[:, None]
+    stays = flagged[:-1] & consecutive
+    outlier_stay = float((flagged[1:] & stays).sum() / stays.sum()) if stays.any() else 0.0
+    if outlier_probability > 0.0:  # the least the chain allows (π·(1 − a) <= 1 − π)
+        outlier_stay = max(outlier_stay, (2.0 * outlier_probability - 1.0) / outlier_probability)
+    outlier_stay = float(np.clip(outlier_stay, 0.0, 0.999)) if outlier_probability > 0.0 else 0.0
 
     # Step 5: lag-1 correlation of the normalised inlier errors within a track.
     z = np.where(inlier[..., None], error / sigma[..., None], 0.0)
@@ -399,10 +446,12 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
     model = DetectorNoiseModel(
         sigma0_px=sigma0, sigma_limb_fraction=slope, joint_sigma_factors=tuple(float(f) for f in factors),
         ar_coefficient=ar, swap_probability=0.0, outlier_probability=outlier_probability,
-        outlier_radius_limbs=outlier_radius, dropout_probability=dropout, occluded_sigma_factor=occluded_factor,
+        outlier_radius_limbs=outlier_radius, outlier_persistence=outlier_stay, outlier_inward_limbs=outlier_inward,
+        dropout_probability=dropout,
+        occluded_sigma_factor=occluded_factor,
         occluded_dropout_probability=occluded_dropout, pair_swap_probability=pair_share,
         pair_swap_persistence=pair_stay, pair_collapse_probability=collapse_share,
-        pair_collapse_persistence=collapse_stay,
+        pair_collapse_persistence=collapse_stay, bone_bias_limbs=tuple(float(b) for b in bias),
     )  # fmt: skip
     counts = {
         "frames": n,

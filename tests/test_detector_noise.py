@@ -9,8 +9,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from diverfollow.perception.detector_noise import LR_PAIRS, DetectorNoiseModel
-from diverfollow.skeleton import FLIP_PERMUTATION, HEAD, HIP
+from diverfollow.perception.detector_noise import BIAS_REFERENCE, LR_PAIRS, DetectorNoiseModel
+from diverfollow.skeleton import FLIP_PERMUTATION, HEAD, HIP, SPINE
 
 
 def _still_pose(frames: int) -> np.ndarray:
@@ -126,17 +126,20 @@ def _pair_swaps(out: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.stack(swapped, axis=1)
 
 
+def _drawn(model: DetectorNoiseModel, truth: np.ndarray, rng: np.random.Generator, form: str) -> np.ndarray:
+    """The model's output on ``truth`` (T, 16, 2), as one batch or as a stream of frames."""
+    if form == "batch":
+        return model.apply(truth, rng)
+    stream = model.stream(rng)
+    return np.stack([stream(frame) for frame in truth])
+
+
 @pytest.mark.parametrize("form", ["batch", "stream"])
 def test_pair_swaps_are_markov_chains_with_the_fitted_share_and_persistence(form: str) -> None:
     share, stay = (0.1, 0.5, 0.65, 0.0, 0.38, 0.49), (0.2, 0.74, 0.74, 0.0, 0.8, 0.73)
     model = dataclasses.replace(DetectorNoiseModel.noiseless(), pair_swap_probability=share, pair_swap_persistence=stay)
     truth = _still_pose(20000)
-    rng = np.random.default_rng(5)
-    if form == "batch":
-        out = model.apply(truth, rng)
-    else:
-        stream = model.stream(rng)
-        out = np.stack([stream(frame) for frame in truth])
+    out = _drawn(model, truth, np.random.default_rng(5), form)
     swapped = _pair_swaps(out, truth)
     np.testing.assert_allclose(swapped.mean(axis=0), share, atol=0.03)
     for p in range(len(LR_PAIRS)):
@@ -170,3 +173,51 @@ def test_collapsed_pairs_put_both_joints_on_one_limb() -> None:
             on_b = np.all(out[collapsed, a] == truth[collapsed, b], axis=1)
             assert on_b.mean() == pytest.approx(0.5, abs=0.1)  # either limb, even odds per collapse
             assert np.all(on_b | np.all(out[collapsed, b] == truth[collapsed, a], axis=1))
+
+
+def test_bone_bias_moves_each_joint_along_its_bone_by_a_share_of_the_size() -> None:
+    """Step 0, batch and stream alike: joint j moves b_j·L_t along the image direction from its reference to it."""
+    bias = tuple(np.linspace(-0.1, 0.05, 16))
+    model = dataclasses.replace(DetectorNoiseModel.noiseless(), bone_bias_limbs=bias)
+    truth = _still_pose(3)
+    truth[1, 2] = np.nan  # a knee not projected: its ankle has no direction and stays put
+    out = model.apply(truth, np.random.default_rng(0))
+    streamed = model.stream(np.random.default_rng(0))(truth[1])
+    size = model.apparent_size_px(truth)
+    assert BIAS_REFERENCE[HIP] == SPINE
+    for t in range(3):
+        for j in range(16):
+            bone = truth[t, j] - truth[t, BIAS_REFERENCE[j]]
+            if not np.all(np.isfinite(truth[t, j])):
+                assert np.all(np.isnan(out[t, j]))
+                continue
+            expected = truth[t, j] if not np.all(np.isfinite(bone)) else (
+                truth[t, j] + bias[j] * size[t] * bone / np.linalg.norm(bone))
+            np.testing.assert_allclose(out[t, j], expected, atol=1e-9)
+    np.testing.assert_allclose(streamed, out[1], atol=1e-9, equal_nan=True)
+    with pytest.raises(ValueError, match=r"bone_bias_limbs must be 16 values in \[-1, 1\]"):
+        DetectorNoiseModel(bone_bias_limbs=(2.0,) * 16)
+
+
+@pytest.mark.parametrize("form", ["batch", "stream"])
+def test_persistent_outliers_are_chains_that_keep_their_offset_and_lean_inward(form: str) -> None:
+    """Step 4 with a persistence: the share and the stay of each joint's chain, the offset kept while it lasts,
+    the offsets' mean moved towards the body's centre by outlier_inward_limbs · L."""
+    model = dataclasses.replace(DetectorNoiseModel.noiseless(), outlier_probability=0.2, outlier_persistence=0.7,
+                                outlier_radius_limbs=0.5, outlier_inward_limbs=0.3)  # fmt: skip
+    truth = _still_pose(12000)
+    out = _drawn(model, truth, np.random.default_rng(4), form)
+    offset = out - truth
+    outlier = np.any(offset != 0.0, axis=-1)
+    assert outlier.mean() == pytest.approx(0.2, abs=0.01)
+    assert outlier[1:][outlier[:-1]].mean() == pytest.approx(0.7, abs=0.02)
+    kept = outlier[1:] & outlier[:-1]
+    np.testing.assert_array_equal(offset[1:][kept], offset[:-1][kept])  # a still pose: the same offset, exactly
+    size = model.apparent_size_px(truth[:1])[0]
+    inward = np.sum(offset * model.toward_centre(truth), axis=-1)[outlier] / size
+    assert inward.mean() == pytest.approx(0.3, abs=0.02)
+    assert np.linalg.norm(offset[outlier], axis=-1).max() <= (0.3 + 0.5) * size + 1e-9
+    with pytest.raises(ValueError, match="outliers cannot be a share 0.8 of the frames staying with probability 0.1"):
+        DetectorNoiseModel(outlier_probability=0.8, outlier_persistence=0.1)
+    with pytest.raises(ValueError, match=r"outlier_inward_limbs must be in \[-1, 1\]"):
+        DetectorNoiseModel(outlier_inward_limbs=1.5)

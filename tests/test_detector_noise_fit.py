@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from diverfollow.perception.detector_noise import DETECTOR_NOISE_FORMAT, DetectorNoiseModel
+from diverfollow.perception.detector_noise import DETECTOR_NOISE_FORMAT, DetectorNoiseModel, calibrated_detector_noise
 from diverfollow.perception.detector_noise_fit import (
     DetectorErrorFrames,
     error_statistics,
@@ -30,9 +30,11 @@ TRUTH = DetectorNoiseModel(
     sigma0_px=1.5, sigma_limb_fraction=0.03,
     joint_sigma_factors=(1.0, 0.8, 1.2, 1.6, 0.8, 1.2, 1.6, 0.9, 0.9, 1.1, 1.0, 1.3, 1.7, 1.0, 1.3, 1.7),
     ar_coefficient=0.7, swap_probability=0.0, outlier_probability=0.02, outlier_radius_limbs=1.5,
+    outlier_persistence=0.6, outlier_inward_limbs=0.4,
     dropout_probability=0.03, occluded_sigma_factor=2.0, occluded_dropout_probability=0.3,
     pair_swap_probability=(0.06, 0.3, 0.3, 0.05, 0.2, 0.25), pair_swap_persistence=(0.3, 0.75, 0.75, 0.3, 0.8, 0.7),
     pair_collapse_probability=(0.0, 0.2, 0.4, 0.0, 0.1, 0.3), pair_collapse_persistence=(0.0, 0.8, 0.85, 0.0, 0.6, 0.7),
+    bone_bias_limbs=(-0.08, -0.06, 0.0, 0.0, -0.06, 0.0, 0.0, 0.0, 0.03, 0.0, -0.05, -0.05, -0.03, 0.0, -0.04, 0.02),
 )  # fmt: skip
 
 
@@ -72,12 +74,19 @@ def test_fit_recovers_the_model_that_made_the_data() -> None:
     np.testing.assert_allclose(model.pair_swap_probability, TRUTH.pair_swap_probability, atol=0.05)
     np.testing.assert_allclose(model.pair_swap_persistence, TRUTH.pair_swap_persistence, atol=0.08)
     np.testing.assert_allclose(model.pair_collapse_probability, TRUTH.pair_collapse_probability, atol=0.04)
-    np.testing.assert_allclose(model.pair_collapse_persistence, TRUTH.pair_collapse_persistence, atol=0.08)
+    # A chain never entered has no persistence to recover (persistent outliers that land on the other hip make a
+    # few collapses of the hips' pair, which the truth has none of).
+    entered = np.array(TRUTH.pair_collapse_probability) > 0
+    np.testing.assert_allclose(np.array(model.pair_collapse_persistence)[entered],
+                               np.array(TRUTH.pair_collapse_persistence)[entered], atol=0.08)  # fmt: skip
     assert model.outlier_probability == pytest.approx(0.02, abs=0.005)  # pair errors it misses count as outliers
     assert model.outlier_radius_limbs == pytest.approx(1.5, rel=0.06)
+    assert model.outlier_persistence == pytest.approx(0.6, abs=0.05)
+    assert model.outlier_inward_limbs == pytest.approx(0.4, abs=0.05)
     assert model.dropout_probability == pytest.approx(0.03, abs=0.004)
     assert model.occluded_sigma_factor == pytest.approx(2.0, rel=0.06)
     assert model.occluded_dropout_probability == pytest.approx(0.3, abs=0.03)
+    np.testing.assert_allclose(model.bone_bias_limbs, TRUTH.bone_bias_limbs, atol=0.01)
     assert fit.counts["frames"] == fit.counts["detected_frames"] == 6000
     # The check the card prints: the fitted model reproduces the measured errors.
     measured = error_statistics(frames)
@@ -117,7 +126,7 @@ def test_json_round_trip_and_validation(tmp_path: Path) -> None:
 
     good = payload["model"]
     cases = [
-        (write(good, format="other/1"), "expected format 'diverfollow.detector_noise_model/2', found 'other/1'"),
+        (write(good, format="other/1"), f"expected format '{DETECTOR_NOISE_FORMAT}', found 'other/1'"),
         (write({k: v for k, v in good.items() if k != "ar_coefficient"}), r"fields missing \['ar_coefficient'\]"),
         (write({**good, "jitter": 1.0}), r"unknown \['jitter'\]"),
         (write({**good, "swap_probability": 1.5}), "swap_probability must be a probability in \\[0, 1\\], got 1.5"),
@@ -128,6 +137,7 @@ def test_json_round_trip_and_validation(tmp_path: Path) -> None:
         (write({**good, "pair_swap_persistence": "high"}), "pair_swap_persistence must be a list of 6 numbers"),
         (write({**good, "pair_swap_probability": [0.9] * 6, "pair_swap_persistence": [0.5] * 6}),
          "pair_swap: pair 0 .* cannot be in that state in a share 0.9 of the frames staying with probability 0.5"),
+        (write({**good, "bone_bias_limbs": [0.0] * 15 + [1.5]}), r"bone_bias_limbs must be 16 values in \[-1, 1\]"),
         (write([1, 2]), "'model' must be an object"),
     ]
     for bad, message in cases:
@@ -149,6 +159,10 @@ def test_synthetic_mode_loads_a_fitted_model(tmp_path: Path) -> None:
     assert SyntheticPerception(detector_noise=str(path)).detector_noise == TRUTH
     with pytest.raises(ValueError, match="absent.json'.*no such file"):
         SyntheticPerception(detector_noise=tmp_path / "absent.json")
+    with pytest.raises(FileNotFoundError, match="no calibrated detector-noise model at .*absent.json: fit one with "
+                                                "python -m diverfollow.calibrate_detector, or set "
+                                                "perception.detector_noise=keys"):  # fmt: skip
+        calibrated_detector_noise(tmp_path / "absent.json")
     from diverfollow import eval as evaluate
 
     with pytest.raises(SystemExit, match="--detector-noise applies to --perception synthetic only"):

@@ -10,7 +10,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import diverfollow  # noqa: F401
-from diverfollow.envs.perception_modes import NoisePerception, SyntheticPerception
+from diverfollow.config import make_scenario
+from diverfollow.envs.perception_modes import NoisePerception, SyntheticPerception, scenario_detector_noise
+from diverfollow.perception.detector_noise import CALIBRATED_DETECTOR_NOISE, DetectorNoiseModel
 from diverfollow.perception.error_model import PerceptionErrorModel
 from diverfollow.perception.kalman import FilterConfig
 from diverfollow.policies.scripted import ScriptedFollower
@@ -143,7 +145,8 @@ def test_scenario_filter_keys_default_to_the_filters_own_defaults():
 
 
 def test_scenario_perception_keys_reach_the_detector_and_filter():
-    env = make("synthetic", overrides={"perception.detector_dropout_probability": 1.0, "follow.lost_timeout_s": 1.0,
+    env = make("synthetic", overrides={"perception.detector_noise": "keys",
+                                       "perception.detector_dropout_probability": 1.0, "follow.lost_timeout_s": 1.0,
                                        "perception.filter_accel_psd": 0.02, "perception.filter_gate_probability": 0.99,
                                        "perception.filter_depth_noise_per_m": 0.1,
                                        "perception.shape_refinement": "none"})  # fmt: skip
@@ -160,3 +163,19 @@ def test_scenario_perception_keys_reach_the_detector_and_filter():
         if terminated:
             break
     assert terminated and info["lost"] and info["in_view"]
+
+
+def test_synthetic_draws_from_the_calibrated_detector_noise_unless_the_keys_are_asked_for():
+    """The default is the model fitted to the shipped detector; ``keys`` builds the parametric one; a mix is refused."""
+    shipped = DetectorNoiseModel.load(CALIBRATED_DETECTOR_NOISE)
+    env = make("synthetic")
+    env.reset(seed=0)
+    assert env.unwrapped.perception._noise.model == shipped == scenario_detector_noise(make_scenario("medium"))
+    assert any(shipped.bone_bias_limbs) and any(shipped.pair_collapse_probability)  # a fitted model, not defaults
+    keys = scenario_detector_noise(make_scenario("medium", {"perception.detector_noise": "keys",
+                                                             "perception.detector_jitter_px": 2.5}))  # fmt: skip
+    assert keys == DetectorNoiseModel(sigma0_px=2.5)
+    with pytest.raises(ValueError, match=r"perception.detector_jitter_px=2.5 set the parametric detector-noise model, "
+                                         r"which perception.detector_noise='calibrated' does not use; set "
+                                         r"perception.detector_noise=keys as well"):  # fmt: skip
+        make_scenario("medium", {"perception.detector_jitter_px": 2.5})
