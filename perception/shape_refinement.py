@@ -70,6 +70,9 @@ __all__ = ["RefinedShape", "RefinementConfig", "refine_shape"]
 
 _CHILD = np.arange(1, NUM_JOINTS)
 _PARENT = np.array(PARENTS[1:])
+#: (15, 3) the x, y, z columns of each bone's child and parent joint in the fit's Jacobian.
+_CHILD_COLUMNS = 3 * _CHILD[:, None] + np.arange(3)
+_PARENT_COLUMNS = 3 * _PARENT[:, None] + np.arange(3)
 
 
 @dataclass(frozen=True)
@@ -202,6 +205,8 @@ def refine_shape(
     c2 = config.robust_scale**2
     # The robust loss's groups: each seen joint's (x, y) and each bone's direction (3 components).
     groups = ((slice(0, n_px), 2), (slice(n_px + NUM_BONES, n_res), 3))
+    bone_rows = (n_px + np.arange(NUM_BONES))[:, None]  # (15, 1) with the (15, 3) columns
+    direction_rows = (n_px + NUM_BONES + 3 * np.arange(NUM_BONES))[:, None, None] + np.arange(3)[None, :, None]
 
     def geometry(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         X = x.reshape(NUM_JOINTS, 3)
@@ -216,15 +221,19 @@ def refine_shape(
         return np.concatenate([root_weight * pixel.ravel() / s_px, (norm - lengths) / s_bone,
                                ((bones / norm[:, None] - direction_prior) * has_direction[:, None]).ravel() / s_dir])
 
+    last: list[FloatArray] = []  # [x, raw residuals at x]: MINPACK asks for the Jacobian where it just evaluated
+
     def residuals(x: FloatArray) -> FloatArray:
         r = raw_residuals(x)
+        last[:] = [x.copy(), r.copy()]
         for rows, width in groups:
             block = r[rows].reshape(-1, width)
             r[rows] = (block * _cauchy_gain(np.sum(block * block, axis=1), c2)[0][:, None]).ravel()
         return r
 
     def jacobian(x: FloatArray) -> FloatArray:
-        r, J = raw_residuals(x), raw_jacobian(x)
+        r = last[1] if last and np.array_equal(last[0], x) else raw_residuals(x)
+        J = raw_jacobian(x)
         for rows, width in groups:
             block = r[rows].reshape(-1, width)
             gain, slope = _cauchy_gain(np.sum(block * block, axis=1), c2)
@@ -248,18 +257,13 @@ def refine_shape(
         J[rows + 1, cols + 2] = -fy * P[:, 1] / (z * z * s_px)
         J[:n_px] *= root_weight[:, None]
         d = bones / norm[:, None]
-        bone_rows = n_px + np.arange(NUM_BONES)
-        for axis in range(3):
-            J[bone_rows, 3 * _CHILD + axis] = d[:, axis] / s_bone
-            J[bone_rows, 3 * _PARENT + axis] = -d[:, axis] / s_bone
+        J[bone_rows, _CHILD_COLUMNS] = d / s_bone
+        J[bone_rows, _PARENT_COLUMNS] = -d / s_bone
         # d(b/|b|)/db = (I - d dᵀ) / |b|, for the child's coordinates and minus it for the parent's.
         block = (np.eye(3)[None] - d[:, :, None] * d[:, None, :]) / (norm * s_dir)[:, None, None]
         block *= has_direction[:, None, None]
-        direction_rows = n_px + NUM_BONES + 3 * np.arange(NUM_BONES)
-        for i in range(3):
-            for k in range(3):
-                J[direction_rows + i, 3 * _CHILD + k] = block[:, i, k]
-                J[direction_rows + i, 3 * _PARENT + k] = -block[:, i, k]
+        J[direction_rows, _CHILD_COLUMNS[:, None, :]] = block
+        J[direction_rows, _PARENT_COLUMNS[:, None, :]] = -block
         return J
 
     fit = least_squares(
