@@ -30,7 +30,12 @@ The fit, in the order the parameters depend on each other (steps of the model's 
    the swaps' are. Swapped pairs are crossed back, and the joint of a collapsed pair that
    sits on the other's truth moved back by that offset, before the jitter is measured, so
    they keep their jitter and AR pairs.
-2. **Jitter scale** (step 1) on the visible joints (in the image, not occluded): the
+2. **Bias along the bone** (step 0), inside the rounds of the fit's items 3–5: each joint's mean
+   inlier error along the image direction of its bone (from its
+   :data:`~diverfollow.perception.detector_noise.BIAS_REFERENCE` joint, in frames where
+   that bone is at least :data:`BIAS_MIN_BONE` L_t long) as a share of L_t; the jitter,
+   the outliers and the AR coefficient are measured on the errors with it taken out.
+3. **Jitter scale** (step 1) on the visible joints (in the image, not occluded): the
    per-axis error e follows N(0, σ²) with σ_tj = (σ₀ + f·L_t)·c_j, so E|e| = σ·√(2/π);
    σ₀ and f are the non-negative least-squares line through |e|·√(π/2)/c_j against L_t,
    c_j the mean of |e|·√(π/2)/(σ₀ + f·L_t) over joint j's errors, normalised to mean 1.
@@ -38,12 +43,12 @@ The fit, in the order the parameters depend on each other (steps of the model's 
    from a robust start), so outliers never enter them. When L_t spreads less than
    :data:`MIN_SIZE_SPREAD` of its mean, σ₀ and f cannot be told apart: the fit takes σ
    proportional to the size (σ₀ = 0).
-3. **Occluded joints** (step 6): ``occluded_sigma_factor`` is the same mean over the
+4. **Occluded joints** (step 6): ``occluded_sigma_factor`` is the same mean over the
    occluded joints' inlier errors relative to the visible σ. (The model's AR(1) jitter
    carries a joint's spread over from frame to frame, so this reads true where
    occlusion lasts several frames, as it does on video; flags that flipped every frame
    would mix the two spreads.)
-4. **Gross outliers** (step 4): an error beyond :data:`OUTLIER_SIGMAS` σ is an outlier
+5. **Gross outliers** (step 4): an error beyond :data:`OUTLIER_SIGMAS` σ is an outlier
    (a Gaussian passes that with probability exp(−τ²/2), 3·10⁻⁴ for τ = 4). An outlier of
    the model lands uniformly in a disc of radius R·L_t, so u = |e|/L_t has u² uniform on
    [a², R²] above the threshold a = τσ/L_t: R² = mean(2u² − a²); and the flagged share
@@ -52,17 +57,12 @@ The fit, in the order the parameters depend on each other (steps of the model's 
    body's centre, ``outlier_inward_limbs`` (a share of L_t). ``outlier_persistence`` is the
    share of the joints flagged in one frame that are flagged again in the next frame of the track (found in
    both), raised where needed to the least the chain allows.
-5. **Temporal correlation** (step 2): ``ar_coefficient`` is the lag-1 correlation of the
+6. **Temporal correlation** (step 2): ``ar_coefficient`` is the lag-1 correlation of the
    normalised inlier errors e/σ over consecutive camera frames of one track (both frames
    with a detection, the joint an inlier in both). A constant per-joint offset of the
    detector beyond step 0's bias along the bone has no term in the model; it shows as
    persistence here (and is reported by :func:`joint_bias` for the card).
-0. **Bias along the bone** (step 0), inside the rounds of steps 2–4: each joint's mean
-   inlier error along the image direction of its bone (from its
-   :data:`~diverfollow.perception.detector_noise.BIAS_REFERENCE` joint, in frames where
-   that bone is at least :data:`BIAS_MIN_BONE` L_t long) as a share of L_t; the jitter,
-   the outliers and the AR coefficient are measured on the errors with it taken out.
-6. **Missing joints** (steps 5–6): ``dropout_probability`` is the share of visible joints
+7. **Missing joints** (steps 5–6): ``dropout_probability`` is the share of visible joints
    reported missing on frames where the detector ran; ``occluded_dropout_probability``
    follows from the occluded joints' missing share m as 1 − (1 − m)/(1 − p_dropout),
    since the model drops an occluded joint by either draw. Frames on which the detector
