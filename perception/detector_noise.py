@@ -247,12 +247,19 @@ class DetectorNoiseModel:
         k = check_joint_array("keypoints_2d", keypoints_2d, 2)
         if not any(self.bone_bias_limbs):
             return k.copy()
-        bone = k - k[:, list(BIAS_REFERENCE)]
-        length = np.linalg.norm(bone, axis=-1, keepdims=True)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            unit = np.nan_to_num(np.where(length > 1e-9, bone / length, 0.0))
+        unit, _ = self.bone_directions(k)
         size = self.apparent_size_px(k)
         return k + np.asarray(self.bone_bias_limbs)[None, :, None] * size[:, None, None] * unit
+
+    def bone_directions(self, keypoints_2d: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """(T, 16, 2) unit image directions from each joint's :data:`BIAS_REFERENCE` joint to it, and (T, 16)
+        their lengths (px); a direction is 0 where a joint is not projected or sits on its reference."""
+        k = check_joint_array("keypoints_2d", keypoints_2d, 2)
+        bone = k - k[:, list(BIAS_REFERENCE)]
+        length = np.linalg.norm(bone, axis=-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            unit = np.nan_to_num(np.where(length[..., None] > 1e-9, bone / length[..., None], 0.0))
+        return unit, length
 
     def toward_centre(self, keypoints_2d: ArrayLike) -> FloatArray:
         """(T, 16, 2) unit image directions from each joint to the mean of the frame's projected joints (0 at it)."""

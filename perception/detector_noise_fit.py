@@ -85,7 +85,7 @@ from numpy.typing import NDArray
 from scipy.optimize import lsq_linear
 
 from diverfollow.geometry import FloatArray
-from diverfollow.perception.detector_noise import BIAS_REFERENCE, LR_PAIRS, DetectorNoiseModel
+from diverfollow.perception.detector_noise import LR_PAIRS, DetectorNoiseModel
 from diverfollow.skeleton import NUM_JOINTS
 
 __all__ = [
@@ -349,11 +349,8 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
     found = np.isfinite(raw_error).all(axis=-1) & in_image
     size_tj = np.broadcast_to(size[:, None], (n, NUM_JOINTS))
     # Step 0's bone directions (unit, image) and where they are long enough to carry a bias.
-    bone = k - k[:, list(BIAS_REFERENCE)]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        bone_length = np.linalg.norm(bone, axis=-1)
-        unit = np.nan_to_num(bone / bone_length[..., None])
-        directed = np.nan_to_num(bone_length) >= BIAS_MIN_BONE * size_tj
+    unit, bone_length = DetectorNoiseModel.noiseless().bone_directions(k)  # reads no parameter
+    directed = np.nan_to_num(bone_length) >= BIAS_MIN_BONE * size_tj
     along = np.sum(np.where(found[..., None], raw_error, 0.0) * unit, axis=-1) / np.maximum(size_tj, 1e-12)
     bias = np.zeros(NUM_JOINTS)
 
