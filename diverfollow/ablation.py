@@ -1,10 +1,11 @@
 """``python -m diverfollow.ablation``: the paper's ablations, trained and scored here.
 
 Each arm trains a lifter with :func:`~diverfollow.perception.train_lifter.train` (the same
-data, seed, size and time budget for every arm), then scores it closed-loop with
-:func:`diverfollow.eval.evaluate` — scripted follower, ``synthetic`` perception, the
-``close``, ``medium`` and ``long`` scenarios — and the pose errors of the camera frames
-with an estimate are tabulated beside the paper's:
+data, seed, size and epoch budget for every arm; by default on terrestrial motions only, as
+the paper trains on Human3.6M), then scores it closed-loop on divers with
+:func:`diverfollow.eval.evaluate` — scripted follower, ``synthetic`` perception with the
+paper's pose solver (no shape refinement), the ``close``, ``medium`` and ``long`` scenarios
+— and the pose errors of the camera frames with an estimate are tabulated beside the paper's:
 
 * ``--table 7`` (2D input and lifter): ``refined2d_videopose5ch`` (VideoPose5CH, PnP on
   its refined 2D) against ``detector2d_videopose3d`` (the 3D-only VideoPose3D, PnP on the
@@ -49,6 +50,8 @@ ARMS: dict[int, dict[str, tuple[str, str, str]]] = {
     },
 }
 PAPER = {7: TABLE7_ABLATION_OVERALL, 9: TABLE9_AUGMENTATION_OVERALL}
+#: every arm is scored with the paper's pose solver (no shape refinement), so the lifter alone differs
+PAPER_STACK = "perception.shape_refinement=none"
 
 
 @dataclass
@@ -61,6 +64,9 @@ class AblationOptions:
     minutes_per_arm: float = option(10.0, "training wall-time budget of each arm (min)")
     epochs: int = option(40, "epoch limit of each arm (the time budget usually ends training first)")
     train_sequences: int = option(400, "generated training motions per arm")
+    terrestrial_fraction: float = option(
+        1.0, "share of the training motions that are terrestrial (1: the paper's terrestrial-only training)"
+    )
     frames: int = option(300, "frames per generated sequence")
     samples_per_epoch: int = option(20000, "windows per epoch")
     batch_size: int = option(256, "windows per optimisation step")
@@ -89,7 +95,8 @@ def run_arm(options: AblationOptions, name: str, command: str) -> dict[str, Any]
         architecture=architecture, channels=options.channels, filter_widths=options.filter_widths,
         epochs=options.epochs, batch_size=options.batch_size, lr=options.lr, lr_decay=options.lr_decay,
         beta=options.beta, train_sequences=options.train_sequences, frames=options.frames,
-        augment=augment, samples_per_epoch=options.samples_per_epoch, seed=options.seed,
+        terrestrial_fraction=options.terrestrial_fraction, augment=augment,
+        samples_per_epoch=options.samples_per_epoch, seed=options.seed,
         out=str(arm_dir), checkpoint_dir=str(arm_dir / "checkpoints"), max_minutes=options.minutes_per_arm,
         threads=options.threads, quiet=options.quiet,
     )  # fmt: skip
@@ -98,7 +105,7 @@ def run_arm(options: AblationOptions, name: str, command: str) -> dict[str, Any]
     eval_options = EvalOptions(
         perception="synthetic", scenario="close,medium,long", episodes=options.episodes, seed=options.seed,
         out=str(arm_dir / "eval"), lifter_weights=str(trained.weights_path), pnp_2d=points_2d, quiet=options.quiet,
-        set=[f"episode.duration_s={options.episode_s:g}"] if options.episode_s > 0 else [],
+        set=[PAPER_STACK, *([f"episode.duration_s={options.episode_s:g}"] if options.episode_s > 0 else [])],
     )  # fmt: skip
     report = evaluate(eval_options, f"{command}  # eval of arm {name}")
     summary = report["summary"]
@@ -129,10 +136,12 @@ def _readme(options: AblationOptions, command: str, rows: list[dict[str, Any]], 
         "Written by `python -m diverfollow.ablation`; do not edit by hand.",
         "",
         f"Every arm: C = {options.channels} channels, filter widths {options.filter_widths}, "
-        f"{options.minutes_per_arm:g} min of training (≤ {options.epochs} epochs), {options.train_sequences} "
-        f"training motions × {options.frames} frames, seed {options.seed}; scored closed-loop with the scripted "
-        f"follower and `synthetic` perception on close, medium and long, {options.episodes} episodes each. The "
-        "paper's arms are 1024-channel models trained to convergence, so compare the ordering, not the values.",
+        f"at most {options.epochs} epochs of {options.samples_per_epoch} windows or {options.minutes_per_arm:g} min "
+        f"of training, whichever ends first, on {options.train_sequences} training motions × {options.frames} "
+        f"frames ({options.terrestrial_fraction:.0%} terrestrial), seed {options.seed}; scored closed-loop with the "
+        f"scripted follower and `synthetic` perception with the paper's pose solver (`{PAPER_STACK}`) on close, "
+        f"medium and long, {options.episodes} episodes each. The paper's arms are 1024-channel models trained to "
+        "convergence, so compare the ordering, not the values.",
         "",
         "```",
         table,
