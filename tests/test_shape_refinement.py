@@ -135,6 +135,38 @@ def test_a_zero_confidence_joint_counts_as_missing_and_a_doubtful_one_pulls_less
         refine_shape(start, pixels, bone_lengths(truth), lifted, CAMERA, confidence=np.ones(15))
 
 
+@pytest.mark.parametrize("robust_scale", [1.0, 1e6])
+def test_the_analytic_jacobian_is_the_residuals_derivative(robust_scale):
+    """The compiled Jacobian against central differences of the compiled residuals, robust groups far out included.
+
+    A flattened start with two missing joints, one lifted bone with no direction, doubtful
+    confidences and a wrist 40 px off, so that joints and bones sit both in the Cauchy loss's
+    quadratic core and far out on its tail.
+    """
+    from diverfollow.perception import shape_refinement as sr
+
+    truth, pixels = scene(3, 4.0)
+    pixels[[5, 13]] = np.nan
+    pixels[12] += [40.0, -25.0]
+    seen = np.flatnonzero(np.all(np.isfinite(pixels), axis=1)).astype(np.int64)
+    lifted = flattened(truth, 0.7) - truth[0]
+    bones = lifted[1:] - lifted[list(PARENTS[1:])]
+    prior = bones / np.linalg.norm(bones, axis=1)[:, None]
+    prior[8] = 0.0  # a bone the lifter gave no direction
+    arguments = (seen, np.ascontiguousarray(pixels[seen]), np.sqrt(np.linspace(0.3, 1.0, len(seen))),
+                 bone_lengths(truth), prior, np.array([CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy]),
+                 np.array([6.0, 0.01, 0.15]), robust_scale**2)  # fmt: skip
+    x = (flattened(truth, 0.8) + [0.05, -0.03, 0.2]).ravel()
+    analytic = sr._robust_jacobian(x, *arguments)
+    numeric = np.empty_like(analytic)
+    for k in range(x.size):
+        step = np.zeros_like(x)
+        step[k] = 1e-6
+        numeric[:, k] = (sr._robust_residuals(x + step, *arguments) - sr._robust_residuals(x - step, *arguments)) / 2e-6
+    assert analytic.shape == (2 * len(seen) + 4 * NUM_BONES, 3 * NUM_JOINTS)
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-5 * np.abs(numeric).max())
+
+
 def test_refinement_flags_a_fit_that_misses_the_bones():
     truth, pixels = scene(5, 5.0)
     strict = RefinementConfig(max_evaluations=1, max_bone_error_m=1e-6)
