@@ -10,9 +10,9 @@ paper's limb lengths are), and the detector sees where the joints are, so the sh
 fitted to both.
 
 :func:`refine_shape` fits the diver's 16 joints X (OpenCV camera frame, metres) by
-non-linear least squares (SciPy's ``least_squares`` with MINPACK's Levenberg–Marquardt and
+non-linear least squares (MINPACK's Levenberg–Marquardt through SciPy's ``leastsq``, and
 an analytic Jacobian; the residuals and the Jacobian are numba-compiled kernels, which took
-a fit from 11.4–12.6 to 4.2 ms, the same joints to 1e-14 m) to three kinds of residual, each
+a fit from 11.4–12.6 to 3.1 ms) to three kinds of residual, each
 divided by its standard deviation:
 
 1. **2D**: the projection of each joint the detector found minus the detection (px /
@@ -64,7 +64,7 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 from numpy.typing import ArrayLike
-from scipy.optimize import least_squares
+from scipy.optimize import leastsq
 
 from diverfollow.camera import PinholeCamera
 from diverfollow.geometry import FloatArray
@@ -305,11 +305,14 @@ def refine_shape(
     arguments = (seen, u, np.sqrt(weight[seen]), np.ascontiguousarray(lengths), np.ascontiguousarray(direction_prior),
                  np.array([fx, fy, cx, cy]), np.array([config.pixel_sigma_px, config.bone_sigma_m,
                                                        config.direction_sigma]), config.robust_scale**2)  # fmt: skip
-    fit = least_squares(
-        _robust_residuals, start.ravel(), jac=_robust_jacobian, method="lm", x_scale=0.05,
-        max_nfev=config.max_evaluations, args=arguments,
-    )  # fmt: skip
-    X = fit.x.reshape(NUM_JOINTS, 3)
+    # MINPACK's lmder through SciPy's thin wrapper, with least_squares(method="lm")'s settings
+    # (tolerances 1e-8, step bound factor 100, x_scale 0.05 m: diag 20) without its per-call
+    # wrapping (4.4 -> 3.1 ms a fit, the same joints bit for bit). full_output: reaching
+    # max_evaluations is the budget, not a failure to warn about.
+    x = leastsq(_robust_residuals, start.ravel(), args=arguments, Dfun=_robust_jacobian, full_output=True,
+                ftol=1e-8, xtol=1e-8, gtol=1e-8, maxfev=config.max_evaluations, factor=100.0,
+                diag=np.full(3 * NUM_JOINTS, 20.0))[0]  # fmt: skip
+    X = x.reshape(NUM_JOINTS, 3)
     projected = np.stack([fx * X[seen, 0] / X[seen, 2] + cx, fy * X[seen, 1] / X[seen, 2] + cy], axis=1)
     rms = float(np.sqrt(np.mean(np.sum((projected - u) ** 2, axis=1))))
     bone_error = float(np.max(np.abs(bone_lengths(X) - lengths)))
