@@ -33,14 +33,15 @@ from scipy.signal import lfilter
 from diverfollow.geometry import FloatArray
 from diverfollow.io import read_json, write_json
 from diverfollow.perception.sequences import check_joint_array
-from diverfollow.skeleton import FLIP_PERMUTATION, LIMBS, NUM_JOINTS, PARENTS, SPINE
+from diverfollow.skeleton import FLIP_PERMUTATION, HIP, LIMBS, NUM_JOINTS, PARENTS, SPINE, THORAX
 
 __all__ = [
-    "BIAS_REFERENCE", "CALIBRATED_DETECTOR_NOISE", "DETECTOR_NOISE_FORMAT", "LR_PAIRS", "DetectorNoiseModel",
-    "DetectorNoiseStream", "calibrated_detector_noise",
+    "BIAS_REFERENCE", "CALIBRATED_DETECTOR_NOISE", "DETECTOR_NOISE_FORMAT", "LR_PAIRS", "NUM_ROLL_BINS",
+    "ROLL_BIN_EDGES_DEG",
+    "DetectorNoiseModel", "DetectorNoiseStream", "calibrated_detector_noise",
 ]  # fmt: skip
 
-DETECTOR_NOISE_FORMAT = "diverfollow.detector_noise_model/3"
+DETECTOR_NOISE_FORMAT = "diverfollow.detector_noise_model/4"
 #: The model fitted to the shipped keypoint detector (its card beside it, ``.md``): ``synthetic``'s default.
 CALIBRATED_DETECTOR_NOISE = Path(__file__).resolve().parent / "weights" / "detector_noise.json"
 #: The 6 left/right joint pairs (hips, knees, ankles, shoulders, elbows, wrists), each (a, b) with a < b.
@@ -50,10 +51,16 @@ LR_PAIRS: tuple[tuple[int, int], ...] = tuple(
 _NUM_PAIRS = len(LR_PAIRS)
 #: The joint each joint's bone bias points away from (step 0): its parent, and for the root (Hip) the Spine.
 BIAS_REFERENCE: tuple[int, ...] = (SPINE, *PARENTS[1:])
+#: Inner edges (deg) of the view bins of the roll factors (step 3b): the image angle between "up" and the
+#: diver's Hip → Thorax, |·| in [0, 180]; bins [0, 30), [30, 60), [60, 90), [90, 180].
+ROLL_BIN_EDGES_DEG: tuple[float, ...] = (30.0, 60.0, 90.0)
+NUM_ROLL_BINS = len(ROLL_BIN_EDGES_DEG) + 1
 _PAIR_CHAINS = ("pair_swap", "pair_collapse")
-_TUPLE_FIELDS = {"joint_sigma_factors": NUM_JOINTS, "bone_bias_limbs": NUM_JOINTS,
+_ROLL_FACTORS = ("pair_swap_roll_factors", "pair_collapse_roll_factors", "outlier_roll_factors")
+_TUPLE_FIELDS = {"joint_sigma_factors": NUM_JOINTS, "bone_bias_limbs": NUM_JOINTS, "outlier_joint_factors": NUM_JOINTS,
                  **{f"{chain}_{kind}": _NUM_PAIRS for chain in _PAIR_CHAINS
-                                                       for kind in ("probability", "persistence")}}  # fmt: skip
+                                                       for kind in ("probability", "persistence")},
+                 **dict.fromkeys(_ROLL_FACTORS, NUM_ROLL_BINS)}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -96,7 +103,18 @@ class DetectorNoiseModel:
        stage-3 detector in follow episodes, the diver seen from behind: ankles collapsed
        in 82 % of the frames, knees 62 %, wrists 59 %, elbows 45 %). A collapsed pair
        overrides its swap.
-    4. **Gross outliers.** In a share ``outlier_probability`` of the frames a joint lands
+    3b. **The view.** The shares of step 3's chains and of step 4's outliers are multiplied
+       by a factor of the frame's view bin: the image angle between "up" and the diver's
+       Hip → Thorax (:meth:`roll_bins`, edges :data:`ROLL_BIN_EDGES_DEG`;
+       ``pair_swap_roll_factors``, ``pair_collapse_roll_factors``, ``outlier_roll_factors``,
+       capped at a share of 1; a chain's persistence stays). A learned detector fails
+       most where the diver lies across the image (fitted to the stage-5 detector: its
+       pairs collapse 0.16 times as often as on average with the diver upright in the
+       image and 1.4–1.8 times beyond 30°, swap 0.1 and 1.2–2.5 times, and its outliers
+       0.63 and 1.1–1.3 times); the lifter is weakest in those views too, and errors
+       drawn alike in every view leave the pose nearer the truth than the detector does.
+    4. **Gross outliers.** In a share ``outlier_probability`` · ``outlier_joint_factors[j]``
+       (· step 3b's view factor) of the frames joint j lands
        uniformly in a disc of radius ``outlier_radius_limbs`` · L_t around its true
        position. With ``outlier_persistence`` a > 0 each joint's outliers form a two-state
        Markov chain like the pairs' of step 3 (staying an outlier with probability a), and
@@ -141,6 +159,10 @@ class DetectorNoiseModel:
     pair_collapse_probability: tuple[float, ...] = (0.0,) * _NUM_PAIRS
     pair_collapse_persistence: tuple[float, ...] = (0.0,) * _NUM_PAIRS
     bone_bias_limbs: tuple[float, ...] = (0.0,) * NUM_JOINTS
+    pair_swap_roll_factors: tuple[float, ...] = (1.0,) * NUM_ROLL_BINS
+    pair_collapse_roll_factors: tuple[float, ...] = (1.0,) * NUM_ROLL_BINS
+    outlier_roll_factors: tuple[float, ...] = (1.0,) * NUM_ROLL_BINS
+    outlier_joint_factors: tuple[float, ...] = (1.0,) * NUM_JOINTS
 
     def __post_init__(self) -> None:
         for name in ("sigma0_px", "sigma_limb_fraction", "outlier_radius_limbs", "occluded_sigma_factor"):
@@ -166,9 +188,17 @@ class DetectorNoiseModel:
         f = self.joint_sigma_factors
         if len(f) != NUM_JOINTS or not all(math.isfinite(x) and x >= 0.0 for x in f):
             raise ValueError(f"DetectorNoiseModel.joint_sigma_factors must be {NUM_JOINTS} values >= 0, got {f!r}")
+        c = self.outlier_joint_factors
+        if len(c) != NUM_JOINTS or not all(math.isfinite(x) and x >= 0.0 for x in c):
+            raise ValueError(f"DetectorNoiseModel.outlier_joint_factors must be {NUM_JOINTS} values >= 0, got {c!r}")
         b = self.bone_bias_limbs
         if len(b) != NUM_JOINTS or not all(math.isfinite(x) and abs(x) <= 1.0 for x in b):
             raise ValueError(f"DetectorNoiseModel.bone_bias_limbs must be {NUM_JOINTS} values in [-1, 1], got {b!r}")
+        for name in _ROLL_FACTORS:
+            values = getattr(self, name)
+            if len(values) != NUM_ROLL_BINS or not all(math.isfinite(x) and x >= 0.0 for x in values):
+                raise ValueError(f"DetectorNoiseModel.{name} must be {NUM_ROLL_BINS} values >= 0 (one per view bin), "
+                                 f"got {values!r}")  # fmt: skip
         for chain in _PAIR_CHAINS:
             for kind in ("probability", "persistence"):
                 values = getattr(self, f"{chain}_{kind}")
@@ -272,6 +302,16 @@ class DetectorNoiseModel:
             unit = towards / length
         return np.where(np.isfinite(unit) & (length > 1e-9), unit, 0.0)
 
+    def roll_bins(self, keypoints_2d: ArrayLike) -> np.ndarray:
+        """(T,) each frame's view bin (step 3b): |image angle| between "up" (−v) and Hip → Thorax, binned at
+        :data:`ROLL_BIN_EDGES_DEG`; bin 0 where either joint is not projected or they coincide."""
+        k = check_joint_array("keypoints_2d", keypoints_2d, 2)
+        spine = k[:, THORAX] - k[:, HIP]
+        with np.errstate(invalid="ignore"):
+            roll = np.abs(np.degrees(np.arctan2(spine[:, 0], -spine[:, 1])))
+        known = np.isfinite(roll) & (np.linalg.norm(np.nan_to_num(spine), axis=-1) > 1e-9)
+        return np.where(known, np.digitize(np.nan_to_num(roll), ROLL_BIN_EDGES_DEG), 0)
+
     def sigma_px(self, keypoints_2d: ArrayLike) -> FloatArray:
         """(T, 16) per-joint noise standard deviation σ_tj (px) per axis."""
         size = self.apparent_size_px(keypoints_2d)
@@ -306,17 +346,18 @@ class DetectorNoiseModel:
         drive[0] = sigma[0, :, None] * xi[0]  # start in the stationary distribution
         error = lfilter([1.0], [1.0, -rho], drive, axis=0)  # e_t = ρ·e_{t−1} + drive_t
         states = None
+        view = self.roll_bins(k)
         if self.corrupts_pairs:
             states = np.empty((T, 3, _NUM_PAIRS), dtype=bool)
             state = None
             for t in range(T):
-                state = states[t] = self._pair_step(state, rng)
+                state = states[t] = self._pair_step(state, rng, int(view[t]))
         outliers = None
         if self.persistent_outliers:
             outliers = (np.empty((T, NUM_JOINTS), dtype=bool), np.empty((T, NUM_JOINTS, 2)))
             step = None
             for t in range(T):
-                step = self._outlier_step(step, rng)
+                step = self._outlier_step(step, rng, int(view[t]))
                 outliers[0][t], outliers[1][t] = step
         anchor = self.biased_px(k)
         return self._corrupt(k, anchor + error, rng, image_size, occ, states, anchor, outliers)
@@ -332,13 +373,14 @@ class DetectorNoiseModel:
         return self.outlier_persistence > 0.0 and self.outlier_probability > 0.0
 
     def _outlier_step(
-        self, previous: tuple[np.ndarray, np.ndarray] | None, rng: np.random.Generator
+        self, previous: tuple[np.ndarray, np.ndarray] | None, rng: np.random.Generator, view: int = 0
     ) -> tuple[np.ndarray, np.ndarray]:
         """(16,) bool, each joint an outlier this frame, and (16, 2) its offset in units of L_t (step 4's chains).
 
-        From the last frame's (None: the stationary law); an outlier that goes on keeps its offset.
+        From the last frame's (None: the stationary law) in view bin ``view`` (step 3b); an outlier that goes
+        on keeps its offset.
         """
-        share = np.full(NUM_JOINTS, self.outlier_probability)
+        share = self._outlier_shares(np.array([view]))[0]
         stay = np.full(NUM_JOINTS, self.outlier_persistence)
         state = _chain_step(share, stay, None if previous is None else previous[0], rng)
         offset = _disc_offsets(self.outlier_radius_limbs, NUM_JOINTS, rng)
@@ -346,14 +388,20 @@ class DetectorNoiseModel:
             offset = np.where((state & previous[0])[:, None], previous[1], offset)
         return state, offset
 
-    def _pair_step(self, previous: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
+    def _outlier_shares(self, view: np.ndarray) -> FloatArray:
+        """(T, 16) each joint's outlier share in frames of view bins ``view`` (T,): p·c_j·m_b, at most 1."""
+        factors = np.asarray(self.outlier_roll_factors)[view][:, None] * np.asarray(self.outlier_joint_factors)
+        return np.minimum(self.outlier_probability * factors, 1.0)
+
+    def _pair_step(self, previous: np.ndarray | None, rng: np.random.Generator, view: int = 0) -> np.ndarray:
         """(3, 6) bool: each pair's [swapped, collapsed, collapsed onto its second joint] this frame.
 
-        From the last frame's states (None: the stationary law).
+        From the last frame's states (None: the stationary law), in view bin ``view`` (step 3b).
         """
         swapped, collapsed = (
-            _chain_step(getattr(self, f"{chain}_probability"), getattr(self, f"{chain}_persistence"),
-                        None if previous is None else previous[i], rng)
+            _chain_step(np.minimum(np.asarray(getattr(self, f"{chain}_probability"))
+                                   * getattr(self, f"{chain}_roll_factors")[view], 1.0),
+                        getattr(self, f"{chain}_persistence"), None if previous is None else previous[i], rng)
             for i, chain in enumerate(_PAIR_CHAINS)
         )  # fmt: skip
         draw = rng.random(_NUM_PAIRS) < 0.5
@@ -393,7 +441,7 @@ class DetectorNoiseModel:
 
         size = self.apparent_size_px(k)
         if outliers is None:  # independent per frame
-            outlier = rng.random((T, NUM_JOINTS)) < self.outlier_probability
+            outlier = rng.random((T, NUM_JOINTS)) < self._outlier_shares(self.roll_bins(k))
             offset = _disc_offsets(self.outlier_radius_limbs, T * NUM_JOINTS, rng).reshape(T, NUM_JOINTS, 2)
         else:
             outlier, offset = outliers
@@ -466,12 +514,13 @@ class DetectorNoiseStream:
             error = rho * self._error + math.sqrt(1.0 - rho * rho) * sigma * xi
         self._error = error
         states = None
+        view = int(self.model.roll_bins(k)[0])
         if self.model.corrupts_pairs:
-            self._pairs = self.model._pair_step(self._pairs, self.rng)
+            self._pairs = self.model._pair_step(self._pairs, self.rng, view)
             states = self._pairs[None]
         outliers = None
         if self.model.persistent_outliers:
-            self._outliers = self.model._outlier_step(self._outliers, self.rng)
+            self._outliers = self.model._outlier_step(self._outliers, self.rng, view)
             outliers = (self._outliers[0][None], self._outliers[1][None])
         anchor = self.model.biased_px(k)
         return self.model._corrupt(k, anchor + error[None], self.rng, image_size, None if occ is None else occ[None],

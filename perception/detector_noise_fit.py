@@ -85,7 +85,7 @@ from numpy.typing import NDArray
 from scipy.optimize import lsq_linear
 
 from diverfollow.geometry import FloatArray
-from diverfollow.perception.detector_noise import LR_PAIRS, DetectorNoiseModel
+from diverfollow.perception.detector_noise import LR_PAIRS, NUM_ROLL_BINS, DetectorNoiseModel
 from diverfollow.skeleton import NUM_JOINTS
 
 __all__ = [
@@ -287,6 +287,46 @@ def _chains(
     return tuple(shares), tuple(stays)
 
 
+def _multiplicative(n: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Shares s_c (columns) and view factors m_b (rows) with the count n_bc ≈ m_b·s_c·d_bc (d: the exposure).
+
+    The maximum-likelihood point of the multiplicative model for Poisson counts, by alternating
+    s_c = Σ_b n_bc / Σ_b m_b·d_bc and m_b = Σ_c n_bc / Σ_c s_c·d_bc; the factors are scaled to a
+    mean of 1 over the exposure and a row without exposure keeps 1. Nothing counted: s = 0, m = 1.
+    """
+    s, m = np.zeros(n.shape[1]), np.ones(n.shape[0])
+    if not n.sum() > 0.0:
+        return s, m
+    for _ in range(50):
+        s = n.sum(axis=0) / np.maximum((m[:, None] * d).sum(axis=0), 1e-12)
+        expected = (s[None, :] * d).sum(axis=1)
+        m = np.where(expected > 0, n.sum(axis=1) / np.maximum(expected, 1e-12), 1.0)
+        mean = float((m * d.sum(axis=1)).sum() / d.sum())
+        m, s = m / mean, s * mean
+    return s, m
+
+
+def _view_factors(
+    decidable: NDArray[np.bool_], state: NDArray[np.bool_], view: NDArray[np.int64], shares: tuple[float, ...]
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Step 3b for one kind of pair chain: each pair's share s_p and each view bin's factor m_b, share s_p·m_b
+    (:func:`_multiplicative` on the frames in the state among the decidable ones); ``shares``, the
+    pooled ones, where nothing is in the state."""
+    bins = np.arange(NUM_ROLL_BINS)
+    d = np.array([(decidable & (view == b)[:, None]).sum(axis=0) for b in bins], dtype=np.float64)  # (bins, pairs)
+    n = np.array([(state & decidable & (view == b)[:, None]).sum(axis=0) for b in bins], dtype=np.float64)
+    if n.sum() == 0.0:
+        return shares, (1.0,) * NUM_ROLL_BINS
+    s, m = _multiplicative(n, d)
+    return tuple(float(v) for v in np.minimum(s, 0.999)), tuple(float(v) for v in m)
+
+
+def _least_stay(shares: tuple[float, ...], stays: tuple[float, ...]) -> tuple[float, ...]:
+    """Each chain's persistence raised where needed to the least its share allows (π·(1 − a) <= 1 − π)."""
+    return tuple(float(np.clip(max(a, (2.0 * s - 1.0) / s if s > 0 else 0.0), 0.0, 0.999))
+                 for s, a in zip(shares, stays, strict=True))  # fmt: skip
+
+
 def _toward_centre(true_px: FloatArray) -> FloatArray:
     # The model's step-4 direction (an instance method that reads no parameter).
     return DetectorNoiseModel.noiseless().toward_centre(true_px)
@@ -334,8 +374,12 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
     # Step 1: swaps per pair, then every swapped pair crossed back (detections, and which were found).
     decidable, swapped, crossed, collapsed, onto_second = _pair_states(frames, size)
     # The model's collapse overrides its swap: a swap shows only where the pair is not collapsed.
+    view = DetectorNoiseModel.noiseless().roll_bins(frames.true_px)  # reads no parameter
     pair_share, pair_stay = _chains(decidable & ~collapsed, swapped, frames.track)
     collapse_share, collapse_stay = _chains(decidable, collapsed, frames.track)
+    pair_share, pair_view = _view_factors(decidable & ~collapsed, swapped, view, pair_share)
+    collapse_share, collapse_view = _view_factors(decidable, collapsed, view, collapse_share)
+    pair_stay, collapse_stay = _least_stay(pair_share, pair_stay), _least_stay(collapse_share, collapse_stay)
     detected = frames.detected_px.copy()
     k = frames.true_px
     for p, (a, b) in enumerate(LR_PAIRS):
@@ -423,8 +467,30 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
         gaussian_false = math.exp(-0.5 * OUTLIER_SIGMAS**2)
         seen = max(float(np.mean(1.0 - threshold**2)), 1e-12)
         outlier_probability = float(np.clip((flagged.sum() / found.sum() - gaussian_false) / seen, 0.0, 1.0))
+        # Per joint and view bin (step 3b) the same estimate, then p·c_j·m_b fitted to them.
+        found_bj = np.zeros((NUM_ROLL_BINS, NUM_JOINTS))
+        outliers_bj = np.zeros((NUM_ROLL_BINS, NUM_JOINTS))
+        ratio = np.where(found, OUTLIER_SIGMAS * sigma / size_tj / outlier_radius, 1.0)
+        seen_tj = np.where(found, 1.0 - np.minimum(ratio, 1.0) ** 2, 0.0)
+        for b in range(NUM_ROLL_BINS):
+            rows = found & (view == b)[:, None]
+            found_bj[b] = rows.sum(axis=0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                seen_b = np.where(rows, seen_tj, 0.0).sum(axis=0) / found_bj[b]
+                share_b = ((flagged & rows).sum(axis=0) / found_bj[b] - gaussian_false) / np.maximum(seen_b, 1e-12)
+            outliers_bj[b] = np.where(found_bj[b] > 0, np.clip(np.nan_to_num(share_b), 0.0, 1.0), 0.0) * found_bj[b]
+        joint_share, roll_factors = _multiplicative(outliers_bj, found_bj)
+        exposure = found_bj.sum(axis=0)
+        if joint_share.sum() > 0.0:
+            outlier_probability = float(np.clip((joint_share * exposure).sum() / exposure.sum(), 0.0, 1.0))
+            outlier_joint = joint_share / outlier_probability
+            outlier_joint = np.where(exposure > 0, outlier_joint, 1.0)
+        else:
+            outlier_joint = np.ones(NUM_JOINTS)
+        outlier_view, outlier_joint_factors = list(roll_factors), list(outlier_joint)
     else:
         outlier_radius, outlier_probability = defaults.outlier_radius_limbs, 0.0
+        outlier_view, outlier_joint_factors = [1.0] * NUM_ROLL_BINS, [1.0] * NUM_JOINTS
     # Step 4's persistence: of the joints flagged in a frame and found in the next, the share flagged again.
     consecutive = found[1:] & found[:-1] & (frames.track[1:] == frames.track[:-1])[:, None]
     stays = flagged[:-1] & consecutive
@@ -449,6 +515,9 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
         occluded_dropout_probability=occluded_dropout, pair_swap_probability=pair_share,
         pair_swap_persistence=pair_stay, pair_collapse_probability=collapse_share,
         pair_collapse_persistence=collapse_stay, bone_bias_limbs=tuple(float(b) for b in bias),
+        pair_swap_roll_factors=pair_view, pair_collapse_roll_factors=collapse_view,
+        outlier_roll_factors=tuple(float(v) for v in outlier_view),
+        outlier_joint_factors=tuple(float(v) for v in outlier_joint_factors),
     )  # fmt: skip
     counts = {
         "frames": n,

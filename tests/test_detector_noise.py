@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from diverfollow.perception.detector_noise import BIAS_REFERENCE, LR_PAIRS, DetectorNoiseModel
-from diverfollow.skeleton import FLIP_PERMUTATION, HEAD, HIP, SPINE
+from diverfollow.skeleton import FLIP_PERMUTATION, HEAD, HIP, SPINE, THORAX
 
 
 def _still_pose(frames: int) -> np.ndarray:
@@ -221,3 +221,68 @@ def test_persistent_outliers_are_chains_that_keep_their_offset_and_lean_inward(f
         DetectorNoiseModel(outlier_probability=0.8, outlier_persistence=0.1)
     with pytest.raises(ValueError, match=r"outlier_inward_limbs must be in \[-1, 1\]"):
         DetectorNoiseModel(outlier_inward_limbs=1.5)
+
+
+def _upright_pose(frames: int) -> np.ndarray:
+    """:func:`_still_pose` with the Thorax straight above the Hip on screen (view bin 0)."""
+    pose = _still_pose(frames)
+    pose[:, THORAX] = pose[:, HIP] + [0.0, -80.0]
+    return pose
+
+
+def _rolled(pose: np.ndarray, degrees: float) -> np.ndarray:
+    """``pose`` (T, 16, 2) turned in the image by ``degrees`` about its Hip (clockwise on screen, y down)."""
+    a = np.radians(degrees)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    return (pose - pose[:, HIP:HIP + 1]) @ R.T + pose[:, HIP:HIP + 1]
+
+
+@pytest.mark.parametrize("form", ["batch", "stream"])
+def test_view_factors_scale_the_pair_and_outlier_shares_by_the_bodys_roll_in_the_image(form: str) -> None:
+    """Step 3b: a diver turned 0, 45, 75 and 135° in the image is in view bins 0-3, and each bin's
+    collapses and outliers come at the base share times that bin's factor (an outlier's times its
+    joint's too), persistence unchanged."""
+    upright = _upright_pose(1)
+    angles, factors, outlier_factors = (0.0, 45.0, 75.0, 135.0), (0.25, 1.5, 2.0, 1.0), (0.5, 1.0, 2.0, 3.0)
+    pairs = dataclasses.replace(
+        DetectorNoiseModel.noiseless(), pair_collapse_probability=(0.0, 0.2, 0.3, 0.0, 0.0, 0.0),
+        pair_collapse_persistence=(0.0, 0.6, 0.6, 0.0, 0.0, 0.0), pair_collapse_roll_factors=factors,
+    )  # fmt: skip
+    joint_factors = np.ones(16)
+    joint_factors[HEAD], joint_factors[SPINE] = 2.0, 0.0  # the head twice as often, the spine never
+    outliers = dataclasses.replace(DetectorNoiseModel.noiseless(), outlier_probability=0.05, outlier_persistence=0.5,
+                                   outlier_radius_limbs=0.5, outlier_roll_factors=outlier_factors,
+                                   outlier_joint_factors=tuple(joint_factors))  # fmt: skip
+    stays, outlier_stays = [], []
+    for b, angle in enumerate(angles):
+        truth = _rolled(np.broadcast_to(upright, (5000, 16, 2)).copy(), angle)
+        np.testing.assert_array_equal(pairs.roll_bins(truth[:2]), [b, b])
+        out = _drawn(pairs, truth, np.random.default_rng(10 + b), form)
+        for p, share in ((1, 0.2), (2, 0.3)):
+            a_, b_ = LR_PAIRS[p]
+            collapsed = np.all(out[:, a_] == out[:, b_], axis=1)
+            assert collapsed.mean() == pytest.approx(min(share * factors[b], 1.0), abs=0.035), (angle, p)
+            stays.append(collapsed[1:][collapsed[:-1]])
+        moved = np.any(_drawn(outliers, truth, np.random.default_rng(20 + b), form) != truth, axis=-1)
+        np.testing.assert_allclose(moved.mean(axis=0), 0.05 * outlier_factors[b] * joint_factors, atol=0.03)
+        assert moved.mean() == pytest.approx(0.05 * outlier_factors[b], abs=0.01), angle
+        outlier_stays.append(moved[1:][moved[:-1]])
+    assert np.concatenate(stays).mean() == pytest.approx(0.6, abs=0.03)  # every bin's chains persist alike
+    assert np.concatenate(outlier_stays).mean() == pytest.approx(0.5, abs=0.03)
+    no_spine = _still_pose(1)
+    no_spine[0, THORAX] = np.nan
+    assert pairs.roll_bins(no_spine)[0] == 0
+    with pytest.raises(ValueError, match=r"outlier_roll_factors must be 4 values >= 0 \(one per view bin\)"):
+        DetectorNoiseModel(outlier_roll_factors=(1.0, 1.0))
+
+
+def test_unit_view_factors_draw_as_before() -> None:
+    """Factors of 1 (every model before step 3b) leave each draw as it was: the same Generator, the same output."""
+    truth = _rolled(_upright_pose(300), 75.0)
+    plain = dataclasses.replace(DetectorNoiseModel(), pair_collapse_probability=(0.0, 0.2, 0.3, 0.0, 0.1, 0.2),
+                                outlier_persistence=0.4)  # fmt: skip
+    expected = plain.apply(truth, np.random.default_rng(3))
+    scaled = dataclasses.replace(plain, pair_collapse_roll_factors=(1.0, 1.0, 2.0, 1.0))  # bin 2 (75°) scaled
+    assert not np.array_equal(scaled.apply(truth, np.random.default_rng(3)), expected, equal_nan=True)
+    unit = dataclasses.replace(plain, pair_collapse_roll_factors=(5.0, 1.0, 1.0, 1.0))  # bin 0 is not drawn here
+    np.testing.assert_array_equal(unit.apply(truth, np.random.default_rng(3)), expected)

@@ -35,17 +35,24 @@ TRUTH = DetectorNoiseModel(
     pair_swap_probability=(0.06, 0.3, 0.3, 0.05, 0.2, 0.25), pair_swap_persistence=(0.3, 0.75, 0.75, 0.3, 0.8, 0.7),
     pair_collapse_probability=(0.0, 0.2, 0.4, 0.0, 0.1, 0.3), pair_collapse_persistence=(0.0, 0.8, 0.85, 0.0, 0.6, 0.7),
     bone_bias_limbs=(-0.08, -0.06, 0.0, 0.0, -0.06, 0.0, 0.0, 0.0, 0.03, 0.0, -0.05, -0.05, -0.03, 0.0, -0.04, 0.02),
+    pair_swap_roll_factors=(0.4, 1.2, 1.6, 0.8), pair_collapse_roll_factors=(0.2, 1.4, 1.6, 0.8),
+    outlier_roll_factors=(0.5, 1.0, 1.5, 1.0),
 )  # fmt: skip
+#: Each track's roll in the image (deg), one per view bin in turn: the bins get equal shares of the frames.
+ROLLS = (0.0, 45.0, 75.0, 135.0)
 
 
 def _generated(model: DetectorNoiseModel, tracks: int = 24, frames: int = 250, seed: int = 0) -> DetectorErrorFrames:
-    """Tracks of a drifting diver 100-440 px tall (sizes L ≈ 20-90 px), each with its own occluded joints."""
+    """Tracks of a drifting diver 100-440 px tall (sizes L ≈ 20-90 px), each with its own occluded joints and
+    turned in the image by its :data:`ROLLS` angle about the body's middle."""
     rng = np.random.default_rng(seed)
     parts = []
     for track in range(tracks):
         height = rng.uniform(100.0, 440.0)
         drift = rng.normal(0.0, 0.5, (frames, 1, 2)).cumsum(axis=0)
-        true = TEMPLATE * height + np.array([320.0, 20.0]) + drift
+        a = np.radians(ROLLS[track % len(ROLLS)])
+        turn = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        true = (TEMPLATE - [0.0, 0.5]) @ turn.T * height + np.array([320.0, 20.0 + 0.5 * height]) + drift
         # Occlusion persists over a track, as it does on video (flags that flip every frame
         # would mix the occluded and visible spreads through the AR(1) jitter).
         occluded = np.broadcast_to(rng.random(16) < 0.15, (frames, 16)).copy()
@@ -70,8 +77,10 @@ def test_fit_recovers_the_model_that_made_the_data() -> None:
     np.testing.assert_allclose(model.sigma_px(frames.true_px[::250]), TRUTH.sigma_px(frames.true_px[::250]), rtol=0.06)
     assert model.ar_coefficient == pytest.approx(0.7, abs=0.03)
     assert model.swap_probability == 0.0  # the pairs carry the swaps
-    # 3 sigma; a swap shows only where its pair is not collapsed (the ankles: 60 % of the frames)
-    np.testing.assert_allclose(model.pair_swap_probability, TRUTH.pair_swap_probability, atol=0.05)
+    # A swap shows only where its pair is not collapsed (the ankles: 60 % of the frames, 36 % in view bin 2), and
+    # the fit finds the ankles' and wrists' swaps 0.02-0.05 short on turned divers (0.273 and 0.236 of 0.3 and 0.25
+    # with 96 tracks and no view factors; 0.253 and 0.224 with them): 3 sigma and that bias.
+    np.testing.assert_allclose(model.pair_swap_probability, TRUTH.pair_swap_probability, atol=0.065)
     np.testing.assert_allclose(model.pair_swap_persistence, TRUTH.pair_swap_persistence, atol=0.08)
     np.testing.assert_allclose(model.pair_collapse_probability, TRUTH.pair_collapse_probability, atol=0.04)
     # A chain never entered has no persistence to recover (persistent outliers that land on the other hip make a
@@ -87,6 +96,12 @@ def test_fit_recovers_the_model_that_made_the_data() -> None:
     assert model.occluded_sigma_factor == pytest.approx(2.0, rel=0.06)
     assert model.occluded_dropout_probability == pytest.approx(0.3, abs=0.03)
     np.testing.assert_allclose(model.bone_bias_limbs, TRUTH.bone_bias_limbs, atol=0.01)
+    np.testing.assert_array_equal(np.bincount(model.roll_bins(frames.true_px)), [1500] * 4)
+    np.testing.assert_allclose(model.pair_swap_roll_factors, TRUTH.pair_swap_roll_factors, atol=0.12)
+    np.testing.assert_allclose(model.pair_collapse_roll_factors, TRUTH.pair_collapse_roll_factors, atol=0.1)
+    np.testing.assert_allclose(model.outlier_roll_factors, TRUTH.outlier_roll_factors, atol=0.15)
+    np.testing.assert_allclose(model.outlier_joint_factors, 1.0, atol=0.6)  # 0.02 of 6000 frames: a few dozen runs
+
     assert fit.counts["frames"] == fit.counts["detected_frames"] == 6000
     # The check the card prints: the fitted model reproduces the measured errors.
     measured = error_statistics(frames)
@@ -94,6 +109,18 @@ def test_fit_recovers_the_model_that_made_the_data() -> None:
     assert simulated.median_px == pytest.approx(measured.median_px, rel=0.05)
     assert simulated.p90_px == pytest.approx(measured.p90_px, rel=0.05)
     assert simulated.missing_rate == pytest.approx(measured.missing_rate, abs=0.005)
+
+
+def test_fit_recovers_each_joints_outlier_share() -> None:
+    """Step 4's per-joint factors, with outliers common enough (0.08, short runs) to be counted per joint."""
+    joints = (0.5, 1.0, 1.0, 1.5, 1.0, 1.0, 1.5, 0.5, 0.5, 1.0, 1.0, 1.0, 1.5, 1.0, 1.0, 1.5)  # mean 1
+    truth = dataclasses.replace(DetectorNoiseModel(), outlier_probability=0.08, outlier_persistence=0.3,
+                                outlier_radius_limbs=1.5, outlier_roll_factors=(0.5, 1.0, 1.5, 1.0),
+                                outlier_joint_factors=joints)  # fmt: skip
+    model = fit_detector_noise(_generated(truth)).model
+    assert model.outlier_probability == pytest.approx(0.08, abs=0.01)
+    np.testing.assert_allclose(model.outlier_joint_factors, joints, atol=0.2)
+    np.testing.assert_allclose(model.outlier_roll_factors, truth.outlier_roll_factors, atol=0.12)
 
 
 def test_fit_without_noise_and_without_data() -> None:
@@ -197,3 +224,19 @@ def test_calibrate_command_on_a_tiny_budget(tmp_path: Path, capsys: pytest.Captu
     assert "detector-noise model:" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="--out must name a .json file"):
         calibrate_detector.main(["--out", str(tmp_path / "x.txt")])
+    # A refit from the records: the same model; the recording's options are checked, a damaged file refused.
+    again = tmp_path / "again.json"
+    refit = ["--scenario", "medium", "--episodes", "1", "--set", "episode.duration_s=3", "--out", str(again),
+             "--detector-weights", str(detector), "--localiser-weights", str(localiser), "--from-records", str(records),
+             "--quiet"]  # fmt: skip
+    assert calibrate_detector.main(refit) == 0
+    assert json.loads(again.read_text())["model"] == json.loads(out.read_text())["model"]
+    assert "frames read from the records `records.npz`" in again.with_suffix(".md").read_text()
+    with pytest.raises(SystemExit, match=r"recorded with other options \(episodes: records 1, options 2"):
+        calibrate_detector.main([*refit[:3], "2", *refit[4:]])
+    damaged = tmp_path / "damaged.npz"
+    damaged.write_bytes(records.read_bytes()[:500])
+    with pytest.raises(SystemExit, match="--from-records .*damaged.npz.*: not a readable .npz file"):
+        calibrate_detector.main([*refit[:-2], str(damaged), "--quiet"])
+    with pytest.raises(SystemExit, match="--from-records and --records exclude each other"):
+        calibrate_detector.main([*refit, "--records", str(tmp_path / "r.npz")])
