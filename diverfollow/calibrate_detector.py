@@ -17,7 +17,10 @@ missing flags, the apparent size, the range and the water; then fits every param
   band, occlusion and water, and the check — the fitted model's simulated errors on the
   same true joints against the measured ones (median and p90 px error, missing rate).
 
-``--records PATH.npz`` also keeps the per-frame records, to refit without re-rendering.
+``--records PATH.npz`` also keeps the per-frame records (with the recording options), and
+``--from-records PATH.npz`` refits from such records instead of running episodes: seconds
+instead of minutes, for a change of the model or the fit (the recording's scenario, episode,
+seed and ``--set`` options must be given again, and are checked against the records).
 """
 
 from __future__ import annotations
@@ -25,10 +28,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
+import json
 import math
 import shlex
 import sys
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,7 +47,7 @@ from diverfollow.cli import error_exit, option, parse_options
 from diverfollow.config import RANGE_BANDS_M, Scenario, make_scenario, parse_scenario_names, parse_set_args
 from diverfollow.envs.perception_modes import FullPerception
 from diverfollow.io import check_output_file, write_atomic
-from diverfollow.perception.detector_noise import DetectorNoiseModel
+from diverfollow.perception.detector_noise import ROLL_BIN_EDGES_DEG, DetectorNoiseModel
 from diverfollow.perception.detector_noise_fit import (
     DetectorErrorFrames,
     DetectorNoiseFit,
@@ -54,6 +59,7 @@ from diverfollow.perception.detector_noise_fit import (
 )
 from diverfollow.perception.full_pipeline import shipped_weights
 from diverfollow.perception.metrics import range_band
+from diverfollow.perception.pipeline import DEFAULT_LIFTER_WEIGHTS
 from diverfollow.policies.scripted import ScriptedFollower
 from diverfollow.rollout import run_episode
 from diverfollow.skeleton import JOINT_NAMES, NUM_JOINTS
@@ -77,6 +83,8 @@ class CalibrateDetectorOptions:
     threads: int = option(0, "CPU threads for the networks; 0: the libraries' settings")
     check_seed: int = option(0, "seed of the fitted model's simulation in the card's check")
     records: str = option("", "also write the per-frame records to this .npz")
+    from_records: str = option("", "fit to the records of an earlier run (.npz written by --records) instead of "
+                                   "running episodes; give that run's --scenario, --episodes, --seed and --set")
     quiet: bool = option(False, "no progress bar")
 
     def __post_init__(self) -> None:
@@ -88,6 +96,10 @@ class CalibrateDetectorOptions:
             raise ValueError(f"--out must name a .json file, got {self.out!r}")
         if self.records and not self.records.endswith(".npz"):
             raise ValueError(f"--records must name an .npz file, got {self.records!r}")
+        if self.from_records and not self.from_records.endswith(".npz"):
+            raise ValueError(f"--from-records must name an .npz file, got {self.from_records!r}")
+        if self.from_records and self.records:
+            raise ValueError("--from-records and --records exclude each other (the records are already written)")
         if self.detector_weights and self.detector_onnx:
             raise ValueError(
                 "--detector-weights and --detector-onnx exclude each other (the ONNX model is the detector)"
@@ -176,6 +188,21 @@ def _stats_row(label: str, stats: ErrorStatistics) -> str:
     )
 
 
+_PAIRS = "hips, knees, ankles, shoulders, elbows, wrists"
+_EDGES = (0.0, *ROLL_BIN_EDGES_DEG, 180.0)
+#: How the card names the view bins of the roll factors.
+_VIEW_BINS = "view bins: the diver's roll in the image " + ", ".join(
+    f"{low:g}–{high:g}°" for low, high in zip(_EDGES[:-1], _EDGES[1:], strict=True))
+
+
+def _provenance(options: CalibrateDetectorOptions, recorded: str, wall_s: float) -> str:
+    if not options.from_records:
+        return f"wall time {wall_s / 60:.1f} min"
+    digest = hashlib.sha256(Path(options.from_records).read_bytes()).hexdigest()[:12]
+    return (f"frames read from the records `{Path(options.from_records).name}` (sha256 {digest}…; recorded by "
+            f"{recorded}), not from new episodes; the fit took {wall_s:.1f} s")  # fmt: skip
+
+
 def _groups(frames: DetectorErrorFrames) -> list[tuple[str, np.ndarray, str]]:
     """(label, frame rows, joints) of the card's measured-statistics table."""
     bands = range_band(frames.range_m)
@@ -183,6 +210,9 @@ def _groups(frames: DetectorErrorFrames) -> list[tuple[str, np.ndarray, str]]:
     for band, (low, high) in RANGE_BANDS_M.items():
         groups.append((f"range {band} ({low:.2f}–{high:.2f} m)", bands == band, "all"))
     groups.append(("range outside the bands", bands == "", "all"))
+    view = DetectorNoiseModel.noiseless().roll_bins(frames.true_px)
+    for b, (low, high) in enumerate(zip(_EDGES[:-1], _EDGES[1:], strict=True)):
+        groups.append((f"roll in the image {low:g}–{high:g}°", view == b, "all"))
     everything = np.ones(len(frames), dtype=bool)
     groups += [("visible joints", everything, "visible"), ("occluded joints", everything, "occluded")]
     groups += [(f"water {label}", frames.water == label, "all") for label in sorted(set(frames.water.tolist()))]
@@ -198,17 +228,21 @@ def card(
     simulated: DetectorErrorFrames,
     weights: dict[str, str],
     wall_s: float,
+    recorded: str = "",
 ) -> str:
-    """The model card (Markdown) of a fit: what it was fitted to, the values, the statistics and the check."""
+    """The model card (Markdown) of a fit: what it was fitted to, the values, the statistics and the check.
+
+    ``recorded``: with ``--from-records``, how the records were made (their command, or a note).
+    """
     model, defaults = fit.model, DetectorNoiseModel()
     parameters = []
     for f in dataclasses.fields(DetectorNoiseModel):
-        if f.name not in ("joint_sigma_factors", "bone_bias_limbs"):  # per joint: the joints' table
+        if f.name not in ("joint_sigma_factors", "bone_bias_limbs", "outlier_joint_factors"):  # the joints' table
             fitted, default = getattr(model, f.name), getattr(defaults, f.name)
-            if isinstance(fitted, tuple):  # the left/right pairs': hips, knees, ankles, shoulders, elbows, wrists
+            if isinstance(fitted, tuple):  # the left/right pairs' or the view bins'
+                what = _VIEW_BINS if f.name.endswith("_roll_factors") else _PAIRS
                 fitted, default = (", ".join(f"{v:.3g}" for v in value) for value in (fitted, default))
-                parameters.append(f"| `{f.name}` (hips, knees, ankles, shoulders, elbows, wrists) | {fitted} | "
-                                  f"{default} |")  # fmt: skip
+                parameters.append(f"| `{f.name}` ({what}) | {fitted} | {default} |")
             else:
                 parameters.append(f"| `{f.name}` | {fitted:.4g} | {default:.4g} |")
     bias = joint_bias(frames)
@@ -216,6 +250,7 @@ def card(
     joints = [
         f"| {JOINT_NAMES[j]} | {int(found[:, j].sum())} | {model.joint_sigma_factors[j]:.3f} | "
         f"{defaults.joint_sigma_factors[j]:.2f} | {_figure(100 * model.bone_bias_limbs[j], 1, '+')} | "
+        f"{model.outlier_joint_factors[j]:.2f} | "
         f"{_figure(100 * bias[j, 0], 1, '+')} | {_figure(100 * bias[j, 1], 1, '+')} |"
         for j in range(NUM_JOINTS)
     ]
@@ -256,7 +291,7 @@ hand. The model is described in `diverfollow.perception.detector_noise`, the fit
   visible and {counts["occluded_detections"]} occluded joints found; {counts["decidable_pairs"]} frame-and-pair
   cases where a left/right swap is decidable, {counts["swapped_pairs"]} of them swapped;
   {counts["outliers"]} gross outliers; {counts["ar_pairs"]} lag-1 pairs
-* wall time {wall_s / 60:.1f} min
+* {_provenance(options, recorded, wall_s)}
 
 ```
 {command}
@@ -270,12 +305,13 @@ hand. The model is described in `diverfollow.perception.detector_noise`, the fit
 | --- | --- | --- |
 {nl.join(parameters)}
 
-| joint | visible detections | c_j (fitted) | c_j (default) | bone bias b_j (% of L) | mean offset x (% of L) \
-| mean offset y (% of L) |
-| --- | --- | --- | --- | --- | --- | --- |
+| joint | visible detections | c_j (fitted) | c_j (default) | bone bias b_j (% of L) | outlier factor \
+| mean offset x (% of L) | mean offset y (% of L) |
+| --- | --- | --- | --- | --- | --- | --- | --- |
 {nl.join(joints)}
 
-A joint without visible detections keeps the mean factor. The bone bias (the model's step 0) is
+A joint without visible detections keeps the mean factor. The outlier factor multiplies
+`outlier_probability` for that joint (step 4). The bone bias (the model's step 0) is
 the detector's mean displacement of the joint along its bone, from its reference joint (parent;
 the Spine for the Hip) to it, negative towards the reference. The mean offsets are the
 detector's constant displacement of a joint from its label in image axes (visible joints
@@ -304,11 +340,57 @@ frames where the detector ran.
 """
 
 
-def _save_records(path: Path, frames: DetectorErrorFrames) -> None:
+#: The options that say how records were made: written with them, checked against ``--from-records``'s.
+_RECORDING_OPTIONS = ("scenario", "episodes", "seed", "set")
+
+
+def _recording(options: CalibrateDetectorOptions) -> dict[str, Any]:
+    return {"scenarios": options.scenarios, "episodes": options.episodes, "seed": options.seed,
+            "set": list(options.set)}  # fmt: skip
+
+
+def _save_records(path: Path, frames: DetectorErrorFrames, options: CalibrateDetectorOptions, command: str) -> None:
     buffer = io.BytesIO()
     arrays = {f.name: getattr(frames, f.name) for f in dataclasses.fields(frames)}
-    np.savez_compressed(buffer, **arrays)
+    recording = json.dumps({"command": command, **_recording(options)})
+    np.savez_compressed(buffer, **arrays, recording=np.array(recording))
     write_atomic(path, buffer.getvalue())
+
+
+def load_records(path: str | Path, options: CalibrateDetectorOptions) -> tuple[DetectorErrorFrames, str]:
+    """The frames of records written by ``--records``, and how they were recorded (the command, or a note).
+
+    Raises:
+        ValueError: not a readable records file (naming it and what is wrong), or records whose
+            recording options differ from ``options``'s (naming each).
+    """
+    where = str(path)
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = {name: archive[name] for name in archive.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise ValueError(f"--from-records {where!r}: not a readable .npz file ({exc})") from None
+    names = [f.name for f in dataclasses.fields(DetectorErrorFrames)]
+    missing = [name for name in names if name not in arrays]
+    if missing:
+        raise ValueError(f"--from-records {where!r}: not detector records, {missing} missing (expected {names})")
+    try:
+        values: dict[str, Any] = {name: arrays[name] for name in names}
+        values["image_size"] = tuple(int(v) for v in values["image_size"])
+        values["water"] = values["water"].astype(str)
+        frames = DetectorErrorFrames(**values)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"--from-records {where!r}: {exc}") from None
+    if "recording" not in arrays:
+        return frames, ("a command the records do not store (written before they kept it; this command without "
+                        "--from-records runs the same episodes)")
+    recording = json.loads(str(arrays["recording"]))
+    differ = [f"{key}: records {recording.get(key)!r}, options {value!r}" for key, value in _recording(options).items()
+              if recording.get(key) != value]  # fmt: skip
+    if differ:
+        raise ValueError(f"--from-records {where!r} were recorded with other options ({'; '.join(differ)}): give "
+                         f"those of the recording ({', '.join('--' + o for o in _RECORDING_OPTIONS)})")  # fmt: skip
+    return frames, f"`{recording.get('command', '?')}`"
 
 
 def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseFit:
@@ -327,6 +409,35 @@ def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseF
         "detector": Path(options.detector_onnx or options.detector_weights or shipped_weights("detector")),
         "localiser": Path(options.localiser_weights or shipped_weights("localiser")),
     }
+    started = time.perf_counter()
+    recorded = ""
+    if options.from_records:
+        frames, recorded = load_records(options.from_records, options)
+        paths["lifter"] = Path(options.lifter_weights) if options.lifter_weights else DEFAULT_LIFTER_WEIGHTS
+    else:
+        frames = _record(options, scenarios, paths)
+    fit = fit_detector_noise(frames)
+    wall = time.perf_counter() - started
+    simulated = simulate_detections(fit.model, frames, np.random.default_rng(options.check_seed))
+    weights = {kind: _weights_line(path) for kind, path in paths.items()}
+    source = {
+        "command": command, "detector_weights": paths["detector"].name,
+        "localiser_weights": paths["localiser"].name, "lifter_weights": paths["lifter"].name,
+        "scenarios": options.scenarios, "episodes_per_scenario": options.episodes, "seed": options.seed,
+        "set": list(options.set), "counts": fit.counts, "proportional": fit.proportional, "wall_time_s": wall,
+        **({"records": Path(options.from_records).name, "recorded_by": recorded} if options.from_records else {}),
+    }  # fmt: skip
+    fit.model.save(out, source)
+    text = card(options, command, fit, frames, simulated, weights, wall, recorded)
+    write_atomic(out.with_suffix(".md"), text.encode())
+    if options.records:
+        _save_records(Path(options.records), frames, options, command)
+    return fit
+
+
+def _record(options: CalibrateDetectorOptions, scenarios: dict[str, Scenario], paths: dict[str, Path]
+            ) -> DetectorErrorFrames:  # fmt: skip
+    """Run the ``full``-mode episodes and return their frames; ``paths`` gains the lifter's weights."""
     perception = FullPerception(
         detector_weights=None if options.detector_onnx else paths["detector"], localiser_weights=paths["localiser"],
         detector_backend="onnx" if options.detector_onnx else "torch", detector_onnx=options.detector_onnx or None,
@@ -334,7 +445,6 @@ def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseF
     )  # fmt: skip
     paths["lifter"] = perception.lifter_weights
     recorder = FrameRecorder()
-    started = time.perf_counter()
     for name, scenario in scenarios.items():
         env = gym.make("diverfollow/Follow-v0", perception=perception, scenario=scenario,
                        max_episode_steps=scenario.max_episode_steps)  # fmt: skip
@@ -345,23 +455,7 @@ def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseF
                 run_episode(env, policy, options.seed + index, recorder)
         finally:
             env.close()
-    frames = recorder.frames()
-    fit = fit_detector_noise(frames)
-    wall = time.perf_counter() - started
-    simulated = simulate_detections(fit.model, frames, np.random.default_rng(options.check_seed))
-    weights = {kind: _weights_line(path) for kind, path in paths.items()}
-    source = {
-        "command": command, "detector_weights": paths["detector"].name,
-        "localiser_weights": paths["localiser"].name, "lifter_weights": paths["lifter"].name,
-        "scenarios": options.scenarios, "episodes_per_scenario": options.episodes, "seed": options.seed,
-        "set": list(options.set), "counts": fit.counts, "proportional": fit.proportional, "wall_time_s": wall,
-    }  # fmt: skip
-    fit.model.save(out, source)
-    text = card(options, command, fit, frames, simulated, weights, wall)
-    write_atomic(out.with_suffix(".md"), text.encode())
-    if options.records:
-        _save_records(Path(options.records), frames)
-    return fit
+    return recorder.frames()
 
 
 def main(argv: list[str] | None = None) -> int:
