@@ -4,7 +4,7 @@ Each arm trains a lifter with :func:`~diverfollow.perception.train_lifter.train`
 data, seed, size and epoch budget for every arm; by default on terrestrial motions only, as
 the paper trains on Human3.6M), then scores it closed-loop on divers with
 :func:`diverfollow.eval.evaluate` — scripted follower, ``synthetic`` perception with the
-paper's pose solver (no shape refinement), the ``close``, ``medium`` and ``long`` scenarios
+paper's stack (no bias correction of the 2D, no shape refinement), the ``close``, ``medium`` and ``long`` scenarios
 — and the pose errors of the camera frames with an estimate are tabulated beside the paper's:
 
 * ``--table 7`` (2D input and lifter): ``refined2d_videopose5ch`` (VideoPose5CH, PnP on
@@ -50,8 +50,9 @@ ARMS: dict[int, dict[str, tuple[str, str, str]]] = {
     },
 }
 PAPER = {7: TABLE7_ABLATION_OVERALL, 9: TABLE9_AUGMENTATION_OVERALL}
-#: every arm is scored with the paper's pose solver (no shape refinement), so the lifter alone differs
-PAPER_STACK = "perception.shape_refinement=none"
+#: every arm is scored with the paper's stack (no bias correction of the 2D, no shape refinement), so that the
+#: lifter alone differs
+PAPER_STACK = ("perception.shape_refinement=none", "perception.bone_bias_correction=none")
 
 
 @dataclass
@@ -105,7 +106,7 @@ def run_arm(options: AblationOptions, name: str, command: str) -> dict[str, Any]
     eval_options = EvalOptions(
         perception="synthetic", scenario="close,medium,long", episodes=options.episodes, seed=options.seed,
         out=str(arm_dir / "eval"), lifter_weights=str(trained.weights_path), pnp_2d=points_2d, quiet=options.quiet,
-        set=[PAPER_STACK, *([f"episode.duration_s={options.episode_s:g}"] if options.episode_s > 0 else [])],
+        set=[*PAPER_STACK, *([f"episode.duration_s={options.episode_s:g}"] if options.episode_s > 0 else [])],
     )  # fmt: skip
     report = evaluate(eval_options, f"{command}  # eval of arm {name}")
     summary = report["summary"]
@@ -139,7 +140,7 @@ def _readme(options: AblationOptions, command: str, rows: list[dict[str, Any]], 
         f"at most {options.epochs} epochs of {options.samples_per_epoch} windows or {options.minutes_per_arm:g} min "
         f"of training, whichever ends first, on {options.train_sequences} training motions × {options.frames} "
         f"frames ({options.terrestrial_fraction:.0%} terrestrial), seed {options.seed}; scored closed-loop with the "
-        f"scripted follower and `synthetic` perception with the paper's pose solver (`{PAPER_STACK}`) on close, "
+        f"scripted follower and `synthetic` perception with the paper's stack (`{' '.join(PAPER_STACK)}`) on close, "
         f"medium and long, {options.episodes} episodes each. The paper's arms are 1024-channel models trained to "
         "convergence, so compare the ordering, not the values.",
         "",

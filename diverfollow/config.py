@@ -135,6 +135,9 @@ SCALE_CORRECTIONS: tuple[str, ...] = ("limbs", "none")
 #: Whether the placed lifted shape is fitted to the diver's bone lengths and the detected 2D
 #: before a second PnP (beyond the paper: :mod:`diverfollow.perception.shape_refinement`).
 SHAPE_REFINEMENTS: tuple[str, ...] = ("none", "bones")
+#: Whether the detections are moved back by the detector's bias along the bones before the stack (beyond the
+#: paper): ``model``, the bias of the detector-noise model that stands for the detector, or ``none``.
+BONE_BIAS_CORRECTIONS: tuple[str, ...] = ("model", "none")
 #: Which detector-noise model the ``synthetic`` mode draws from: the one fitted to the shipped
 #: detector's measured errors (``perception/weights/detector_noise.json``, written by
 #: ``python -m diverfollow.calibrate_detector``) or the parametric ``perception.detector_*`` keys.
@@ -183,6 +186,12 @@ class PerceptionConfig:
         "bones", "fit the placed lifted shape to the diver's bone lengths and the detected 2D, then PnP again: "
         "bones (beyond the paper; the default since it measured better closed loop), or none (the paper's stack)",
         choices=SHAPE_REFINEMENTS,
+    )
+    bone_bias_correction: str = _field(
+        "model", "move the detections back by the detector's calibrated bias along the bones before the stack: "
+        "model (synthetic: its detector-noise model's; full: the shipped calibration, for the shipped detector "
+        "only) or none (the paper's stack takes the detections as they are)",
+        choices=BONE_BIAS_CORRECTIONS,
     )
     crop_orientation: str = _field(
         "roll", "full mode: the detector's crop turns with the diver's roll (roll) or stays upright (upright)",

@@ -11,16 +11,19 @@ the truth:
 * ``true_2d`` — no detector noise: zero jitter, bias, swaps, outliers and dropouts (joints out of
   the image, and occluded joints the scenario's detector-noise model drops, stay missing);
 * ``no_filter`` — the paper stack's per-frame PnP solution scored instead of the Kalman output;
-* ``refined`` — not a stage made perfect but one added beyond the paper: the shape fitted to
-  the diver's bone lengths and the detected 2D before a second PnP
-  (``perception.shape_refinement=bones``, :mod:`~diverfollow.perception.shape_refinement`).
+* ``refined`` — not a stage made perfect but the stack beyond the paper as shipped: the
+  detections moved back by the detector's bias along the bones
+  (``perception.bone_bias_correction=model``), and the shape fitted to the diver's bone
+  lengths and the detected 2D before a second PnP (``perception.shape_refinement=bones``,
+  :mod:`~diverfollow.perception.shape_refinement`).
 
-Every variant runs with the shape refinement as named here (``refined`` on, the others off),
-whatever the scenario's ``perception.shape_refinement`` says.
+Every variant runs with the shape refinement and the bias correction as named here
+(``refined`` on, the others off), whatever the scenario's ``perception.*`` keys say.
 
 The variants are scored open-loop on one recorded trajectory: the scripted follower acts on
 the ``paper`` variant's estimate (so ``paper`` is exactly ``python -m diverfollow.eval
---perception synthetic --set perception.shape_refinement=none`` on the same seeds), and
+--perception synthetic --set perception.shape_refinement=none --set perception.bone_bias_correction=none``
+on the same seeds), and
 every other variant's pipeline runs beside it on the same world state at every camera frame,
 with the same detector-noise draws (a copy of the paper's noise generator; ``true_2d`` has
 its own, noise-free model). In closed loop each variant would drive the vehicle elsewhere
@@ -152,7 +155,8 @@ class BudgetPerception:
         self.variants = variants
         self.stacks: dict[str, SyntheticPerception] = {
             name: SyntheticPerception(weights=lifter_weights, shape_3d=PIPELINE_VARIANTS[name],
-                                      shape_refinement="bones" if name == "refined" else "none")  # fmt: skip
+                                      shape_refinement="bones" if name == "refined" else "none",
+                                      bone_bias_correction="model" if name == "refined" else "none")  # fmt: skip
             for name in variants
             if name in PIPELINE_VARIANTS
         }

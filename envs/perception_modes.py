@@ -26,8 +26,9 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
-from diverfollow.config import SHAPE_REFINEMENTS, Scenario
+from diverfollow.config import BONE_BIAS_CORRECTIONS, SHAPE_REFINEMENTS, Scenario
 from diverfollow.geometry import FloatArray, world_to_frame
+from diverfollow.skeleton import NUM_JOINTS
 from diverfollow.world.world import World
 
 if TYPE_CHECKING:  # the learned stack (torch) loads only when a mode that needs it is built
@@ -163,6 +164,14 @@ def scenario_detector_noise(scenario: Scenario) -> DetectorNoiseModel:
     )  # fmt: skip
 
 
+def _bone_bias(scenario: Scenario, model: DetectorNoiseModel | None, correction: str | None = None) -> FloatArray:
+    """The bias along the bones the pipeline takes out of the detections (``correction``, None: the scenario's
+    ``perception.bone_bias_correction``): ``model``'s (None: no model stands for the detector), or zeros."""
+    if (correction or scenario.perception.bone_bias_correction) == "none" or model is None:
+        return np.zeros(NUM_JOINTS)
+    return np.asarray(model.bone_bias_limbs, dtype=np.float64)
+
+
 def _episode_pipeline(
     world: World, current: PerceptionPipeline | None, weights: Any, filter_config: FilterConfig | None,
     shape_refinement: str | None = None, **options: Any,
@@ -251,6 +260,8 @@ class SyntheticPerception:
             scale correction, :func:`~diverfollow.perception.pose_solver.with_bone_lengths`).
         shape_refinement: "none" or "bones" (:mod:`~diverfollow.perception.shape_refinement`);
             default: the scenario's ``perception.shape_refinement``.
+        bone_bias_correction: "model" (the noise model's bias along the bones taken out of
+            the detections) or "none"; default: the scenario's ``perception.bone_bias_correction``.
 
     After each :meth:`update`, :attr:`last_step` is the pipeline's step (its per-frame PnP
     ``solution`` as well as the ``filtered`` pose) and :attr:`last_detection` the noisy 2D
@@ -268,8 +279,14 @@ class SyntheticPerception:
         points_2d: str = "refined",
         shape_3d: str = "lifter",
         shape_refinement: str | None = None,
+        bone_bias_correction: str | None = None,
     ) -> None:
         from diverfollow.perception.pipeline import DEFAULT_LIFTER_WEIGHTS, SHAPES_3D
+
+        if bone_bias_correction is not None and bone_bias_correction not in BONE_BIAS_CORRECTIONS:
+            raise ValueError(f"bone_bias_correction must be one of {BONE_BIAS_CORRECTIONS} or None, got "
+                             f"{bone_bias_correction!r}")  # fmt: skip
+        self.bone_bias_correction = bone_bias_correction
 
         if shape_3d not in SHAPES_3D:
             raise ValueError(f"shape_3d must be one of {SHAPES_3D}, got {shape_3d!r}")
@@ -297,8 +314,9 @@ class SyntheticPerception:
         self.pipeline, filter_config = _episode_pipeline(
             world, self.pipeline, self.weights, self.filter_config, self.shape_refinement, points_2d=self.points_2d
         )
-        self.pipeline.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths())
         detector = self.detector_noise or scenario_detector_noise(world.scenario)
+        self.pipeline.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths(),
+                            _bone_bias(world.scenario, detector, self.bone_bias_correction))  # fmt: skip
         self._noise = detector.stream(rng)
         self._hold.reset(world.time)
         self.last_step, self.last_detection = None, None
@@ -460,6 +478,7 @@ class FullPerception:
         else:
             self.localiser = make_localiser(localiser_weights, num_threads)
         self.detector_backend = detector_backend
+        self.calibration = self._shipped_calibration(detector, detector_weights, detector_onnx)
         self.lifter_weights = Path(lifter_weights) if lifter_weights is not None else DEFAULT_LIFTER_WEIGHTS
         self.filter_config = filter_config
         self.stage_timings = stage_timings
@@ -481,10 +500,28 @@ class FullPerception:
         if self.full is None or self.full.pipeline is not pipeline:
             self.full = FullPipeline(self.detector, self.localiser, pipeline)
         orientation = CropOrientationConfig.named(world.scenario.perception.crop_orientation)
-        self.full.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths(), orientation)
+        self.full.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths(), orientation,
+                        _bone_bias(world.scenario, self.calibration))  # fmt: skip
         self._hold.reset(world.time)
         self.last_step = None
         self.frame_info = {}
+
+    @staticmethod
+    def _shipped_calibration(
+        detector: KeypointDetector | None, weights: str | Path | None, onnx: str | Path | None
+    ) -> DetectorNoiseModel | None:
+        """The shipped detector's calibrated noise model when the detector is the shipped one, else None."""
+        from diverfollow.perception.detector_noise import calibrated_detector_noise
+        from diverfollow.perception.full_pipeline import shipped_weights
+
+        if detector is not None or onnx is not None:
+            return None
+        if weights is not None and Path(weights).resolve() != shipped_weights("detector").resolve():
+            return None
+        try:
+            return calibrated_detector_noise()
+        except FileNotFoundError:  # no calibration shipped: nothing to correct by
+            return None
 
     def update(self, world: World, frame: np.ndarray | None) -> DiverEstimate:
         if self.full is None:

@@ -38,7 +38,7 @@ from diverfollow.skeleton import FLIP_PERMUTATION, HIP, LIMBS, NUM_JOINTS, PAREN
 __all__ = [
     "BIAS_REFERENCE", "CALIBRATED_DETECTOR_NOISE", "DETECTOR_NOISE_FORMAT", "LR_PAIRS", "NUM_ROLL_BINS",
     "ROLL_BIN_EDGES_DEG",
-    "DetectorNoiseModel", "DetectorNoiseStream", "calibrated_detector_noise",
+    "DetectorNoiseModel", "DetectorNoiseStream", "calibrated_detector_noise", "remove_bone_bias",
 ]  # fmt: skip
 
 DETECTOR_NOISE_FORMAT = "diverfollow.detector_noise_model/4"
@@ -541,6 +541,27 @@ def calibrated_detector_noise(path: Path = CALIBRATED_DETECTOR_NOISE) -> Detecto
             "or set perception.detector_noise=keys for the parametric perception.detector_* keys"
         )
     return DetectorNoiseModel.load(path)
+
+
+def remove_bone_bias(keypoints_px: ArrayLike, bone_bias_limbs: ArrayLike) -> FloatArray:
+    """(T, 16, 2) detections with a detector's bias along the bones (step 0) taken out (px).
+
+    The inverse of :meth:`DetectorNoiseModel.biased_px` read off the detections themselves:
+    joint j moves −b_j·L̂_t along the image direction from its :data:`BIAS_REFERENCE` joint to
+    it, L̂_t and the directions from the detected joints (NaN joints stay NaN; one whose
+    reference was not found stays where it is). With the bias measured for a detector (its
+    calibration, ``python -m diverfollow.calibrate_detector``) this undoes what it does
+    consistently: draw the bones short, which makes the diver look smaller and puts PnP too far.
+    """
+    bias = np.asarray(bone_bias_limbs, dtype=np.float64)
+    if bias.shape != (NUM_JOINTS,) or not np.all(np.isfinite(bias)):
+        raise ValueError(f"bone_bias_limbs must be {NUM_JOINTS} finite values (shares of the limb size), got "
+                         f"shape {bias.shape}")  # fmt: skip
+    k = check_joint_array("keypoints_px", keypoints_px, 2)
+    geometry = DetectorNoiseModel.noiseless()  # its geometry helpers read no parameter
+    unit, _ = geometry.bone_directions(k)
+    size = geometry.apparent_size_px(k)
+    return k - bias[None, :, None] * size[:, None, None] * unit
 
 
 def _chain_step(share: ArrayLike, stay: ArrayLike, previous: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:

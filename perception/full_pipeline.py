@@ -263,15 +263,16 @@ class FullPipeline:
     def reset(
         self, limb_lengths_m: ArrayLike | None = None, filter_config: FilterConfig | None = None,
         bone_lengths_m: ArrayLike | None = None, orientation_config: CropOrientationConfig | None = None,
+        bone_bias_limbs: ArrayLike | None = None,
     ) -> None:  # fmt: skip
         """Start a new track: the tracker forgets its box and angle, the pipeline its history (optionally new diver,
-        filter, crop orientation settings)."""
+        filter, crop orientation settings, the detector's bone bias: :meth:`PerceptionPipeline.reset`)."""
         self.tracker.reset()
         self._last_box = None
         if orientation_config is not None:
             self.orientation.config = orientation_config
         self.orientation.reset()
-        self.pipeline.reset(limb_lengths_m, filter_config, bone_lengths_m)
+        self.pipeline.reset(limb_lengths_m, filter_config, bone_lengths_m, bone_bias_limbs)
 
     def _moved_elsewhere(self, box: FloatArray) -> bool:
         """Whether a localiser's ``box`` shares no pixel with the previous frame's crop (none: not elsewhere)."""

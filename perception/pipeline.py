@@ -2,6 +2,10 @@
 
 Per camera frame (paper steps 2–5, then the smoother):
 
+0. with ``bone_bias_limbs`` (a detector's calibrated bias along the bones, beyond the
+   paper) the detections are moved back by it
+   (:func:`~diverfollow.perception.detector_noise.remove_bone_bias`), so that every later
+   step sees joints the detector does not draw consistently inside the body;
 1. the 2D joints (pixels) are normalised through the camera's K, missing joints are
    filled with their last seen position carried along by the found joints' mean image
    motion since (a joint missed while the vehicle turns moves with the body, not left
@@ -41,6 +45,7 @@ from numpy.typing import ArrayLike
 from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised, project_to_pixels
 from diverfollow.config import SCALE_CORRECTIONS, SHAPE_REFINEMENTS
 from diverfollow.geometry import FloatArray, frame_to_world, world_to_frame
+from diverfollow.perception.detector_noise import remove_bone_bias
 from diverfollow.perception.kalman import (
     DiverPoseFilter,
     FilterConfig,
@@ -119,7 +124,12 @@ class PerceptionPipeline:
         scale_range: tuple[float, float] | None = None,
         shape_refinement: str = "none",
         bone_lengths_m: ArrayLike | None = None,
+        bone_bias_limbs: ArrayLike | None = None,
     ) -> None:
+        self.bone_bias_limbs: FloatArray | None = None
+        if bone_bias_limbs is not None:
+            remove_bone_bias(np.zeros((1, NUM_JOINTS, 2)), bone_bias_limbs)  # checks it
+            self.bone_bias_limbs = np.asarray(bone_bias_limbs, dtype=np.float64).copy()
         if shape_refinement not in SHAPE_REFINEMENTS:
             raise ValueError(f"shape_refinement must be one of {SHAPE_REFINEMENTS}, got {shape_refinement!r}")
         self.shape_refinement = shape_refinement
@@ -181,9 +191,13 @@ class PerceptionPipeline:
 
     def reset(
         self, limb_lengths_m: ArrayLike | None = None, filter_config: FilterConfig | None = None,
-        bone_lengths_m: ArrayLike | None = None,
+        bone_lengths_m: ArrayLike | None = None, bone_bias_limbs: ArrayLike | None = None,
     ) -> None:  # fmt: skip
-        """Start a new track (optionally for a diver with other limb or bone lengths, or other filter parameters)."""
+        """Start a new track (optionally for a diver with other limb or bone lengths, other filter parameters,
+        or a detector with another bone bias: zeros for none)."""
+        if bone_bias_limbs is not None:
+            remove_bone_bias(np.zeros((1, NUM_JOINTS, 2)), bone_bias_limbs)  # checks it
+            self.bone_bias_limbs = np.asarray(bone_bias_limbs, dtype=np.float64).copy()
         if limb_lengths_m is not None:
             self.limb_lengths_m = _limb_lengths(limb_lengths_m)
         if bone_lengths_m is not None:
@@ -233,6 +247,8 @@ class PerceptionPipeline:
             raise ValueError("true_joints_3d and true_bones_3d exclude each other (pass at most one)")
         started = time.perf_counter()
         detected = self._detected(keypoints_px)
+        if detected is not None and self.bone_bias_limbs is not None and np.any(self.bone_bias_limbs):
+            detected = remove_bone_bias(detected[None], self.bone_bias_limbs)[0]
         if detected is not None and self._frames_without_detection >= RESTART_AFTER_FRAMES:
             self._new_track()
         self._frames_without_detection = 0 if detected is not None else self._frames_without_detection + 1

@@ -55,7 +55,8 @@ def test_true_3d_beats_the_lifted_shape_on_the_same_frames(budget: tuple[Path, d
 def test_paper_variant_is_the_eval_of_the_same_seeds(budget: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
     """The follower acts on the paper variant: its own frames score exactly as eval's synthetic paper-stack run."""
     options = EvalOptions(perception="synthetic", scenario="close", episodes=1, seed=3, out=str(tmp_path),
-                          set=["episode.duration_s=2", "perception.shape_refinement=none"], quiet=True)  # fmt: skip
+                          set=["episode.duration_s=2", "perception.shape_refinement=none",
+                               "perception.bone_bias_correction=none"], quiet=True)  # fmt: skip
     perception = evaluate(options, "test")["summary"]["perception"]
     paper = budget[1]["own_frames"]["paper"]
     assert paper["measured_frames"] == perception["measured_frames"]

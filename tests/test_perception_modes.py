@@ -179,3 +179,26 @@ def test_synthetic_draws_from_the_calibrated_detector_noise_unless_the_keys_are_
                                          r"which perception.detector_noise='calibrated' does not use; set "
                                          r"perception.detector_noise=keys as well"):  # fmt: skip
         make_scenario("medium", {"perception.detector_jitter_px": 2.5})
+
+
+def test_the_pipeline_takes_out_the_bias_of_the_model_that_stands_for_the_detector(tmp_path):
+    """synthetic: its own noise model's bone bias (none for the keys model, none when switched off); full: the
+    shipped calibration for the shipped detector only."""
+    from test_full_mode import _tiny_weights
+
+    from diverfollow.envs.perception_modes import FullPerception
+
+    shipped = DetectorNoiseModel.load(CALIBRATED_DETECTOR_NOISE)
+    env = make("synthetic")
+    env.reset(seed=0)
+    np.testing.assert_array_equal(env.unwrapped.perception.pipeline.bone_bias_limbs, shipped.bone_bias_limbs)
+    for overrides in ({"perception.bone_bias_correction": "none"}, {"perception.detector_noise": "keys"}):
+        env = gym.make("diverfollow/Follow-v0", perception="synthetic", scenario="medium", **{
+            k.replace(".", "__"): v for k, v in overrides.items()})  # fmt: skip
+        env.reset(seed=0)
+        assert not np.any(env.unwrapped.perception.pipeline.bone_bias_limbs), overrides
+    assert FullPerception().calibration == shipped
+    detector, localiser = _tiny_weights(tmp_path)
+    assert FullPerception(detector_weights=detector, localiser_weights=localiser).calibration is None
+    with pytest.raises(ValueError, match="bone_bias_correction must be one of"):
+        SyntheticPerception(bone_bias_correction="on")

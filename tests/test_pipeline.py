@@ -167,3 +167,44 @@ def test_inference_does_not_import_the_training_code():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+class RecordingLifter(TruthLifter):
+    """:class:`TruthLifter` that keeps the normalised 2D it is given."""
+
+    def __init__(self, frames, scale):
+        super().__init__(frames, scale)
+        self.inputs = []
+
+    def push(self, keypoints):
+        self.inputs.append(None if keypoints is None else np.array(keypoints))
+        return super().push(keypoints)
+
+
+def test_a_detectors_bone_bias_is_taken_out_before_the_stack():
+    """Detections drawn short along the bones (the model's step 0) reach the lifter within a fraction of a pixel
+    of the truth when the pipeline knows the bias, and as drawn without it; bad biases are refused."""
+    from diverfollow.perception.detector_noise import DetectorNoiseModel
+
+    world, frames = true_frames(steps=5)
+    bias = np.zeros(16)
+    bias[[0, 1, 4, 11, 12, 14, 15]] = [-0.08, -0.05, -0.05, -0.06, -0.05, -0.07, -0.05]
+    biased = DetectorNoiseModel(bone_bias_limbs=tuple(bias)).biased_px(np.stack([f[1] for f in frames]))
+    size = DetectorNoiseModel.noiseless().apparent_size_px(np.stack([f[1] for f in frames]))
+    for correction in (bias, None):
+        lifter = RecordingLifter(frames, scale=1.0)
+        pipeline = PerceptionPipeline(lifter, world.intrinsics, world.diver_limb_lengths(), bone_bias_limbs=correction)
+        for t, (_joints, pixels, _pose) in enumerate(frames):
+            pipeline.push(biased[t], dt=0.1)
+            seen = project_to_pixels(np.c_[lifter.inputs[-1], np.ones(16)], world.intrinsics)
+            moved = np.linalg.norm(seen - pixels, axis=1).max()
+            if correction is not None:  # undone to second order in the bias: < 1 % of the limb size
+                assert moved < 0.01 * size[t], (t, moved)
+            else:
+                assert moved > 0.04 * size[t]
+    pipeline.reset(bone_bias_limbs=np.zeros(16))  # zeros: no correction
+    with pytest.raises(ValueError, match="bone_bias_limbs must be 16 finite values"):
+        pipeline.reset(bone_bias_limbs=np.zeros(15))
+    with pytest.raises(ValueError, match="bone_bias_limbs must be 16 finite values"):
+        PerceptionPipeline(RecordingLifter(frames, 1.0), world.intrinsics, world.diver_limb_lengths(),
+                           bone_bias_limbs=np.full(16, np.nan))  # fmt: skip
