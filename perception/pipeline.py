@@ -126,10 +126,7 @@ class PerceptionPipeline:
         bone_lengths_m: ArrayLike | None = None,
         bone_bias_limbs: ArrayLike | None = None,
     ) -> None:
-        self.bone_bias_limbs: FloatArray | None = None
-        if bone_bias_limbs is not None:
-            remove_bone_bias(np.zeros((1, NUM_JOINTS, 2)), bone_bias_limbs)  # checks it
-            self.bone_bias_limbs = np.asarray(bone_bias_limbs, dtype=np.float64).copy()
+        self.bone_bias_limbs = None if bone_bias_limbs is None else _bone_bias(bone_bias_limbs)
         if shape_refinement not in SHAPE_REFINEMENTS:
             raise ValueError(f"shape_refinement must be one of {SHAPE_REFINEMENTS}, got {shape_refinement!r}")
         self.shape_refinement = shape_refinement
@@ -196,8 +193,7 @@ class PerceptionPipeline:
         """Start a new track (optionally for a diver with other limb or bone lengths, other filter parameters,
         or a detector with another bone bias: zeros for none)."""
         if bone_bias_limbs is not None:
-            remove_bone_bias(np.zeros((1, NUM_JOINTS, 2)), bone_bias_limbs)  # checks it
-            self.bone_bias_limbs = np.asarray(bone_bias_limbs, dtype=np.float64).copy()
+            self.bone_bias_limbs = _bone_bias(bone_bias_limbs)
         if limb_lengths_m is not None:
             self.limb_lengths_m = _limb_lengths(limb_lengths_m)
         if bone_lengths_m is not None:
@@ -422,6 +418,13 @@ def _lengths(values: ArrayLike, name: str, count: int, unit: str) -> FloatArray:
 
 def _limb_lengths(values: ArrayLike) -> FloatArray:
     return _lengths(values, "limb_lengths_m", len(LIMBS), "m")
+
+
+def _bone_bias(values: ArrayLike) -> FloatArray:
+    """``values`` as a detector's (16,) bias along the bones, or ValueError (checked as remove_bone_bias does)."""
+    bias = np.array(values, dtype=np.float64)
+    remove_bone_bias(np.zeros((1, NUM_JOINTS, 2)), bias)
+    return bias
 
 
 def _bone_lengths(values: ArrayLike) -> FloatArray:
