@@ -29,7 +29,11 @@ The fit, in the order the parameters depend on each other (steps of the model's 
    limb): ``pair_collapse_probability`` and ``pair_collapse_persistence`` are fitted as
    the swaps' are. Swapped pairs are crossed back, and the joint of a collapsed pair that
    sits on the other's truth moved back by that offset, before the jitter is measured, so
-   they keep their jitter and AR pairs.
+   they keep their jitter and AR pairs. **View factors** (step 3b): each chain's shares are
+   fitted as s_p·m_b over the view bins b (the diver's roll in the image,
+   :meth:`~diverfollow.perception.detector_noise.DetectorNoiseModel.roll_bins`), the
+   multiplicative model's maximum-likelihood point for the counts (:func:`_multiplicative`),
+   the factors m_b of mean 1 over the decidable frames; the persistence is pooled.
 2. **Bias along the bone** (step 0), inside the rounds of the fit's items 3–5: each joint's mean
    inlier error along the image direction of its bone (from its
    :data:`~diverfollow.perception.detector_noise.BIAS_REFERENCE` joint, in frames where
@@ -53,7 +57,9 @@ The fit, in the order the parameters depend on each other (steps of the model's 
    the model lands uniformly in a disc of radius R·L_t, so u = |e|/L_t has u² uniform on
    [a², R²] above the threshold a = τσ/L_t: R² = mean(2u² − a²); and the flagged share
    is p·mean(1 − (a/R)²) (outliers that land inside the threshold pass as inliers), which
-   gives ``outlier_probability`` p; R is fitted to the offsets less their mean towards the
+   gives ``outlier_probability`` p — estimated per joint and view bin and fitted as
+   p·c_j·m_b (``outlier_joint_factors``, ``outlier_roll_factors``, each of mean 1 over the
+   joints found) as the pairs' view factors are; R is fitted to the offsets less their mean towards the
    body's centre, ``outlier_inward_limbs`` (a share of L_t). ``outlier_persistence`` is the
    share of the joints flagged in one frame that are flagged again in the next frame of the track (found in
    both), raised where needed to the least the chain allows.
