@@ -174,28 +174,32 @@ def _raw_residuals(x: FloatArray, seen: IntArray, u: FloatArray, root_weight: Fl
 
 
 @njit(cache=True)
+def _group_gains(r: FloatArray, n_px: int, c2: float) -> tuple[IntArray, IntArray, FloatArray, FloatArray]:
+    """The robust groups of raw residuals ``r`` — each seen joint's (x, y), then each bone's direction — as
+    (first row, width, Cauchy gain g(‖r_g‖²), its slope g'), one entry per group."""
+    n = n_px // 2 + NUM_BONES
+    starts, widths = np.empty(n, np.int64), np.empty(n, np.int64)
+    gains, slopes = np.empty(n), np.empty(n)
+    for g in range(n):
+        start, width = (2 * g, 2) if g < n_px // 2 else (n_px + NUM_BONES + 3 * (g - n_px // 2), 3)
+        s = 0.0
+        for i in range(start, start + width):
+            s += r[i] * r[i]
+        starts[g], widths[g] = start, width
+        gains[g], slopes[g] = _cauchy_gain(s, c2)
+    return starts, widths, gains, slopes
+
+
+@njit(cache=True)
 def _robust_residuals(x: FloatArray, seen: IntArray, u: FloatArray, root_weight: FloatArray, lengths: FloatArray,
                       prior: FloatArray, camera: FloatArray, sigmas: FloatArray, c2: float) -> FloatArray:  # fmt: skip
     """:func:`_raw_residuals` with each joint's (x, y) and each bone's direction scaled by the Cauchy gain."""
     r = _raw_residuals(x, seen, u, root_weight, lengths, prior, camera, sigmas)
-    n_px = 2 * seen.shape[0]
-    for start, width in _groups(n_px):
-        s = 0.0
-        for i in range(start, start + width):
-            s += r[i] * r[i]
-        gain = _cauchy_gain(s, c2)[0]
-        for i in range(start, start + width):
-            r[i] *= gain
+    starts, widths, gains, _ = _group_gains(r, 2 * seen.shape[0], c2)
+    for g in range(starts.shape[0]):
+        for i in range(starts[g], starts[g] + widths[g]):
+            r[i] *= gains[g]
     return r
-
-
-@njit(cache=True)
-def _groups(n_px: int) -> list[tuple[int, int]]:
-    """(first row, width) of each robust group: each seen joint's (x, y), each bone's direction."""
-    groups = [(2 * k, 2) for k in range(n_px // 2)]
-    for b in range(NUM_BONES):
-        groups.append((n_px + NUM_BONES + 3 * b, 3))
-    return groups
 
 
 @njit(cache=True)
@@ -230,15 +234,13 @@ def _robust_jacobian(x: FloatArray, seen: IntArray, u: FloatArray, root_weight: 
                     J[row + a, c + e] = value
                     J[row + a, p + e] = -value
     r = _raw_residuals(x, seen, u, root_weight, lengths, prior, camera, sigmas)
-    for start, width in _groups(n_px):
-        s = 0.0
-        for i in range(start, start + width):
-            s += r[i] * r[i]
-        gain, slope = _cauchy_gain(s, c2)
+    starts, widths, gains, slopes = _group_gains(r, n_px, c2)
+    for g in range(starts.shape[0]):
+        start, stop = starts[g], starts[g] + widths[g]
         # d(g(s)·r)/dx = g·dr/dx + 2·g'(s)·r·(rᵀ·dr/dx), s = ‖r‖²
-        rJ = r[start:start + width] @ J[start:start + width]
-        for i in range(start, start + width):
-            J[i] = gain * J[i] + 2.0 * slope * r[i] * rJ
+        rJ = r[start:stop] @ J[start:stop]
+        for i in range(start, stop):
+            J[i] = gains[g] * J[i] + 2.0 * slopes[g] * r[i] * rJ
     return J
 
 
