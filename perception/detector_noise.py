@@ -277,9 +277,7 @@ class DetectorNoiseModel:
         k = check_joint_array("keypoints_2d", keypoints_2d, 2)
         if not any(self.bone_bias_limbs):
             return k.copy()
-        unit, _ = self.bone_directions(k)
-        size = self.apparent_size_px(k)
-        return k + np.asarray(self.bone_bias_limbs)[None, :, None] * size[:, None, None] * unit
+        return _along_bones(k, np.asarray(self.bone_bias_limbs))
 
     def bone_directions(self, keypoints_2d: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """(T, 16, 2) unit image directions from each joint's :data:`BIAS_REFERENCE` joint to it, and (T, 16)
@@ -360,7 +358,7 @@ class DetectorNoiseModel:
                 step = self._outlier_step(step, rng, int(view[t]))
                 outliers[0][t], outliers[1][t] = step
         anchor = self.biased_px(k)
-        return self._corrupt(k, anchor + error, rng, image_size, occ, states, anchor, outliers)
+        return self._corrupt(k, anchor + error, rng, image_size, occ, states, anchor, view, outliers)
 
     @property
     def corrupts_pairs(self) -> bool:
@@ -417,11 +415,13 @@ class DetectorNoiseModel:
         occluded: np.ndarray | None,
         pair_states: np.ndarray | None,
         anchor: FloatArray,
+        view: np.ndarray,
         outliers: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> FloatArray:
         """Steps 3–6 (swaps, outliers, missing joints) on ``out`` = ``anchor`` + jitter, (T, 16, 2).
 
-        ``k`` is the true 2D, ``anchor`` the biased one (:meth:`biased_px`);
+        ``k`` is the true 2D, ``anchor`` the biased one (:meth:`biased_px`), ``view`` its (T,) view bins
+        (:meth:`roll_bins`);
         ``pair_states``: (T, 3, 6) the pairs' chains of step 3 (:meth:`_pair_step`; None: none);
         ``outliers``: (T, 16) and (T, 16, 2), step 4's chains (:meth:`_outlier_step`; None:
         independent draws here).
@@ -441,7 +441,7 @@ class DetectorNoiseModel:
 
         size = self.apparent_size_px(k)
         if outliers is None:  # independent per frame
-            outlier = rng.random((T, NUM_JOINTS)) < self._outlier_shares(self.roll_bins(k))
+            outlier = rng.random((T, NUM_JOINTS)) < self._outlier_shares(view)
             offset = _disc_offsets(self.outlier_radius_limbs, T * NUM_JOINTS, rng).reshape(T, NUM_JOINTS, 2)
         else:
             outlier, offset = outliers
@@ -514,17 +514,17 @@ class DetectorNoiseStream:
             error = rho * self._error + math.sqrt(1.0 - rho * rho) * sigma * xi
         self._error = error
         states = None
-        view = int(self.model.roll_bins(k)[0])
+        view = self.model.roll_bins(k)
         if self.model.corrupts_pairs:
-            self._pairs = self.model._pair_step(self._pairs, self.rng, view)
+            self._pairs = self.model._pair_step(self._pairs, self.rng, int(view[0]))
             states = self._pairs[None]
         outliers = None
         if self.model.persistent_outliers:
-            self._outliers = self.model._outlier_step(self._outliers, self.rng, view)
+            self._outliers = self.model._outlier_step(self._outliers, self.rng, int(view[0]))
             outliers = (self._outliers[0][None], self._outliers[1][None])
         anchor = self.model.biased_px(k)
         return self.model._corrupt(k, anchor + error[None], self.rng, image_size, None if occ is None else occ[None],
-                                   states, anchor, outliers)[0]  # fmt: skip
+                                   states, anchor, view, outliers)[0]  # fmt: skip
 
 
 @lru_cache(maxsize=4)
@@ -557,11 +557,15 @@ def remove_bone_bias(keypoints_px: ArrayLike, bone_bias_limbs: ArrayLike) -> Flo
     if bias.shape != (NUM_JOINTS,) or not np.all(np.isfinite(bias)):
         raise ValueError(f"bone_bias_limbs must be {NUM_JOINTS} finite values (shares of the limb size), got "
                          f"shape {bias.shape}")  # fmt: skip
-    k = check_joint_array("keypoints_px", keypoints_px, 2)
+    return _along_bones(check_joint_array("keypoints_px", keypoints_px, 2), -bias)
+
+
+def _along_bones(k: FloatArray, shift: FloatArray) -> FloatArray:
+    """(T, 16, 2) joints ``k`` each moved ``shift[j]`` · L_t along the image direction from its
+    :data:`BIAS_REFERENCE` joint to it, L_t and the directions read off ``k`` itself (step 0's geometry)."""
     geometry = DetectorNoiseModel.noiseless()  # its geometry helpers read no parameter
     unit, _ = geometry.bone_directions(k)
-    size = geometry.apparent_size_px(k)
-    return k - bias[None, :, None] * size[:, None, None] * unit
+    return k + shift[None, :, None] * geometry.apparent_size_px(k)[:, None, None] * unit
 
 
 def _chain_step(share: ArrayLike, stay: ArrayLike, previous: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
