@@ -276,21 +276,17 @@ def _pair_states(frames: DetectorErrorFrames, size: FloatArray) -> _PairStates:
     return _PairStates(decidable, swapped, swapped | single, collapsed, onto_second)
 
 
-def _chains(
+def _persistence(
     decidable: NDArray[np.bool_], state: NDArray[np.bool_], track: NDArray[np.int64]
-) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Each pair's share of decidable frames in ``state`` and its persistence (module docstring, step 1)."""
-    shares, stays = [], []
+) -> tuple[float, ...]:
+    """Each pair's measured persistence: the share of its decidable frames in ``state`` whose successor in the
+    track (decidable too) is in it as well (module docstring, step 1; :func:`_least_stay` raises it)."""
+    stays = []
     consecutive = track[1:] == track[:-1]
     for p in range(len(LR_PAIRS)):
-        share = float(state[:, p].sum() / max(int(decidable[:, p].sum()), 1))
-        share = min(share, 0.999)  # a pair always in the state: keep the chain proper
         both = consecutive & decidable[1:, p] & decidable[:-1, p] & state[:-1, p]
-        stay = float(state[1:, p][both].mean()) if both.any() else 0.0
-        least = max(0.0, (2.0 * share - 1.0) / share) if share > 0 else 0.0  # π(1 − a) <= 1 − π
-        shares.append(share)
-        stays.append(float(np.clip(max(stay, least), 0.0, 0.999)))
-    return tuple(shares), tuple(stays)
+        stays.append(float(state[1:, p][both].mean()) if both.any() else 0.0)
+    return tuple(stays)
 
 
 def _multiplicative(n: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -313,16 +309,14 @@ def _multiplicative(n: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArra
 
 
 def _view_factors(
-    decidable: NDArray[np.bool_], state: NDArray[np.bool_], view: NDArray[np.int64], shares: tuple[float, ...]
+    decidable: NDArray[np.bool_], state: NDArray[np.bool_], view: NDArray[np.int64]
 ) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Step 3b for one kind of pair chain: each pair's share s_p and each view bin's factor m_b, share s_p·m_b
-    (:func:`_multiplicative` on the frames in the state among the decidable ones); ``shares``, the
-    pooled ones, where nothing is in the state."""
+    """Step 1 and 3b for one kind of pair chain: each pair's share s_p (at most 0.999: a pair always in the
+    state keeps the chain proper) and each view bin's factor m_b, share s_p·m_b (:func:`_multiplicative` on
+    the frames in the state among the decidable ones; nothing in the state: s = 0, m = 1)."""
     bins = np.arange(NUM_ROLL_BINS)
     d = np.array([(decidable & (view == b)[:, None]).sum(axis=0) for b in bins], dtype=np.float64)  # (bins, pairs)
     n = np.array([(state & decidable & (view == b)[:, None]).sum(axis=0) for b in bins], dtype=np.float64)
-    if n.sum() == 0.0:
-        return shares, (1.0,) * NUM_ROLL_BINS
     s, m = _multiplicative(n, d)
     return tuple(float(v) for v in np.minimum(s, 0.999)), tuple(float(v) for v in m)
 
@@ -381,11 +375,10 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
     decidable, swapped, crossed, collapsed, onto_second = _pair_states(frames, size)
     # The model's collapse overrides its swap: a swap shows only where the pair is not collapsed.
     view = DetectorNoiseModel.noiseless().roll_bins(frames.true_px)  # reads no parameter
-    pair_share, pair_stay = _chains(decidable & ~collapsed, swapped, frames.track)
-    collapse_share, collapse_stay = _chains(decidable, collapsed, frames.track)
-    pair_share, pair_view = _view_factors(decidable & ~collapsed, swapped, view, pair_share)
-    collapse_share, collapse_view = _view_factors(decidable, collapsed, view, collapse_share)
-    pair_stay, collapse_stay = _least_stay(pair_share, pair_stay), _least_stay(collapse_share, collapse_stay)
+    pair_share, pair_view = _view_factors(decidable & ~collapsed, swapped, view)
+    collapse_share, collapse_view = _view_factors(decidable, collapsed, view)
+    pair_stay = _least_stay(pair_share, _persistence(decidable & ~collapsed, swapped, frames.track))
+    collapse_stay = _least_stay(collapse_share, _persistence(decidable, collapsed, frames.track))
     detected = frames.detected_px.copy()
     k = frames.true_px
     for p, (a, b) in enumerate(LR_PAIRS):
@@ -469,11 +462,9 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
         u2 = np.sum((offsets - outlier_inward * inward_unit[flagged]) ** 2, axis=1)
         a2 = (OUTLIER_SIGMAS * sigma[flagged] / size_tj[flagged]) ** 2
         outlier_radius = math.sqrt(max(float(np.mean(2.0 * u2 - a2)), float(np.max(a2))))
-        threshold = np.minimum(OUTLIER_SIGMAS * sigma[found] / size_tj[found] / outlier_radius, 1.0)
         gaussian_false = math.exp(-0.5 * OUTLIER_SIGMAS**2)
-        seen = max(float(np.mean(1.0 - threshold**2)), 1e-12)
-        outlier_probability = float(np.clip((flagged.sum() / found.sum() - gaussian_false) / seen, 0.0, 1.0))
-        # Per joint and view bin (step 3b) the same estimate, then p·c_j·m_b fitted to them.
+        # The flagged share less the Gaussian's, over the share of outliers that land beyond the threshold, per
+        # joint and view bin (step 3b), and p·c_j·m_b fitted to those estimates.
         found_bj = np.zeros((NUM_ROLL_BINS, NUM_JOINTS))
         outliers_bj = np.zeros((NUM_ROLL_BINS, NUM_JOINTS))
         ratio = np.where(found, OUTLIER_SIGMAS * sigma / size_tj / outlier_radius, 1.0)
@@ -487,23 +478,18 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
             outliers_bj[b] = np.where(found_bj[b] > 0, np.clip(np.nan_to_num(share_b), 0.0, 1.0), 0.0) * found_bj[b]
         joint_share, roll_factors = _multiplicative(outliers_bj, found_bj)
         exposure = found_bj.sum(axis=0)
-        if joint_share.sum() > 0.0:
-            outlier_probability = float(np.clip((joint_share * exposure).sum() / exposure.sum(), 0.0, 1.0))
-            outlier_joint = joint_share / outlier_probability
-            outlier_joint = np.where(exposure > 0, outlier_joint, 1.0)
-        else:
-            outlier_joint = np.ones(NUM_JOINTS)
-        outlier_view, outlier_joint_factors = list(roll_factors), list(outlier_joint)
+        outlier_probability = float(np.clip((joint_share * exposure).sum() / exposure.sum(), 0.0, 1.0))
+        outlier_joint = np.ones(NUM_JOINTS)
+        if outlier_probability > 0.0:
+            outlier_joint = np.where(exposure > 0, joint_share / outlier_probability, 1.0)
     else:
         outlier_radius, outlier_probability = defaults.outlier_radius_limbs, 0.0
-        outlier_view, outlier_joint_factors = [1.0] * NUM_ROLL_BINS, [1.0] * NUM_JOINTS
+        roll_factors, outlier_joint = np.ones(NUM_ROLL_BINS), np.ones(NUM_JOINTS)
     # Step 4's persistence: of the joints flagged in a frame and found in the next, the share flagged again.
     consecutive = found[1:] & found[:-1] & (frames.track[1:] == frames.track[:-1])[:, None]
     stays = flagged[:-1] & consecutive
     outlier_stay = float((flagged[1:] & stays).sum() / stays.sum()) if stays.any() else 0.0
-    if outlier_probability > 0.0:  # the least the chain allows (π·(1 − a) <= 1 − π)
-        outlier_stay = max(outlier_stay, (2.0 * outlier_probability - 1.0) / outlier_probability)
-    outlier_stay = float(np.clip(outlier_stay, 0.0, 0.999)) if outlier_probability > 0.0 else 0.0
+    outlier_stay = _least_stay((outlier_probability,), (outlier_stay,))[0] if outlier_probability > 0.0 else 0.0
 
     # Step 5: lag-1 correlation of the normalised inlier errors within a track.
     z = np.where(inlier[..., None], error / sigma[..., None], 0.0)
@@ -522,8 +508,8 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
         pair_swap_persistence=pair_stay, pair_collapse_probability=collapse_share,
         pair_collapse_persistence=collapse_stay, bone_bias_limbs=tuple(float(b) for b in bias),
         pair_swap_roll_factors=pair_view, pair_collapse_roll_factors=collapse_view,
-        outlier_roll_factors=tuple(float(v) for v in outlier_view),
-        outlier_joint_factors=tuple(float(v) for v in outlier_joint_factors),
+        outlier_roll_factors=tuple(float(v) for v in roll_factors),
+        outlier_joint_factors=tuple(float(v) for v in outlier_joint),
     )  # fmt: skip
     counts = {
         "frames": n,
