@@ -15,8 +15,12 @@ an analytic Jacobian; the residuals and the Jacobian are numba-compiled kernels,
 a fit from 11.4–12.6 to 3.1 ms) to three kinds of residual, each
 divided by its standard deviation:
 
-1. **2D**: the projection of each joint the detector found minus the detection (px /
-   ``pixel_sigma_px``);
+1. **2D**: the projection of each joint the detector found minus the detection, over the
+   detector's noise level σ_px = max(``pixel_sigma_floor_px``, ``pixel_sigma_limbs`` · L), L the
+   diver's apparent limb length (px: the mean image length of the 8 limbs of the start's
+   projection). A heatmap detector's error is a share of the person's size in the image
+   (the shipped detector's fitted jitter: 0.059 · L, no floor), so a joint found 2 px off
+   says as much at 11 m, where L is 12 px, as 7.5 px off at 3 m (L 45 px);
 2. **bone lengths**: each of the 15 bones' length minus the diver's (m / ``bone_sigma_m``);
 3. **the lifter's shape**: each bone's unit direction minus the lifter's (/
    ``direction_sigma``): the lifter decides which way a bone points out of the image
@@ -68,12 +72,14 @@ from scipy.optimize import leastsq
 
 from diverfollow.camera import PinholeCamera
 from diverfollow.geometry import FloatArray
-from diverfollow.skeleton import NUM_BONES, NUM_JOINTS, PARENTS, bone_lengths
+from diverfollow.skeleton import LIMBS, NUM_BONES, NUM_JOINTS, PARENTS, bone_lengths
 
 __all__ = ["RefinedShape", "RefinementConfig", "refine_shape"]
 
 _CHILD = np.arange(1, NUM_JOINTS)
 _PARENT = np.array(PARENTS[1:])
+_LIMB_A = np.array([a for a, _ in LIMBS])
+_LIMB_B = np.array([b for _, b in LIMBS])
 IntArray = npt.NDArray[np.int64]
 
 
@@ -81,17 +87,26 @@ IntArray = npt.NDArray[np.int64]
 class RefinementConfig:
     """Standard deviations of the residuals and the solver's limits (module docstring).
 
-    Measured on the error-budget frames of ``synthetic`` (close, medium, long): the
-    translation error falls over a wide plateau of pixel_sigma_px 3–6 px with
-    direction_sigma 0.1–0.2; a weaker shape prior (0.3 and above) lets detector noise
-    bend the limbs and is worse than no refinement at long range. ``robust_scale`` (σ units,
-    the Cauchy loss's c): on the held-out error-budget frames (seeds 100–102) the overall
+    ``pixel_sigma_limbs`` (a share of the apparent limb length, so the 2D weighs alike at
+    every range) replaced a fixed 6 px, which at 11 m is half a limb and left the shape to
+    the lifter there. On the held-out error-budget frames of ``synthetic`` (seeds 100–102,
+    3 episodes each, filtered translation error on the frames every variant measured; the
+    figures in docs/benchmarks.md), long / medium / close: 6 px 76.2 / 27.8 / 18.1 cm,
+    0.06 · L 49.1 / 21.4 / 16.0, 0.10 · L 53.0 / 24.6 / 17.2, 0.15 · L 58.8 / 27.6 / 17.2. A
+    second grid (other frames): 0.02 · L 46.0 / 18.0 / 14.9, 0.03 · L 45.6 / 18.6 / 14.4,
+    0.045 · L 43.7 / 19.7 / 14.5, 0.06 · L 43.0 / 20.8 / 15.1 — a plateau (smaller shares
+    suit medium range, larger long range), 0.045 its middle. At 0.045 · L, direction_sigma
+    0.15 beat 0.08 and 0.3 (54.8 / 24.4 / 15.5 and 49.9 / 24.3 / 18.6): a weaker shape prior
+    lets detector noise bend the limbs. ``robust_scale`` (σ units, the Cauchy loss's c;
+    measured with the fixed 6 px): on the held-out error-budget frames (seeds 100–102) the overall
     translation error is the same for 0.5, 1, 2 and a quadratic loss (34.5, 34.1, 33.9,
     34.1 cm); with the exact 2D and a lifted shape whose shins are 50° off, 1 moves the
     diver half as far as the quadratic loss (``tests/test_shape_refinement.py``).
+    ``pixel_sigma_floor_px`` only guards a diver a few pixels tall (at 14 m L is 9 px, 0.045 · L 0.4 px).
     """
 
-    pixel_sigma_px: float = 6.0
+    pixel_sigma_limbs: float = 0.045
+    pixel_sigma_floor_px: float = 0.25
     bone_sigma_m: float = 0.01
     direction_sigma: float = 0.15
     robust_scale: float = 1.0
@@ -115,6 +130,7 @@ class RefinedShape(NamedTuple):
     joints_camera: (16, 3) joints in the camera frame (m).
     reprojection_rms_px: RMS distance (px) between the found joints' projections and detections.
     bone_error_max_m: the largest |bone length − the diver's| (m).
+    pixel_sigma_px: the σ the 2D residuals were divided by (px; :class:`RefinementConfig`).
     valid: finite, every joint in front of the camera, bones within ``max_bone_error_m``.
     reason: why not valid ("" when valid).
     """
@@ -124,6 +140,7 @@ class RefinedShape(NamedTuple):
     bone_error_max_m: float
     valid: bool
     reason: str
+    pixel_sigma_px: float
 
 
 @njit(cache=True)
@@ -253,6 +270,13 @@ def _check(name: str, value: ArrayLike, shape: tuple[int, ...], allow_nan: bool 
     return array
 
 
+def _apparent_limb_px(joints_camera: FloatArray, fx: float, fy: float) -> float:
+    """Mean image length (px) of the 8 limbs of ``joints_camera`` projected (a pinhole's; depths clipped at 5 cm)."""
+    z = np.maximum(joints_camera[:, 2], 0.05)
+    uv = np.stack([fx * joints_camera[:, 0] / z, fy * joints_camera[:, 1] / z], axis=1)
+    return float(np.mean(np.linalg.norm(uv[_LIMB_A] - uv[_LIMB_B], axis=1)))
+
+
 def refine_shape(
     initial_camera: ArrayLike,
     keypoints_px: ArrayLike,
@@ -297,6 +321,7 @@ def refine_shape(
     # A bone the lifter gave no direction has a zero prior row, which the kernels read as "no direction residual".
     direction_prior = np.where(has_direction[:, None], lifted_bones / np.maximum(lifted_norm, 1e-9)[:, None], 0.0)
     fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
+    pixel_sigma = max(config.pixel_sigma_floor_px, config.pixel_sigma_limbs * _apparent_limb_px(start, fx, fy))
     weight = np.ones(NUM_JOINTS)
     if confidence is not None:
         weight = _check("confidence", confidence, (NUM_JOINTS,))
@@ -305,7 +330,7 @@ def refine_shape(
     seen = np.flatnonzero(found).astype(np.int64)
     u = np.ascontiguousarray(detected[seen])
     arguments = (seen, u, np.sqrt(weight[seen]), np.ascontiguousarray(lengths), np.ascontiguousarray(direction_prior),
-                 np.array([fx, fy, cx, cy]), np.array([config.pixel_sigma_px, config.bone_sigma_m,
+                 np.array([fx, fy, cx, cy]), np.array([pixel_sigma, config.bone_sigma_m,
                                                        config.direction_sigma]), config.robust_scale**2)  # fmt: skip
     # MINPACK's lmder through SciPy's thin wrapper, with least_squares(method="lm")'s settings
     # (tolerances 1e-8, step bound factor 100, x_scale 0.05 m: diag 20) without its per-call
@@ -325,4 +350,4 @@ def refine_shape(
         reason = "a joint behind the camera"
     elif bone_error > config.max_bone_error_m:
         reason = f"bones {bone_error:.3f} m off the diver's (limit {config.max_bone_error_m:g} m)"
-    return RefinedShape(X, rms, bone_error, not reason, reason)
+    return RefinedShape(X, rms, bone_error, not reason, reason, pixel_sigma)

@@ -8,7 +8,7 @@ from diverfollow.camera import project_to_pixels
 from diverfollow.perception.pipeline import PerceptionPipeline
 from diverfollow.perception.pose_solver import PoseSolver, solve_diver_pose
 from diverfollow.perception.shape_refinement import RefinementConfig, refine_shape
-from diverfollow.skeleton import NUM_BONES, NUM_JOINTS, PARENTS, SPINE, bone_lengths, limb_lengths
+from diverfollow.skeleton import LIMBS, NUM_BONES, NUM_JOINTS, PARENTS, SPINE, bone_lengths, limb_lengths
 
 
 def flattened(joints: np.ndarray, factor: float) -> np.ndarray:
@@ -47,18 +47,21 @@ def paper_and_refined(seed: int, range_m: float, factor: float, missing: list[in
     fitted = refine_shape(placed, pixels, bone_lengths(truth), lifted, CAMERA)
     assert fitted.valid and fitted.reason == ""
     assert fitted.bone_error_max_m < 0.01
-    assert fitted.reprojection_rms_px < RefinementConfig().pixel_sigma_px  # the 2D and the flat prior compromise
+    assert fitted.reprojection_rms_px < fitted.pixel_sigma_px  # the 2D and the flat prior compromise
     return (np.linalg.norm(paper.pnp.translation - truth[SPINE]),
             np.linalg.norm(fitted.joints_camera[SPINE] - truth[SPINE]))  # fmt: skip
 
 
-@pytest.mark.parametrize(("range_m", "at_most"), [(3.0, 0.65), (6.0, 0.85)])
-def test_refinement_undoes_part_of_a_flattened_shapes_depth_bias(range_m, at_most):
+@pytest.mark.parametrize("range_m", [3.0, 6.0, 11.0])
+def test_refinement_undoes_most_of_a_flattened_shapes_depth_bias_at_every_range(range_m):
     """A shape flattened in depth puts PnP too far; fitted to the bones and the 2D, the diver comes nearer the truth.
 
-    Mean over 8 random attitudes (the lifter's direction prior keeps part of the
-    flattening: measured 0.55 of PnP's error at 3 m, 0.75 at 6 m).
+    Mean over 8 random attitudes; the lifter's direction prior keeps part of the
+    flattening: measured 0.30, 0.31 and 0.36 of PnP's error at 3, 6 and 11 m. The 2D's σ is
+    a share of the diver's apparent size, so the 2D corrects as much far away as near; with
+    a fixed 6 px it was 0.55 at 3 m and 0.75 at 6 m.
     """
+    at_most = 0.45
     errors = np.array([paper_and_refined(seed, range_m, 0.7) for seed in range(8)])
     paper, fitted = errors.mean(axis=0)
     assert fitted < at_most * paper, (fitted, paper)
@@ -66,8 +69,24 @@ def test_refinement_undoes_part_of_a_flattened_shapes_depth_bias(range_m, at_mos
 
 def test_refinement_leaves_missing_joints_to_the_bones_and_the_shape():
     errors = np.array([paper_and_refined(seed, 4.0, 0.7, missing=[3, 6, 12, 15]) for seed in range(8)])
-    paper, fitted = errors.mean(axis=0)  # ankles and wrists not found
-    assert fitted < 0.85 * paper, (fitted, paper)
+    paper, fitted = errors.mean(axis=0)  # ankles and wrists not found: measured 0.33 of PnP's error
+    assert fitted < 0.5 * paper, (fitted, paper)
+
+
+def test_the_2d_sigma_is_a_share_of_the_divers_apparent_size():
+    """The same attitude at 3 and 12 m: σ_px = 0.045 × the start's mean image limb length, in proportion to 1/range."""
+    sigmas = []
+    for range_m in (3.0, 12.0):
+        truth, pixels = scene(7, range_m)
+        fitted = refine_shape(truth, pixels, bone_lengths(truth), truth - truth[0], CAMERA)
+        ends = np.array(LIMBS)
+        limb_px = np.linalg.norm(pixels[ends[:, 0]] - pixels[ends[:, 1]], axis=1).mean()
+        assert fitted.pixel_sigma_px == pytest.approx(RefinementConfig().pixel_sigma_limbs * limb_px, rel=1e-9)
+        sigmas.append(fitted.pixel_sigma_px)
+    assert sigmas[0] / sigmas[1] == pytest.approx(4.0, rel=0.05)  # the same shape, a quarter of the range
+    floor = RefinementConfig(pixel_sigma_floor_px=50.0)
+    truth, pixels = scene(7, 3.0)
+    assert refine_shape(truth, pixels, bone_lengths(truth), truth - truth[0], CAMERA, floor).pixel_sigma_px == 50.0
 
 
 def test_refinement_keeps_an_exact_shape_exact():
@@ -93,8 +112,8 @@ def test_a_lifted_bone_far_off_does_not_move_the_whole_diver():
 
     The robust loss lets the two shins disagree; squared residuals (a robust scale so large
     that the loss is quadratic) move the whole skeleton to share the disagreement out.
-    Measured at 5 m over these 6 attitudes: median 0.10 m, max 0.24 m robust; median 0.23 m,
-    max 0.65 m squared.
+    Measured at 5 m over these 6 attitudes: median 0.011 m, max 0.051 m robust; median 0.070 m,
+    max 0.13 m squared.
     """
     moved: dict[float, list[float]] = {1.0: [], 1e6: []}
     for seed in range(6):
@@ -107,7 +126,7 @@ def test_a_lifted_bone_far_off_does_not_move_the_whole_diver():
             out.append(float(np.linalg.norm(fitted.joints_camera[SPINE] - truth[SPINE])))
     assert RefinementConfig().robust_scale == 1.0
     robust, squared = np.median(moved[1.0]), np.median(moved[1e6])
-    assert robust < 0.15 and max(moved[1.0]) < 0.3, moved
+    assert robust < 0.04 and max(moved[1.0]) < 0.12, moved
     assert robust < 0.5 * squared, moved
 
 
@@ -190,8 +209,10 @@ def test_refinement_rejects_bad_input():
     few[:2] = pixels[:2]
     with pytest.raises(ValueError, match="at least 3 detected joints, got 2"):
         refine_shape(truth, few, bones, lifted, CAMERA)
-    with pytest.raises(ValueError, match="pixel_sigma_px must be a positive number"):
-        RefinementConfig(pixel_sigma_px=0.0)
+    with pytest.raises(ValueError, match="pixel_sigma_limbs must be a positive number"):
+        RefinementConfig(pixel_sigma_limbs=0.0)
+    with pytest.raises(ValueError, match="pixel_sigma_floor_px must be a positive number"):
+        RefinementConfig(pixel_sigma_floor_px=float("nan"))
     with pytest.raises(ValueError, match="max_evaluations must be an integer"):
         RefinementConfig(max_evaluations=2.5)  # type: ignore[arg-type]
 
