@@ -133,7 +133,7 @@ class EpisodeConfig:
 #: paper's) or not at all (the lifter's own metric scale, learnt from divers of 1.55–1.95 m).
 SCALE_CORRECTIONS: tuple[str, ...] = ("limbs", "none")
 #: Whether the placed lifted shape is fitted to the diver's bone lengths and the detected 2D
-#: before a second PnP (beyond the paper: :mod:`diverfollow.perception.shape_refinement`).
+#: and posed by the fitted joints' torso frame (beyond the paper: :mod:`diverfollow.perception.shape_refinement`).
 SHAPE_REFINEMENTS: tuple[str, ...] = ("none", "bones")
 #: Whether the detections are moved back by the detector's bias along the bones before the stack (beyond the
 #: paper): ``model``, the bias of the detector-noise model that stands for the detector, or ``none``.
@@ -183,7 +183,7 @@ class PerceptionConfig:
         choices=SCALE_CORRECTIONS,
     )
     shape_refinement: str = _field(
-        "bones", "fit the placed lifted shape to the diver's bone lengths and the detected 2D, then PnP again: "
+        "bones", "fit the placed lifted shape to the diver's bone lengths and the detected 2D and take its pose: "
         "bones (beyond the paper; the default since it measured better closed loop), or none (the paper's stack)",
         choices=SHAPE_REFINEMENTS,
     )

@@ -14,7 +14,7 @@ the truth:
 * ``refined`` — not a stage made perfect but the stack beyond the paper as shipped: the
   detections moved back by the detector's bias along the bones
   (``perception.bone_bias_correction=model``), and the shape fitted to the diver's bone
-  lengths and the detected 2D before a second PnP (``perception.shape_refinement=bones``,
+  lengths and the detected 2D, posed by the fitted joints (``perception.shape_refinement=bones``,
   :mod:`~diverfollow.perception.shape_refinement`).
 
 Every variant runs with the shape refinement and the bias correction as named here

@@ -18,8 +18,9 @@ Per camera frame (paper steps 2–5, then the smoother):
    own 2D instead, joints it missed left out: the VideoPose3D arm of the paper's Table 7,
    and the only choice for a 3D-only lifter); with ``shape_refinement="bones"`` (beyond
    the paper) the placed shape is then fitted to the diver's bone lengths and the detected
-   2D (:mod:`~diverfollow.perception.shape_refinement`) and PnP runs again on the fitted
-   shape, unscaled;
+   2D (:mod:`~diverfollow.perception.shape_refinement`), and the torso pose is the fitted
+   joints' own torso frame (the fit places them in the camera frame; a second RANSAC PnP of
+   the fitted shape on the lifter's refined 2D measured worse at long range and cost 2–3 ms);
 4. the Kalman smoother turns valid solutions into a filtered pose and predicts through
    frames without one — in the camera frame, or, given the camera's pose in a navigation
    frame (the vehicle's own INS/DVL estimate), in that frame, where the diver's motion is
@@ -58,6 +59,7 @@ from diverfollow.perception.pose_solver import (
     PnPResult,
     PoseSolver,
     solve_diver_pose,
+    to_body_frame,
     with_bone_lengths,
 )
 from diverfollow.perception.shape_refinement import refine_shape
@@ -284,8 +286,7 @@ class PerceptionPipeline:
             correct_scale=self.scale_correction == "limbs",
         )  # fmt: skip
         if self.shape_refinement == "bones" and true_joints_3d is None and true_bones_3d is None:
-            solution = self._refined(solution, np.asarray(lifted[:, 0:3], np.float64), detected, points_px,
-                                     keypoint_confidence, previous)  # fmt: skip
+            solution = self._refined(solution, np.asarray(lifted[:, 0:3], np.float64), detected, keypoint_confidence)
         solved_at = time.perf_counter()
         measurement = None
         if solution.pnp.valid:
@@ -303,14 +304,20 @@ class PerceptionPipeline:
         return PipelineStep(filtered, solution, lifted, _stage_ms(started, lifted_at, solved_at, time.perf_counter()))
 
     def _refined(
-        self, solution: DiverPoseSolution, lifted_3d: FloatArray, detected: FloatArray, points_px: FloatArray,
-        confidence: ArrayLike | None = None, previous: PnPResult | None = None,
-    ) -> DiverPoseSolution:
-        """``solution`` with its shape fitted to the bone lengths and the detected 2D, PnP run again on it.
+        self, solution: DiverPoseSolution, lifted_3d: FloatArray, detected: FloatArray,
+        confidence: ArrayLike | None = None,
+    ) -> DiverPoseSolution:  # fmt: skip
+        """``solution`` with its shape fitted to the bone lengths and the detected 2D, posed by the fitted joints.
 
-        The paper's solution stays where the fit or the second PnP is not valid. The
-        returned ``scale`` is the paper's scale correction of the lifted shape (the fitted
-        one needs none): the check of ``scale_range`` judges the lifter, as without the fit.
+        The fitted joints lie in the camera frame, so their torso frame (eqs 6–13) is the
+        pose: no second PnP. On the held-out error-budget frames of ``synthetic`` (seeds
+        100–102, 3 episodes each, filtered translation / orientation error; docs/benchmarks.md)
+        a RANSAC PnP of the fitted shape on the lifter's refined 2D gave long 48.3 cm / 11.3°,
+        medium 20.1 / 9.1, close 15.1 / 9.4, the fitted joints' own frame 37.4 / 10.0,
+        21.5 / 9.4, 15.1 / 9.8, 2–3 ms a frame sooner. The paper's solution stays where the
+        fit is not valid; ``inliers`` are the joints the fit saw, ``reprojection_rms_px`` its
+        RMS. The returned ``scale`` is the paper's scale correction of the lifted shape (the
+        fitted one needs none): the check of ``scale_range`` judges the lifter, as without the fit.
         """
         if not solution.pnp.valid:
             return solution
@@ -323,10 +330,10 @@ class PerceptionPipeline:
                               confidence=confidence)  # fmt: skip
         if not fitted.valid:
             return solution
-        joints = fitted.joints_camera
-        again = solve_diver_pose(self.solver, joints - joints[0], points_px, self.limb_lengths_m,
-                                 previous=previous, correct_scale=False)  # fmt: skip
-        return again._replace(scale=solution.scale) if again.pnp.valid else solution
+        body = to_body_frame(fitted.joints_camera)
+        seen = np.all(np.isfinite(detected), axis=1)
+        posed = PnPResult(body.frame.rotation, body.frame.origin, seen, fitted.reprojection_rms_px, True, "")
+        return DiverPoseSolution(posed, solution.scale, body.joints_body)
 
     def _explains_detection(self, solution: DiverPoseSolution, detected: FloatArray) -> bool:
         """Whether a valid PnP pose is plausible for the detection (always, without the two checks' settings).

@@ -248,6 +248,15 @@ def test_pipeline_refines_only_when_asked_and_needs_the_bones():
     refined_error = np.linalg.norm(refined_step.solution.pnp.translation - truth[SPINE])
     assert refined_error < 0.5 * paper_error
     assert refined_step.solution.scale == pytest.approx(paper_step.solution.scale)  # the lifter's scale, judged as ever
+    # The pose is the fitted joints' own torso frame: the body-frame joints put back by it are the fit's joints.
+    pose = refined_step.solution.pnp
+    placed = paper_step.solution.joints_body @ paper_step.solution.pnp.rotation.T + paper_step.solution.pnp.translation
+    fitted = refine_shape(placed, pixels, bone_lengths(truth), lifted, CAMERA)
+    np.testing.assert_allclose(refined_step.solution.joints_body @ pose.rotation.T + pose.translation,
+                               fitted.joints_camera, atol=1e-9)  # fmt: skip
+    np.testing.assert_allclose(pose.translation, fitted.joints_camera[SPINE], atol=1e-9)
+    np.testing.assert_allclose(pose.rotation.T @ pose.rotation, np.eye(3), atol=1e-12)
+    assert pose.inliers.all() and pose.reprojection_rms_px == pytest.approx(fitted.reprojection_rms_px)
     unmeasured = PerceptionPipeline(_Lifter(lifted), CAMERA, limb_lengths(truth), shape_refinement="bones")
     with pytest.raises(ValueError, match="needs the diver's bone lengths"):
         unmeasured.push(pixels, 0.1)
