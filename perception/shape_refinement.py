@@ -42,7 +42,8 @@ The fit starts from the lifted shape where the paper's PnP put it, so it refines
 solution rather than searching; with the known lengths, the 2D fixes how far each bone
 reaches out of the image plane and hence the depth. The result is checked (finite, in
 front of the camera, the bones within ``max_bone_error_m`` of the diver's) and flagged
-instead of returned wrong.
+instead of returned wrong. The pipeline takes the fitted joints' own torso frame as the
+diver's pose (:class:`~diverfollow.perception.pipeline.PerceptionPipeline`).
 
 Measured choices (error-budget frames of ``synthetic``, 2 episodes each of close, medium
 and long, per-frame PnP translation error): the fit is per frame. A causal window — the
