@@ -285,6 +285,7 @@ class PerceptionPipeline:
             self.solver, joints_3d, points_px, self.limb_lengths_m, previous=previous,
             correct_scale=self.scale_correction == "limbs",
         )  # fmt: skip
+        pnp_own = solution.pnp  # PnP's seed and jump reference: its own solution, not the refined pose
         if self.shape_refinement == "bones" and true_joints_3d is None and true_bones_3d is None:
             solution = self._refined(solution, np.asarray(lifted[:, 0:3], np.float64), detected, keypoint_confidence)
         solved_at = time.perf_counter()
@@ -300,7 +301,7 @@ class PerceptionPipeline:
         if measurement is not None and not self._explains_detection(solution, detected):
             measurement = None
         filtered = self.filter.update(measurement, dt)
-        self._track_previous(solution.pnp, filtered.accepted, camera_pose)
+        self._track_previous(pnp_own, filtered.accepted, camera_pose)
         return PipelineStep(filtered, solution, lifted, _stage_ms(started, lifted_at, solved_at, time.perf_counter()))
 
     def _refined(
@@ -367,7 +368,13 @@ class PerceptionPipeline:
     def _track_previous(
         self, pnp: PnPResult | None, accepted: bool, camera_pose: tuple[FloatArray, FloatArray] | None
     ) -> None:
-        """Keep the last solution the filter accepted as PnP's seed and jump reference, with its frame's camera pose.
+        """Keep PnP's own solution of the last frame the filter accepted as its seed and jump reference, with
+        that frame's camera pose.
+
+        PnP's own, not the refined pose the filter got: the two estimators sit apart by their
+        biases (the paper's PnP puts the diver some 5 % too far), so a refined reference made
+        PnP's next solution look like a jump and seeded it off its own solution (measured: fewer
+        valid frames, a lower coverage, docs/benchmarks.md 2026-12-24).
 
         After ``MAX_MISSES_WITH_PREVIOUS`` frames in a row without an accepted solution it
         is dropped, so that a wrong reference (a bad first solution, a diver who moved

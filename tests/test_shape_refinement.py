@@ -257,6 +257,10 @@ def test_pipeline_refines_only_when_asked_and_needs_the_bones():
     np.testing.assert_allclose(pose.translation, fitted.joints_camera[SPINE], atol=1e-9)
     np.testing.assert_allclose(pose.rotation.T @ pose.rotation, np.eye(3), atol=1e-12)
     assert pose.inliers.all() and pose.reprojection_rms_px == pytest.approx(fitted.reprojection_rms_px)
+    # PnP's next seed and jump reference is its own solution of this frame, not the refined pose.
+    seed, _ = refined._previous
+    np.testing.assert_allclose(seed.translation, paper_step.solution.pnp.translation, atol=1e-12)
+    assert np.linalg.norm(seed.translation - pose.translation) > 1e-3
     unmeasured = PerceptionPipeline(_Lifter(lifted), CAMERA, limb_lengths(truth), shape_refinement="bones")
     with pytest.raises(ValueError, match="needs the diver's bone lengths"):
         unmeasured.push(pixels, 0.1)
