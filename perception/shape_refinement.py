@@ -71,16 +71,14 @@ from numba import njit
 from numpy.typing import ArrayLike
 from scipy.optimize import leastsq
 
-from diverfollow.camera import PinholeCamera
+from diverfollow.camera import PinholeCamera, project_to_pixels
 from diverfollow.geometry import FloatArray
-from diverfollow.skeleton import LIMBS, NUM_BONES, NUM_JOINTS, PARENTS, bone_lengths
+from diverfollow.skeleton import NUM_BONES, NUM_JOINTS, PARENTS, bone_lengths, limb_lengths
 
 __all__ = ["RefinedShape", "RefinementConfig", "refine_shape"]
 
 _CHILD = np.arange(1, NUM_JOINTS)
 _PARENT = np.array(PARENTS[1:])
-_LIMB_A = np.array([a for a, _ in LIMBS])
-_LIMB_B = np.array([b for _, b in LIMBS])
 IntArray = npt.NDArray[np.int64]
 
 
@@ -271,13 +269,6 @@ def _check(name: str, value: ArrayLike, shape: tuple[int, ...], allow_nan: bool 
     return array
 
 
-def _apparent_limb_px(joints_camera: FloatArray, fx: float, fy: float) -> float:
-    """Mean image length (px) of the 8 limbs of ``joints_camera`` projected (a pinhole's; depths clipped at 5 cm)."""
-    z = np.maximum(joints_camera[:, 2], 0.05)
-    uv = np.stack([fx * joints_camera[:, 0] / z, fy * joints_camera[:, 1] / z], axis=1)
-    return float(np.mean(np.linalg.norm(uv[_LIMB_A] - uv[_LIMB_B], axis=1)))
-
-
 def refine_shape(
     initial_camera: ArrayLike,
     keypoints_px: ArrayLike,
@@ -322,7 +313,10 @@ def refine_shape(
     # A bone the lifter gave no direction has a zero prior row, which the kernels read as "no direction residual".
     direction_prior = np.where(has_direction[:, None], lifted_bones / np.maximum(lifted_norm, 1e-9)[:, None], 0.0)
     fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
-    pixel_sigma = max(config.pixel_sigma_floor_px, config.pixel_sigma_limbs * _apparent_limb_px(start, fx, fy))
+    # L: the mean image length of the start's 8 limbs (a joint behind the camera projects to NaN: the floor).
+    limb_px = float(np.mean(limb_lengths(project_to_pixels(start, camera))))
+    pixel_sigma = max(config.pixel_sigma_floor_px, config.pixel_sigma_limbs * limb_px) if math.isfinite(limb_px) \
+        else config.pixel_sigma_floor_px
     weight = np.ones(NUM_JOINTS)
     if confidence is not None:
         weight = _check("confidence", confidence, (NUM_JOINTS,))
