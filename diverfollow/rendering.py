@@ -17,7 +17,6 @@ naming the fix: start the workers with ``spawn`` or ``forkserver``.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import subprocess
 import sys
@@ -221,5 +220,9 @@ class SceneRenderer:
         self._gl = None
 
     def __del__(self) -> None:
-        with contextlib.suppress(Exception):  # interpreter shutdown may have taken the GL modules already
+        # Not contextlib.suppress: at interpreter shutdown this module's globals (contextlib among them) may
+        # already be None, and a renderer still alive then raised AttributeError from here.
+        try:  # noqa: SIM105
             self.close()
+        except Exception:  # the GL modules may be gone too
+            pass

@@ -39,7 +39,6 @@ import datetime
 import importlib.util
 import io
 import itertools
-import os
 import socket
 import sys
 import time
@@ -64,6 +63,7 @@ from diverfollow.config import (
 )
 from diverfollow.envs.perception_modes import PERCEPTION_MODES
 from diverfollow.io import check_output_dir, read_json, write_atomic, write_json
+from diverfollow.machine import available_cores
 from diverfollow.sweep_cell import Cell, FactorValue, check_task_and_policy, run_cell
 
 MANIFEST_FORMAT = "diverfollow.sweep/1"
@@ -326,10 +326,6 @@ def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
                          "'ray start --head' or leave --address out for a local one") from None  # fmt: skip
 
 
-def _available_cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
 @contextmanager
 def _ray_session(options: SweepOptions) -> Iterator[tuple[int, bool]]:
     """A Ray to run on (this process's if it has one; else a local one, or ``--address``'s).
@@ -349,7 +345,7 @@ def _ray_session(options: SweepOptions) -> Iterator[tuple[int, bool]]:
                 ray.init(address=options.address, **settings)
             else:
                 # "local": a new Ray for this sweep, never one that `ray start` left running here.
-                ray.init(address="local", num_cpus=options.workers or _available_cores(), **settings)
+                ray.init(address="local", num_cpus=options.workers or available_cores(), **settings)
         except (ConnectionError, RuntimeError, ValueError) as error:
             where = f"--address {options.address!r}" if options.address else "a local Ray"
             raise ValueError(f"{where}: Ray did not start ({str(error).splitlines()[0]})") from None

@@ -47,6 +47,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from diverfollow.geometry import FloatArray
 from diverfollow.io import write_atomic
+from diverfollow.machine import available_cores
 from diverfollow.perception.detector_net import INPUT_MEAN, INPUT_STD, HeatmapNet, normalise_crops
 from diverfollow.perception.detector_weights import load_detector
 from diverfollow.perception.heatmap_decoding import (
@@ -277,7 +278,9 @@ class TorchKeypointDetector(HeatmapKeypointDetector):
         model: the network (put in eval mode here).
         sigma, min_confidence, margin, flip_test: as :class:`HeatmapKeypointDetector`.
         num_threads: intra-op threads: torch's to set (None: leave torch's setting), and
-            onnxruntime's session (None: torch's current setting).
+            onnxruntime's session (None: the cores this process may run on, ``available_cores``; torch's
+            setting, fixed when torch was imported, would run two threads on a process later pinned to one
+            core, 42 against 30 ms a frame measured).
         engine: "onnxruntime" (default) or "torch" (:data:`ENGINES`).
 
     Raises:
@@ -302,7 +305,7 @@ class TorchKeypointDetector(HeatmapKeypointDetector):
         self.engine = engine
         if num_threads is not None:
             torch.set_num_threads(num_threads)
-        self._threads = num_threads if num_threads is not None else torch.get_num_threads()
+        self._threads = num_threads if num_threads is not None else available_cores()
         self._session: Any = None
         self._start_session()
 

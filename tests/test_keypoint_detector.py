@@ -314,3 +314,23 @@ def test_missing_onnxruntime_says_how_to_install(monkeypatch: pytest.MonkeyPatch
     assert TorchKeypointDetector(_tiny_net(), engine="torch").engine == "torch"  # ... PyTorch needs none
     with pytest.raises(ImportError, match=r"needs the onnx package.*pip install 'diverfollow\[onnx\]'"):
         export_onnx(_tiny_net(), tmp_path / "model.onnx")
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "sched_setaffinity"), reason="needs CPU affinity (Linux)")
+def test_onnxruntime_runs_on_the_cores_the_process_may_use():
+    # torch fixes its thread count when it is imported; a process pinned to one core later (the bench, taskset)
+    # must not get two onnxruntime threads fighting for that core.
+    import os
+
+    cores = os.sched_getaffinity(0)
+    torch_threads = torch.get_num_threads()
+    try:
+        os.sched_setaffinity(0, {min(cores)})
+        pinned = TorchKeypointDetector(_tiny_net(), num_threads=None)
+        assert pinned._session.get_session_options().intra_op_num_threads == 1
+    finally:
+        os.sched_setaffinity(0, cores)
+    free = TorchKeypointDetector(_tiny_net(), num_threads=None)
+    assert free._session.get_session_options().intra_op_num_threads == len(cores)
+    assert TorchKeypointDetector(_tiny_net(), num_threads=3)._session.get_session_options().intra_op_num_threads == 3
+    torch.set_num_threads(torch_threads)  # num_threads=3 set torch's too
