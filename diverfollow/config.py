@@ -150,6 +150,9 @@ DETECTOR_NOISE_KEYS: tuple[str, ...] = (
 #: How the ``full`` mode's keypoint detector cuts its crop: turned with the diver's roll, so
 #: that he is seen level (:mod:`diverfollow.perception.crop_orientation`), or always upright.
 CROP_ORIENTATIONS: tuple[str, ...] = ("roll", "upright")
+#: Whether the ``full`` mode's heatmap detector (the one it builds from weights) also runs on the mirrored crop
+#: and averages the two: +0.5 PCK points in follow views, twice the network's time (docs/benchmarks.md).
+DETECTOR_FLIP_TESTS: tuple[str, ...] = ("off", "on")
 
 
 @dataclass(frozen=True)
@@ -196,6 +199,12 @@ class PerceptionConfig:
     crop_orientation: str = _field(
         "roll", "full mode: the detector's crop turns with the diver's roll (roll) or stays upright (upright)",
         choices=CROP_ORIENTATIONS,
+    )
+    detector_flip_test: str = _field(
+        "off", "full mode: the detector it builds from weights also reads the mirrored crop and averages the two "
+        "(on: +0.5 PCK points in follow views, the same closed-loop errors, +7 ms a frame on 2 cores), or not "
+        "(off); a ready detector passed to the mode keeps its own setting",
+        choices=DETECTOR_FLIP_TESTS,
     )
     filter_accel_psd: float = _field(
         0.1, "Kalman filter: spectral density of the diver's acceleration (m²/s³)", (1e-4, 100.0)

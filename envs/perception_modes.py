@@ -422,6 +422,11 @@ class FullPerception:
     deterministic per seed like everything else (gymnasium's ``check_env`` checks it);
     :attr:`last_step` always has them.
 
+    A heatmap detector built here (from weights or an ONNX file) runs the flip test as the
+    scenario's ``perception.detector_flip_test`` says, set at every :meth:`reset` (off by
+    default: on the held-out Table 2 episodes the closed-loop errors were the same with it,
+    and it doubles the network's time); a ready ``detector`` keeps its own setting.
+
     The networks load when the mode is built (torch, and onnxruntime for the ONNX backend,
     are imported then, never by the other modes).
 
@@ -471,6 +476,8 @@ class FullPerception:
             self.detector: KeypointDetector = detector
         else:
             self.detector = make_detector(detector_weights, detector_backend, detector_onnx, num_threads)
+        # The scenario's perception.detector_flip_test sets the flip test of a detector built here, at every reset.
+        self._built_detector = detector is None
         if localiser is not None:
             if localiser_weights is not None:
                 raise ValueError("localiser (a ready localiser) excludes localiser_weights")
@@ -491,6 +498,7 @@ class FullPerception:
     def reset(self, world: World, rng: np.random.Generator) -> None:
         from diverfollow.perception.crop_orientation import CropOrientationConfig
         from diverfollow.perception.full_pipeline import DETECTION_RESIDUAL, SCALE_RANGE, FullPipeline
+        from diverfollow.perception.keypoint_detector import HeatmapKeypointDetector
 
         self._period = 1.0 / world.scenario.camera.rate_hz
         pipeline, filter_config = _episode_pipeline(
@@ -500,6 +508,8 @@ class FullPerception:
         if self.full is None or self.full.pipeline is not pipeline:
             self.full = FullPipeline(self.detector, self.localiser, pipeline)
         orientation = CropOrientationConfig.named(world.scenario.perception.crop_orientation)
+        if self._built_detector and isinstance(self.detector, HeatmapKeypointDetector):
+            self.detector.flip_test = world.scenario.perception.detector_flip_test == "on"
         self.full.reset(world.diver_limb_lengths(), filter_config, world.diver_bone_lengths(), orientation,
                         _bone_bias(world.scenario, self.calibration))  # fmt: skip
         self._hold.reset(world.time)

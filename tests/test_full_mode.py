@@ -305,3 +305,26 @@ def test_a_relocalised_box_elsewhere_starts_a_new_track_and_one_in_place_does_no
         step = full.push(frame, 0.1)
         assert step.box_source == "localiser" and np.array_equal(step.box_px, boxes[place])
         assert len(starts) - before == int(new_track), place  # a box sharing no pixel with the last crop
+
+
+def test_the_scenarios_flip_test_key_sets_a_built_detectors_flip_test_not_a_ready_ones(tmp_path: Path) -> None:
+    detector_file, localiser_file = _tiny_weights(tmp_path)
+    payload = detector_payload(HeatmapNet(input_size=64, widths=(8, 16), stem_blocks=0, num_modules=1).eval(), 2.0,
+                               0.0, {}, flip_test=True)  # fmt: skip
+    save_detector_weights(detector_file, payload)  # a file that records the flip test: the key still decides
+    ready = TorchKeypointDetector.from_weights(detector_file)
+    assert ready.flip_test
+    for flip, expected in (("off", False), ("on", True)):
+        built = FullPerception(detector_file, localiser_file)
+        env = gym.make("diverfollow/Follow-v0", perception=built, scenario="medium",
+                       overrides={"perception.detector_flip_test": flip})  # fmt: skip
+        env.reset(seed=0)
+        assert built.detector.flip_test is expected  # type: ignore[attr-defined]
+        kept = FullPerception(detector=ready, localiser_weights=localiser_file)
+        env = gym.make("diverfollow/Follow-v0", perception=kept, scenario="medium",
+                       overrides={"perception.detector_flip_test": flip})  # fmt: skip
+        env.reset(seed=0)
+        assert kept.detector.flip_test is True  # type: ignore[attr-defined]
+    with pytest.raises(ValueError, match="detector_flip_test"):
+        gym.make("diverfollow/Follow-v0", perception="oracle", scenario="medium",
+                 overrides={"perception.detector_flip_test": "sometimes"})  # fmt: skip
