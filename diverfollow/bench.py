@@ -13,11 +13,13 @@ still measured. ``render_fps`` is the onboard frame
 rate (MuJoCo render + water model) at the scenario's resolution; ``reset_ms`` the time of
 one reset (a new diver model is compiled); ``lifter_ms_per_frame`` the VideoPose5CH
 lifter at the paper's size on one thread, streaming vs recomputing the window;
-``detector_ms_by_engine`` the shipped keypoint detector's ``detect`` (one box, its flip
-test as the weights say) on one thread per engine (onnxruntime, the default, and PyTorch),
+``detector_ms_by_engine`` the shipped keypoint detector's ``detect`` (one box, the flip test
+as the scenario's ``perception.detector_flip_test`` says, as in the ``full`` mode) on one thread per
+engine (onnxruntime, the default, and PyTorch),
 the median of ``--lifter-frames`` calls each, the engines alternated call by call. Step
 figures time ``step`` alone, resets are outside the clock. By default the process is pinned
-to one CPU core.
+to one CPU core (steadier ratios); ``--cores 2`` gives the ``full`` figures on both of the reference
+machine's cores, where the detector's onnxruntime session runs two threads (``available_cores``).
 
 How the modes without rendering are compared. On a shared machine the load swings two- to
 threefold from one minute to the next, so modes timed one after another in long blocks give
@@ -56,7 +58,7 @@ import numpy as np
 
 import diverfollow  # noqa: F401  (registers the environments)
 from diverfollow.cli import error_exit, option, parse_options
-from diverfollow.config import PRESET_NAMES
+from diverfollow.config import PRESET_NAMES, make_scenario
 from diverfollow.envs.perception_modes import FullPerception
 from diverfollow.io import check_output_file, write_json
 from diverfollow.policies.scripted import ScriptedFollower
@@ -243,8 +245,9 @@ def _full_figures(options: BenchOptions) -> dict[str, Any]:
     }
 
 
-def detector_ms_by_engine(calls: int, seed: int = 0) -> dict[str, float]:
-    """The shipped detector's ``detect`` time (ms, median of ``calls``) per engine, alternated call by call.
+def detector_ms_by_engine(calls: int, seed: int = 0, flip_test: bool = False) -> dict[str, float]:
+    """The shipped detector's ``detect`` time (ms, median of ``calls``) per engine, alternated call by call,
+    with the flip test or without it.
 
     One thread each, one 640×480 frame of seeded noise and a diver-sized box: the network's
     work does not depend on what the crop shows. Raises what loading the weights raises.
@@ -254,8 +257,8 @@ def detector_ms_by_engine(calls: int, seed: int = 0) -> dict[str, float]:
 
     frame = np.random.default_rng(seed).integers(0, 256, (480, 640, 3), dtype=np.uint8)
     box = (280.0, 200.0, 360.0, 300.0)
-    detectors = {e: TorchKeypointDetector.from_weights(shipped_weights("detector"), num_threads=1, engine=e)
-                 for e in ENGINES}  # fmt: skip
+    detectors = {e: TorchKeypointDetector.from_weights(shipped_weights("detector"), num_threads=1, engine=e,
+                                                       flip_test=flip_test) for e in ENGINES}  # fmt: skip
     times: dict[str, list[float]] = {engine: [] for engine in ENGINES}
     for call in range(calls + 3):  # three untimed calls each first
         for engine, detector in detectors.items():
@@ -304,7 +307,8 @@ def _figures(options: BenchOptions) -> dict[str, Any]:
     timing = time_streaming_step(repeats=options.lifter_frames, threads=1, seed=options.seed)
     figures["lifter_ms_per_frame"] = {"stream": timing.streaming_ms, "window": timing.window_ms}
     if "full_unavailable" not in figures:
-        figures["detector_ms_by_engine"] = detector_ms_by_engine(options.lifter_frames, options.seed)
+        flip = make_scenario(options.scenario).perception.detector_flip_test == "on"
+        figures["detector_ms_by_engine"] = detector_ms_by_engine(options.lifter_frames, options.seed, flip)
     figures["machine"] = {
         "cpu_cores_used": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "cpu_cores": os.cpu_count(),

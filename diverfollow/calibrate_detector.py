@@ -342,11 +342,20 @@ frames where the detector ran.
 
 #: The options that say how records were made: written with them, checked against ``--from-records``'s.
 _RECORDING_OPTIONS = ("scenario", "episodes", "seed", "set")
+#: Recording facts that records written before them do not hold (not checked against those).
+_RECORDED_LATER = ("detector_flip_test",)
+
+
+def _flip_test(options: CalibrateDetectorOptions) -> str:
+    """The detector's flip test in the episodes (``perception.detector_flip_test`` of the scenarios and ``--set``)."""
+    overrides = parse_set_args(options.set)
+    return ",".join(sorted({make_scenario(name, overrides).perception.detector_flip_test
+                            for name in options.scenarios}))  # fmt: skip
 
 
 def _recording(options: CalibrateDetectorOptions) -> dict[str, Any]:
     return {"scenarios": options.scenarios, "episodes": options.episodes, "seed": options.seed,
-            "set": list(options.set)}  # fmt: skip
+            "set": list(options.set), "detector_flip_test": _flip_test(options)}  # fmt: skip
 
 
 def _save_records(path: Path, frames: DetectorErrorFrames, options: CalibrateDetectorOptions, command: str) -> None:
@@ -357,8 +366,9 @@ def _save_records(path: Path, frames: DetectorErrorFrames, options: CalibrateDet
     write_atomic(path, buffer.getvalue())
 
 
-def load_records(path: str | Path, options: CalibrateDetectorOptions) -> tuple[DetectorErrorFrames, str]:
-    """The frames of records written by ``--records``, and how they were recorded (the command, or a note).
+def load_records(path: str | Path, options: CalibrateDetectorOptions) -> tuple[DetectorErrorFrames, str, str]:
+    """The frames of records written by ``--records``, how they were recorded (the command, or a note) and the
+    detector's flip test then ("on", "off", or a note where the records predate keeping it).
 
     Raises:
         ValueError: not a readable records file (naming it and what is wrong), or records whose
@@ -381,16 +391,17 @@ def load_records(path: str | Path, options: CalibrateDetectorOptions) -> tuple[D
         frames = DetectorErrorFrames(**values)
     except (ValueError, TypeError) as exc:
         raise ValueError(f"--from-records {where!r}: {exc}") from None
+    unkept = "as the records were made (they predate keeping it)"
     if "recording" not in arrays:
         return frames, ("a command the records do not store (written before they kept it; this command without "
-                        "--from-records runs the same episodes)")
+                        "--from-records runs the same episodes)"), unkept
     recording = json.loads(str(arrays["recording"]))
     differ = [f"{key}: records {recording.get(key)!r}, options {value!r}" for key, value in _recording(options).items()
-              if recording.get(key) != value]  # fmt: skip
+              if recording.get(key) != value and (key in recording or key not in _RECORDED_LATER)]  # fmt: skip
     if differ:
         raise ValueError(f"--from-records {where!r} were recorded with other options ({'; '.join(differ)}): give "
                          f"those of the recording ({', '.join('--' + o for o in _RECORDING_OPTIONS)})")  # fmt: skip
-    return frames, f"`{recording.get('command', '?')}`"
+    return frames, f"`{recording.get('command', '?')}`", recording.get("detector_flip_test", unkept)
 
 
 def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseFit:
@@ -410,9 +421,9 @@ def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseF
         "localiser": Path(options.localiser_weights or shipped_weights("localiser")),
     }
     started = time.perf_counter()
-    recorded = ""
+    recorded, flip_test = "", _flip_test(options)
     if options.from_records:
-        frames, recorded = load_records(options.from_records, options)
+        frames, recorded, flip_test = load_records(options.from_records, options)
         paths["lifter"] = Path(options.lifter_weights) if options.lifter_weights else DEFAULT_LIFTER_WEIGHTS
     else:
         frames = _record(options, scenarios, paths)
@@ -420,11 +431,13 @@ def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseF
     wall = time.perf_counter() - started
     simulated = simulate_detections(fit.model, frames, np.random.default_rng(options.check_seed))
     weights = {kind: _weights_line(path) for kind, path in paths.items()}
+    weights["detector"] += f", flip test {flip_test} (`perception.detector_flip_test`)"
     source = {
         "command": command, "detector_weights": paths["detector"].name,
         "localiser_weights": paths["localiser"].name, "lifter_weights": paths["lifter"].name,
         "scenarios": options.scenarios, "episodes_per_scenario": options.episodes, "seed": options.seed,
-        "set": list(options.set), "counts": fit.counts, "proportional": fit.proportional, "wall_time_s": wall,
+        "set": list(options.set), "detector_flip_test": flip_test, "counts": fit.counts,
+        "proportional": fit.proportional, "wall_time_s": wall,
         **({"records": Path(options.from_records).name, "recorded_by": recorded} if options.from_records else {}),
     }  # fmt: skip
     fit.model.save(out, source)

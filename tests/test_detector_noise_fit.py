@@ -232,8 +232,13 @@ def test_calibrate_command_on_a_tiny_budget(tmp_path: Path, capsys: pytest.Captu
     assert calibrate_detector.main(refit) == 0
     assert json.loads(again.read_text())["model"] == json.loads(out.read_text())["model"]
     assert "frames read from the records `records.npz`" in again.with_suffix(".md").read_text()
+    # The detector's flip test (the scenario's perception.detector_flip_test) is recorded, carded and checked.
+    assert "flip test off (`perception.detector_flip_test`)" in text and source["detector_flip_test"] == "off"
+    assert "flip test off" in again.with_suffix(".md").read_text()
     with pytest.raises(SystemExit, match=r"recorded with other options \(episodes: records 1, options 2"):
         calibrate_detector.main([*refit[:3], "2", *refit[4:]])
+    with pytest.raises(SystemExit, match=r"detector_flip_test: records 'off', options 'on'"):
+        calibrate_detector.main([*refit, "--set", "perception.detector_flip_test=on"])
     damaged = tmp_path / "damaged.npz"
     damaged.write_bytes(records.read_bytes()[:500])
     with pytest.raises(SystemExit, match="--from-records .*damaged.npz.*: not a readable .npz file"):
