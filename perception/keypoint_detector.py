@@ -280,7 +280,7 @@ class TorchKeypointDetector(HeatmapKeypointDetector):
         num_threads: intra-op threads: torch's to set (None: leave torch's setting), and
             onnxruntime's session (None: the cores this process may run on, ``available_cores``; torch's
             setting, fixed when torch was imported, would run two threads on a process later pinned to one
-            core, 42 against 30 ms a frame measured).
+            core, each waiting on the other).
         engine: "onnxruntime" (default) or "torch" (:data:`ENGINES`).
 
     Raises:
