@@ -169,6 +169,7 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
     )
     if perception["measured_frames"]:
         print(format_table({band: perception[band] for band in BANDS}))
+        print("(overall: every measured frame, those between and beyond the three range bands included)")
 
 
 def _check_options(options: EvalOptions) -> tuple[list[str], dict[str, Any]]:
