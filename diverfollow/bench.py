@@ -61,6 +61,7 @@ from diverfollow.cli import error_exit, option, parse_options
 from diverfollow.config import PRESET_NAMES, make_scenario
 from diverfollow.envs.perception_modes import FullPerception
 from diverfollow.io import check_output_file, write_json
+from diverfollow.machine import available_cores
 from diverfollow.policies.scripted import ScriptedFollower
 
 
@@ -310,7 +311,7 @@ def _figures(options: BenchOptions) -> dict[str, Any]:
         flip = make_scenario(options.scenario).perception.detector_flip_test == "on"
         figures["detector_ms_by_engine"] = detector_ms_by_engine(options.lifter_frames, options.seed, flip)
     figures["machine"] = {
-        "cpu_cores_used": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "cpu_cores_used": available_cores(),
         "cpu_cores": os.cpu_count(),
         "load_average": {"start": list(load_at_start), "end": list(os.getloadavg())},
         "platform": platform.platform(),

@@ -151,7 +151,8 @@ DETECTOR_NOISE_KEYS: tuple[str, ...] = (
 #: that he is seen level (:mod:`diverfollow.perception.crop_orientation`), or always upright.
 CROP_ORIENTATIONS: tuple[str, ...] = ("roll", "upright")
 #: Whether the ``full`` mode's heatmap detector (the one it builds from weights) also runs on the mirrored crop
-#: and averages the two: +0.5 PCK points in follow views, twice the network's time (docs/benchmarks.md).
+#: and averages the two: +0.9 PCK points in follow views, +1.6 over every view, twice the network's time, no
+#: measured closed-loop gain (docs/benchmarks.md, 2026-12-24).
 DETECTOR_FLIP_TESTS: tuple[str, ...] = ("off", "on")
 
 
@@ -202,7 +203,7 @@ class PerceptionConfig:
     )
     detector_flip_test: str = _field(
         "off", "full mode: the detector it builds from weights also reads the mirrored crop and averages the two "
-        "(on: +0.5 PCK points in follow views, the same closed-loop errors, +7 ms a frame on 2 cores), or not "
+        "(on: +0.9 PCK points in follow views, no measured closed-loop gain, +7 ms a frame on 2 cores), or not "
         "(off); a ready detector passed to the mode keeps its own setting",
         choices=DETECTOR_FLIP_TESTS,
     )
