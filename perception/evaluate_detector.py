@@ -218,7 +218,7 @@ def _detector(options: EvaluateDetectorOptions) -> tuple[KeypointDetector, dict[
     path = Path(options.detector_onnx or options.detector_weights or shipped_weights("detector"))
     source = {"file": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""}
     if options.detector_onnx:
-        return OnnxKeypointDetector(path, num_threads=threads or 2, flip_test=flip), source
+        return OnnxKeypointDetector(path, num_threads=threads, flip_test=flip), source
     return TorchKeypointDetector.from_weights(path, num_threads=threads, flip_test=flip), source
 
 

@@ -241,7 +241,8 @@ class FullPipeline:
             lifter_weights: the lifter's weights.
             filter_config: Kalman parameters.
             scale_correction: "limbs" (paper eqs 4–5) or "none".
-            num_threads: CPU threads for the networks (None: the libraries' settings; ONNX: 2).
+            num_threads: CPU threads for the networks (None: the libraries' settings; onnxruntime: the cores
+                the process may run on).
             shape_refinement: "none" (the paper's) or "bones", which needs ``bone_lengths_m``,
                 the diver's 15 bone lengths (:class:`~diverfollow.perception.pipeline.PerceptionPipeline`).
 
@@ -363,7 +364,7 @@ def make_detector(
         if weights is not None:
             raise ValueError("detector_weights and detector_backend 'onnx' exclude each other: the ONNX model "
                              "is the detector")  # fmt: skip
-        return OnnxKeypointDetector(onnx_path, num_threads=num_threads if num_threads is not None else 2)
+        return OnnxKeypointDetector(onnx_path, num_threads=num_threads)
     if onnx_path is not None:
         raise ValueError(f"detector_onnx {str(onnx_path)!r} needs detector_backend 'onnx', got 'torch'")
     return TorchKeypointDetector.from_weights(weights if weights is not None else shipped_weights("detector"),

@@ -400,7 +400,8 @@ class OnnxKeypointDetector(HeatmapKeypointDetector):
     Args:
         path: the ``.onnx`` file.
         min_confidence, margin: as :class:`HeatmapKeypointDetector`.
-        num_threads: onnxruntime intra-op threads.
+        num_threads: onnxruntime intra-op threads (None: the cores this process may run on, as
+            :class:`TorchKeypointDetector`).
         sigma: overrides the model's metadata (None: the metadata's, else DEFAULT_SIGMA).
         flip_test: overrides the model's metadata (None: the metadata's, else off).
 
@@ -414,7 +415,7 @@ class OnnxKeypointDetector(HeatmapKeypointDetector):
         path: str | Path,
         min_confidence: float = DEFAULT_MIN_CONFIDENCE,
         margin: float = DEFAULT_MARGIN,
-        num_threads: int = 2,
+        num_threads: int | None = None,
         sigma: float | None = None,
         flip_test: bool | None = None,
     ) -> None:
@@ -422,7 +423,8 @@ class OnnxKeypointDetector(HeatmapKeypointDetector):
         if not path.is_file():
             _require("onnxruntime")  # a missing runtime is said first
             raise ValueError(f"ONNX detector {str(path)!r}: no such file")
-        session = _onnx_session(str(path), num_threads, repr(str(path)))
+        session = _onnx_session(str(path), num_threads if num_threads is not None else available_cores(),
+                                repr(str(path)))
         inputs, outputs = session.get_inputs(), session.get_outputs()
         if len(inputs) != 1 or len(outputs) < 1:
             raise ValueError(f"ONNX detector {str(path)!r}: expected one input and a heatmap output, got "

@@ -335,14 +335,15 @@ def refine_shape(
                 ftol=1e-8, xtol=1e-8, gtol=1e-8, maxfev=config.max_evaluations, factor=100.0,
                 diag=np.full(3 * NUM_JOINTS, 20.0))[0]  # fmt: skip
     X = x.reshape(NUM_JOINTS, 3)
-    projected = np.stack([fx * X[seen, 0] / X[seen, 2] + cx, fy * X[seen, 1] / X[seen, 2] + cy], axis=1)
-    rms = float(np.sqrt(np.mean(np.sum((projected - u) ** 2, axis=1))))
+    rms = float(np.sqrt(np.mean(np.sum((project_to_pixels(X[seen], camera) - u) ** 2, axis=1))))
     bone_error = float(np.max(np.abs(bone_lengths(X) - lengths)))
     reason = ""
-    if not np.all(np.isfinite(X)) or not math.isfinite(rms):
+    if not np.all(np.isfinite(X)):
         reason = "not finite"
-    elif np.any(X[:, 2] <= 0.05):
+    elif np.any(X[:, 2] <= 0.05):  # before the RMS: a joint at or behind the camera plane projects to NaN
         reason = "a joint behind the camera"
+    elif not math.isfinite(rms):
+        reason = "not finite"
     elif bone_error > config.max_bone_error_m:
         reason = f"bones {bone_error:.3f} m off the diver's (limit {config.max_bone_error_m:g} m)"
     return RefinedShape(X, rms, bone_error, not reason, reason, pixel_sigma)
