@@ -210,7 +210,7 @@ def _groups(frames: DetectorErrorFrames) -> list[tuple[str, np.ndarray, str]]:
     for band, (low, high) in RANGE_BANDS_M.items():
         groups.append((f"range {band} ({low:.2f}–{high:.2f} m)", bands == band, "all"))
     groups.append(("range outside the bands", bands == "", "all"))
-    view = DetectorNoiseModel.noiseless().roll_bins(frames.true_px)
+    view = DetectorNoiseModel.roll_bins(frames.true_px)
     for b, (low, high) in enumerate(zip(_EDGES[:-1], _EDGES[1:], strict=True)):
         groups.append((f"roll in the image {low:g}–{high:g}°", view == b, "all"))
     everything = np.ones(len(frames), dtype=bool)

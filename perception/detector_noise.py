@@ -262,34 +262,37 @@ class DetectorNoiseModel:
             swap_probability=0.0, outlier_probability=0.0, dropout_probability=0.0, occluded_dropout_probability=0.0,
         )  # fmt: skip
 
-    def apparent_size_px(self, keypoints_2d: ArrayLike) -> FloatArray:
+    # The geometry of a frame's joints reads no parameter: static, called on the class or on a model.
+
+    @staticmethod
+    def apparent_size_px(keypoints_2d: ArrayLike) -> FloatArray:
         """(T,) mean 2D length (px) of the 8 limbs of each frame (NaN limbs ignored; 0 if none)."""
-        k = check_joint_array("keypoints_2d", keypoints_2d, 2)
-        a, b = np.array([i for i, _ in LIMBS]), np.array([j for _, j in LIMBS])
-        lengths = np.linalg.norm(k[:, a] - k[:, b], axis=-1)
-        valid = np.isfinite(lengths)
-        counts = valid.sum(axis=1)
-        total = np.where(valid, lengths, 0.0).sum(axis=1)
-        return np.where(counts > 0, total / np.maximum(counts, 1), 0.0)
+        return _apparent_size(check_joint_array("keypoints_2d", keypoints_2d, 2))
 
     def biased_px(self, keypoints_2d: ArrayLike) -> FloatArray:
         """(T, 16, 2) the true joints moved by step 0's bias (px); one whose reference is not projected stays."""
         k = check_joint_array("keypoints_2d", keypoints_2d, 2)
+        return self._biased(k, _apparent_size(k))
+
+    def _biased(self, k: FloatArray, size: FloatArray) -> FloatArray:
+        """:meth:`biased_px` of checked joints ``k`` whose (T,) sizes are ``size``."""
         if not any(self.bone_bias_limbs):
             return k.copy()
-        return _along_bones(k, np.asarray(self.bone_bias_limbs))
+        return _along_bones(k, np.asarray(self.bone_bias_limbs), size)
 
-    def bone_directions(self, keypoints_2d: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    @staticmethod
+    def bone_directions(keypoints_2d: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """(T, 16, 2) unit image directions from each joint's :data:`BIAS_REFERENCE` joint to it, and (T, 16)
         their lengths (px); a direction is 0 where a joint is not projected or sits on its reference."""
         k = check_joint_array("keypoints_2d", keypoints_2d, 2)
-        bone = k - k[:, list(BIAS_REFERENCE)]
+        bone = k - k[:, _BIAS_REFERENCE]
         length = np.linalg.norm(bone, axis=-1)
         with np.errstate(invalid="ignore", divide="ignore"):
             unit = np.nan_to_num(np.where(length[..., None] > 1e-9, bone / length[..., None], 0.0))
         return unit, length
 
-    def toward_centre(self, keypoints_2d: ArrayLike) -> FloatArray:
+    @staticmethod
+    def toward_centre(keypoints_2d: ArrayLike) -> FloatArray:
         """(T, 16, 2) unit image directions from each joint to the mean of the frame's projected joints (0 at it)."""
         k = check_joint_array("keypoints_2d", keypoints_2d, 2)
         finite = np.isfinite(k).all(axis=-1, keepdims=True)
@@ -300,7 +303,8 @@ class DetectorNoiseModel:
             unit = towards / length
         return np.where(np.isfinite(unit) & (length > 1e-9), unit, 0.0)
 
-    def roll_bins(self, keypoints_2d: ArrayLike) -> np.ndarray:
+    @staticmethod
+    def roll_bins(keypoints_2d: ArrayLike) -> np.ndarray:
         """(T,) each frame's view bin (step 3b): |image angle| between "up" (−v) and Hip → Thorax, binned at
         :data:`ROLL_BIN_EDGES_DEG`; bin 0 where either joint is not projected or they coincide."""
         k = check_joint_array("keypoints_2d", keypoints_2d, 2)
@@ -312,7 +316,10 @@ class DetectorNoiseModel:
 
     def sigma_px(self, keypoints_2d: ArrayLike) -> FloatArray:
         """(T, 16) per-joint noise standard deviation σ_tj (px) per axis."""
-        size = self.apparent_size_px(keypoints_2d)
+        return self._sigma(self.apparent_size_px(keypoints_2d))
+
+    def _sigma(self, size: FloatArray) -> FloatArray:
+        """:meth:`sigma_px` of frames whose (T,) sizes are ``size``."""
         return (self.sigma0_px + self.sigma_limb_fraction * size)[:, None] * np.asarray(self.joint_sigma_factors)
 
     def apply(
@@ -334,7 +341,8 @@ class DetectorNoiseModel:
         k = check_joint_array("keypoints_2d", keypoints_2d, 2)
         T = k.shape[0]
         occ = _check_mask("occluded", occluded, (T, NUM_JOINTS))
-        sigma = self.sigma_px(k)
+        size = _apparent_size(k)
+        sigma = self._sigma(size)
         if occ is not None:
             sigma = np.where(occ, self.occluded_sigma_factor * sigma, sigma)
         xi = rng.standard_normal((T, NUM_JOINTS, 2))
@@ -357,8 +365,8 @@ class DetectorNoiseModel:
             for t in range(T):
                 step = self._outlier_step(step, rng, int(view[t]))
                 outliers[0][t], outliers[1][t] = step
-        anchor = self.biased_px(k)
-        return self._corrupt(k, anchor + error, rng, image_size, occ, states, anchor, view, outliers)
+        anchor = self._biased(k, size)
+        return self._corrupt(k, anchor + error, rng, image_size, occ, states, anchor, view, size, outliers)
 
     @property
     def corrupts_pairs(self) -> bool:
@@ -416,12 +424,13 @@ class DetectorNoiseModel:
         pair_states: np.ndarray | None,
         anchor: FloatArray,
         view: np.ndarray,
+        size: FloatArray,
         outliers: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> FloatArray:
         """Steps 3–6 (swaps, outliers, missing joints) on ``out`` = ``anchor`` + jitter, (T, 16, 2).
 
         ``k`` is the true 2D, ``anchor`` the biased one (:meth:`biased_px`), ``view`` its (T,) view bins
-        (:meth:`roll_bins`);
+        (:meth:`roll_bins`), ``size`` its (T,) sizes (:meth:`apparent_size_px`);
         ``pair_states``: (T, 3, 6) the pairs' chains of step 3 (:meth:`_pair_step`; None: none);
         ``outliers``: (T, 16) and (T, 16, 2), step 4's chains (:meth:`_outlier_step`; None:
         independent draws here).
@@ -439,7 +448,6 @@ class DetectorNoiseModel:
                 out[collapsed, a] = target[collapsed] + jitter[collapsed, a]
                 out[collapsed, b] = target[collapsed] + jitter[collapsed, b]
 
-        size = self.apparent_size_px(k)
         if outliers is None:  # independent per frame
             outlier = rng.random((T, NUM_JOINTS)) < self._outlier_shares(view)
             offset = _disc_offsets(self.outlier_radius_limbs, T * NUM_JOINTS, rng).reshape(T, NUM_JOINTS, 2)
@@ -503,7 +511,8 @@ class DetectorNoiseStream:
             raise ValueError(f"keypoints_2d must have shape ({NUM_JOINTS}, 2) px, got {k.shape}")
         k = k[None]
         occ = _check_mask("occluded", occluded, (NUM_JOINTS,))
-        sigma = self.model.sigma_px(k)[0][:, None]
+        size = _apparent_size(k)
+        sigma = self.model._sigma(size)[0][:, None]
         if occ is not None:
             sigma = np.where(occ[:, None], self.model.occluded_sigma_factor * sigma, sigma)
         xi = self.rng.standard_normal((NUM_JOINTS, 2))
@@ -522,9 +531,9 @@ class DetectorNoiseStream:
         if self.model.persistent_outliers:
             self._outliers = self.model._outlier_step(self._outliers, self.rng, int(view[0]))
             outliers = (self._outliers[0][None], self._outliers[1][None])
-        anchor = self.model.biased_px(k)
+        anchor = self.model._biased(k, size)
         return self.model._corrupt(k, anchor + error[None], self.rng, image_size, None if occ is None else occ[None],
-                                   states, anchor, view, outliers)[0]  # fmt: skip
+                                   states, anchor, view, size, outliers)[0]  # fmt: skip
 
 
 @lru_cache(maxsize=4)
@@ -560,12 +569,28 @@ def remove_bone_bias(keypoints_px: ArrayLike, bone_bias_limbs: ArrayLike) -> Flo
     return _along_bones(check_joint_array("keypoints_px", keypoints_px, 2), -bias)
 
 
-def _along_bones(k: FloatArray, shift: FloatArray) -> FloatArray:
+def _along_bones(k: FloatArray, shift: FloatArray, size: FloatArray | None = None) -> FloatArray:
     """(T, 16, 2) joints ``k`` each moved ``shift[j]`` · L_t along the image direction from its
-    :data:`BIAS_REFERENCE` joint to it, L_t and the directions read off ``k`` itself (step 0's geometry)."""
-    geometry = DetectorNoiseModel.noiseless()  # its geometry helpers read no parameter
-    unit, _ = geometry.bone_directions(k)
-    return k + shift[None, :, None] * geometry.apparent_size_px(k)[:, None, None] * unit
+    :data:`BIAS_REFERENCE` joint to it, L_t (``size``, None: computed) and the directions read off ``k``
+    itself (step 0's geometry)."""
+    unit, _ = DetectorNoiseModel.bone_directions(k)
+    if size is None:
+        size = _apparent_size(k)
+    return k + shift[None, :, None] * size[:, None, None] * unit
+
+
+_LIMB_A = np.array([i for i, _ in LIMBS])
+_LIMB_B = np.array([j for _, j in LIMBS])
+_BIAS_REFERENCE = np.array(BIAS_REFERENCE)
+
+
+def _apparent_size(k: FloatArray) -> FloatArray:
+    """:meth:`DetectorNoiseModel.apparent_size_px` of checked (T, 16, 2) joints."""
+    lengths = np.linalg.norm(k[:, _LIMB_A] - k[:, _LIMB_B], axis=-1)
+    valid = np.isfinite(lengths)
+    counts = valid.sum(axis=1)
+    total = np.where(valid, lengths, 0.0).sum(axis=1)
+    return np.where(counts > 0, total / np.maximum(counts, 1), 0.0)
 
 
 def _chain_step(share: ArrayLike, stay: ArrayLike, previous: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:

@@ -239,11 +239,6 @@ class ErrorStatistics(NamedTuple):
     no_detection_rate: float
 
 
-def _apparent_size(true_px: FloatArray) -> FloatArray:
-    # The model's own definition of L_t (an instance method that reads no parameter).
-    return DetectorNoiseModel.noiseless().apparent_size_px(true_px)
-
-
 class _PairStates(NamedTuple):
     """Step 1's per frame and left/right pair flags, each (N, 6)."""
 
@@ -327,11 +322,6 @@ def _least_stay(shares: tuple[float, ...], stays: tuple[float, ...]) -> tuple[fl
                  for s, a in zip(shares, stays, strict=True))  # fmt: skip
 
 
-def _toward_centre(true_px: FloatArray) -> FloatArray:
-    # The model's step-4 direction (an instance method that reads no parameter).
-    return DetectorNoiseModel.noiseless().toward_centre(true_px)
-
-
 def _fit_line(abs_error: FloatArray, size: FloatArray, factor: FloatArray, proportional: bool) -> tuple[float, float]:
     """σ₀, f ≥ 0: least squares of |e|·√(π/2) ≈ (σ₀ + f·L)·c over the given errors (1-D arrays)."""
     target = _SQRT_HALF_PI * abs_error
@@ -351,7 +341,7 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
             :data:`MIN_VISIBLE_DETECTIONS` visible joints found (the message gives both counts).
     """
     n = len(frames)
-    size = _apparent_size(frames.true_px)
+    size = DetectorNoiseModel.apparent_size_px(frames.true_px)
     ran = frames.detector_ran & (size > 0.0)
     in_image = frames.in_image & np.isfinite(frames.true_px).all(axis=-1) & ran[:, None]
     occluded = frames.occluded & in_image
@@ -374,7 +364,7 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
     # Step 1: swaps per pair, then every swapped pair crossed back (detections, and which were found).
     decidable, swapped, crossed, collapsed, onto_second = _pair_states(frames, size)
     # The model's collapse overrides its swap: a swap shows only where the pair is not collapsed.
-    view = DetectorNoiseModel.noiseless().roll_bins(frames.true_px)  # reads no parameter
+    view = DetectorNoiseModel.roll_bins(frames.true_px)
     pair_share, pair_view = _view_factors(decidable & ~collapsed, swapped, view)
     collapse_share, collapse_view = _view_factors(decidable, collapsed, view)
     pair_stay = _least_stay(pair_share, _persistence(decidable & ~collapsed, swapped, frames.track))
@@ -392,7 +382,7 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
     found = np.isfinite(raw_error).all(axis=-1) & in_image
     size_tj = np.broadcast_to(size[:, None], (n, NUM_JOINTS))
     # Step 0's bone directions (unit, image) and where they are long enough to carry a bias.
-    unit, bone_length = DetectorNoiseModel.noiseless().bone_directions(k)  # reads no parameter
+    unit, bone_length = DetectorNoiseModel.bone_directions(k)
     directed = np.nan_to_num(bone_length) >= BIAS_MIN_BONE * size_tj
     along = np.sum(np.where(found[..., None], raw_error, 0.0) * unit, axis=-1) / np.maximum(size_tj, 1e-12)
     bias = np.zeros(NUM_JOINTS)
@@ -454,7 +444,7 @@ def fit_detector_noise(frames: DetectorErrorFrames) -> DetectorNoiseFit:
 
     # Step 4: outlier radius and probability.
     defaults = DetectorNoiseModel()
-    inward_unit = _toward_centre(k)
+    inward_unit = DetectorNoiseModel.toward_centre(k)
     outlier_inward = 0.0
     if flagged.any():
         offsets = error[flagged] / size_tj[flagged][:, None]  # (M, 2) in units of L_t
@@ -555,7 +545,7 @@ def error_statistics(
     if joints not in ("all", "visible", "occluded"):
         raise ValueError(f"joints must be 'all', 'visible' or 'occluded', got {joints!r}")
     selected = np.ones(len(frames), dtype=bool) if rows is None else np.asarray(rows, dtype=bool)
-    size = _apparent_size(frames.true_px)
+    size = DetectorNoiseModel.apparent_size_px(frames.true_px)
     in_view = selected & (frames.in_image.sum(axis=1) >= 8)
     ran = selected & frames.detector_ran & (size > 0.0)  # as the fit counts them
     mask = frames.in_image & np.isfinite(frames.true_px).all(axis=-1) & ran[:, None]
@@ -586,7 +576,7 @@ def joint_bias(frames: DetectorErrorFrames) -> FloatArray:
     A detector that places a joint consistently off its label (e.g. the hip centre a little
     low) shows here; NaN for a joint never found.
     """
-    size = _apparent_size(frames.true_px)
+    size = DetectorNoiseModel.apparent_size_px(frames.true_px)
     mask = frames.in_image & ~frames.occluded & frames.detector_ran[:, None] & (size > 0)[:, None]
     mask &= np.isfinite(frames.detected_px).all(axis=-1) & np.isfinite(frames.true_px).all(axis=-1)
     relative = (frames.detected_px - frames.true_px) / np.where(size > 0, size, 1.0)[:, None, None]

@@ -126,6 +126,19 @@ def _pair_swaps(out: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.stack(swapped, axis=1)
 
 
+_STREAM_SHARE = 4
+"""The stream form draws frame by frame in Python (~1 ms a frame): its statistical tests run on a quarter
+of the batch form's frames, their tolerances twice as wide (the spread of a share goes as 1/√frames)."""
+
+
+def _frames(frames: int, form: str) -> int:
+    return frames if form == "batch" else frames // _STREAM_SHARE
+
+
+def _tol(atol: float, form: str) -> float:
+    return atol if form == "batch" else atol * _STREAM_SHARE**0.5
+
+
 def _drawn(model: DetectorNoiseModel, truth: np.ndarray, rng: np.random.Generator, form: str) -> np.ndarray:
     """The model's output on ``truth`` (T, 16, 2), as one batch or as a stream of frames."""
     if form == "batch":
@@ -138,14 +151,14 @@ def _drawn(model: DetectorNoiseModel, truth: np.ndarray, rng: np.random.Generato
 def test_pair_swaps_are_markov_chains_with_the_fitted_share_and_persistence(form: str) -> None:
     share, stay = (0.1, 0.5, 0.65, 0.0, 0.38, 0.49), (0.2, 0.74, 0.74, 0.0, 0.8, 0.73)
     model = dataclasses.replace(DetectorNoiseModel.noiseless(), pair_swap_probability=share, pair_swap_persistence=stay)
-    truth = _still_pose(20000)
+    truth = _still_pose(_frames(20000, form))
     out = _drawn(model, truth, np.random.default_rng(5), form)
     swapped = _pair_swaps(out, truth)
-    np.testing.assert_allclose(swapped.mean(axis=0), share, atol=0.03)
+    np.testing.assert_allclose(swapped.mean(axis=0), share, atol=_tol(0.03, form))
     for p in range(len(LR_PAIRS)):
         if share[p] > 0:
             before, after = swapped[:-1, p], swapped[1:, p]
-            assert after[before].mean() == pytest.approx(stay[p], abs=0.03)
+            assert after[before].mean() == pytest.approx(stay[p], abs=_tol(0.03, form))
     unswapped = ~swapped.any(axis=1)
     np.testing.assert_array_equal(out[unswapped], truth[unswapped])  # a noiseless model moves nothing else
 
@@ -205,17 +218,17 @@ def test_persistent_outliers_are_chains_that_keep_their_offset_and_lean_inward(f
     the offsets' mean moved towards the body's centre by outlier_inward_limbs · L."""
     model = dataclasses.replace(DetectorNoiseModel.noiseless(), outlier_probability=0.2, outlier_persistence=0.7,
                                 outlier_radius_limbs=0.5, outlier_inward_limbs=0.3)  # fmt: skip
-    truth = _still_pose(12000)
+    truth = _still_pose(_frames(12000, form))
     out = _drawn(model, truth, np.random.default_rng(4), form)
     offset = out - truth
     outlier = np.any(offset != 0.0, axis=-1)
-    assert outlier.mean() == pytest.approx(0.2, abs=0.01)
-    assert outlier[1:][outlier[:-1]].mean() == pytest.approx(0.7, abs=0.02)
+    assert outlier.mean() == pytest.approx(0.2, abs=_tol(0.01, form))
+    assert outlier[1:][outlier[:-1]].mean() == pytest.approx(0.7, abs=_tol(0.02, form))
     kept = outlier[1:] & outlier[:-1]
     np.testing.assert_array_equal(offset[1:][kept], offset[:-1][kept])  # a still pose: the same offset, exactly
     size = model.apparent_size_px(truth[:1])[0]
     inward = np.sum(offset * model.toward_centre(truth), axis=-1)[outlier] / size
-    assert inward.mean() == pytest.approx(0.3, abs=0.02)
+    assert inward.mean() == pytest.approx(0.3, abs=_tol(0.02, form))
     assert np.linalg.norm(offset[outlier], axis=-1).max() <= (0.3 + 0.5) * size + 1e-9
     with pytest.raises(ValueError, match="outliers cannot be a share 0.8 of the frames staying with probability 0.1"):
         DetectorNoiseModel(outlier_probability=0.8, outlier_persistence=0.1)
@@ -255,20 +268,21 @@ def test_view_factors_scale_the_pair_and_outlier_shares_by_the_bodys_roll_in_the
                                    outlier_joint_factors=tuple(joint_factors))  # fmt: skip
     stays, outlier_stays = [], []
     for b, angle in enumerate(angles):
-        truth = _rolled(np.broadcast_to(upright, (5000, 16, 2)).copy(), angle)
+        truth = _rolled(np.broadcast_to(upright, (_frames(5000, form), 16, 2)).copy(), angle)
         np.testing.assert_array_equal(pairs.roll_bins(truth[:2]), [b, b])
         out = _drawn(pairs, truth, np.random.default_rng(10 + b), form)
         for p, share in ((1, 0.2), (2, 0.3)):
             a_, b_ = LR_PAIRS[p]
             collapsed = np.all(out[:, a_] == out[:, b_], axis=1)
-            assert collapsed.mean() == pytest.approx(min(share * factors[b], 1.0), abs=0.035), (angle, p)
+            assert collapsed.mean() == pytest.approx(min(share * factors[b], 1.0), abs=_tol(0.035, form)), (angle, p)
             stays.append(collapsed[1:][collapsed[:-1]])
         moved = np.any(_drawn(outliers, truth, np.random.default_rng(20 + b), form) != truth, axis=-1)
-        np.testing.assert_allclose(moved.mean(axis=0), 0.05 * outlier_factors[b] * joint_factors, atol=0.03)
-        assert moved.mean() == pytest.approx(0.05 * outlier_factors[b], abs=0.01), angle
+        np.testing.assert_allclose(moved.mean(axis=0), 0.05 * outlier_factors[b] * joint_factors,
+                                   atol=_tol(0.03, form))  # fmt: skip
+        assert moved.mean() == pytest.approx(0.05 * outlier_factors[b], abs=_tol(0.01, form)), angle
         outlier_stays.append(moved[1:][moved[:-1]])
-    assert np.concatenate(stays).mean() == pytest.approx(0.6, abs=0.03)  # every bin's chains persist alike
-    assert np.concatenate(outlier_stays).mean() == pytest.approx(0.5, abs=0.03)
+    assert np.concatenate(stays).mean() == pytest.approx(0.6, abs=_tol(0.03, form))  # every bin's chains persist alike
+    assert np.concatenate(outlier_stays).mean() == pytest.approx(0.5, abs=_tol(0.03, form))
     no_spine = _still_pose(1)
     no_spine[0, THORAX] = np.nan
     assert pairs.roll_bins(no_spine)[0] == 0

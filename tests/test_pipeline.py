@@ -190,7 +190,7 @@ def test_a_detectors_bone_bias_is_taken_out_before_the_stack():
     bias = np.zeros(16)
     bias[[0, 1, 4, 11, 12, 14, 15]] = [-0.08, -0.05, -0.05, -0.06, -0.05, -0.07, -0.05]
     biased = DetectorNoiseModel(bone_bias_limbs=tuple(bias)).biased_px(np.stack([f[1] for f in frames]))
-    size = DetectorNoiseModel.noiseless().apparent_size_px(np.stack([f[1] for f in frames]))
+    size = DetectorNoiseModel.apparent_size_px(np.stack([f[1] for f in frames]))
     for correction in (bias, None):
         lifter = RecordingLifter(frames, scale=1.0)
         pipeline = PerceptionPipeline(lifter, world.intrinsics, world.diver_limb_lengths(), bone_bias_limbs=correction)
