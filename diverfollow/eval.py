@@ -6,7 +6,7 @@ the heading error, :mod:`diverfollow.scoring`) on each scenario of ``--scenario`
 (one preset, or several comma-separated), prints a summary table and writes
 ``OUT/report.json`` (options, scenarios, one row per episode, summary; with several
 scenarios also ``summary.by_scenario``). ``summary.perception`` scores the perception
-in the loop as the paper's Table 2 does, per range band and overall, on the camera
+in the loop as the paper's Table 2 does, per range band, the bands pooled and overall, on the camera
 frames with a fresh estimate while the diver was in view (``coverage`` is their share of
 those frames). ``--plots`` adds PNG figures of the first episode and ``--video`` an MP4
 of its onboard view with the true (solid) and estimated (thin) diver axes drawn on it.
@@ -169,7 +169,8 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
     )
     if perception["measured_frames"]:
         print(format_table({band: perception[band] for band in BANDS}))
-        print("(overall: every measured frame, those between and beyond the three range bands included)")
+        print("(in_bands: the frames of the three bands pooled; overall: every measured frame, those between and "
+              "beyond the bands included)")  # fmt: skip
 
 
 def _check_options(options: EvalOptions) -> tuple[list[str], dict[str, Any]]:

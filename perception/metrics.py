@@ -40,8 +40,9 @@ __all__ = [
     "translation_error",
 ]
 
-#: Table-2 columns: the three range bands, then all frames.
-BANDS: tuple[str, ...] = ("close", "medium", "long", "overall")
+#: Table-2 columns: the three range bands, the frames in any of them ("in_bands", not the paper's), then all
+#: frames ("overall": also those between and beyond the bands, such as an approach from far away).
+BANDS: tuple[str, ...] = ("close", "medium", "long", "in_bands", "overall")
 
 
 # --------------------------------------------------------------------------- shape checks
@@ -246,8 +247,9 @@ def pose_error_table(
     Returns ``{band: row}`` for ``band`` in :data:`BANDS`, each row with exactly the keys
     of :data:`TABLE2_KEYS` — means over the band's frames: ``x/y/z_err_cm`` and
     ``trans_err_cm`` in cm, ``roll/pitch/yaw_err_deg`` and ``orient_err_deg`` in degrees,
-    ``rte`` and ``add_0_5`` as fractions. The band is that of the true range ‖t‖; frames
-    outside all three bands count in "overall" only; a band with no frames has NaN values.
+    ``rte`` and ``add_0_5`` as fractions. The band is that of the true range ‖t‖; "in_bands"
+    pools the frames of the three bands, "overall" every frame (those outside all three bands
+    count there only); a band with no frames has NaN values.
     """
     R, R_hat = _rotations("R_true", R_true), _rotations("R_est", R_est)
     t, t_hat = _vectors("t_true", t_true), _vectors("t_est", t_est)
@@ -275,7 +277,7 @@ def pose_error_table(
     bands = range_band(np.linalg.norm(t, axis=-1))
     table: dict[str, dict[str, float]] = {}
     for band in BANDS:
-        mask = np.ones(len(t), dtype=bool) if band == "overall" else bands == band
+        mask = {"overall": np.ones(len(t), dtype=bool), "in_bands": bands != ""}.get(band, bands == band)
         if not mask.any():
             table[band] = dict.fromkeys(TABLE2_KEYS, math.nan)
             continue

@@ -145,7 +145,7 @@ def test_pose_error_table_keys_bands_and_units():
     t_hat = t + [0.10, 0.0, 0.0]  # 10 cm in x
     R_hat = R @ rot_x(math.radians(90.0))
     table = M.pose_error_table(R, t, R_hat, t_hat, P, body_height=1.8)
-    assert list(table) == ["close", "medium", "long", "overall"]
+    assert list(table) == ["close", "medium", "long", "in_bands", "overall"]
     for row in table.values():
         assert tuple(row) == TABLE2_KEYS
     assert table["close"]["x_err_cm"] == pytest.approx(10.0)
@@ -156,6 +156,7 @@ def test_pose_error_table_keys_bands_and_units():
     per_axis = [table["overall"][f"{axis}_err_deg"] for axis in ("roll", "pitch", "yaw")]
     assert per_axis == pytest.approx([90.0, 0.0, 0.0], abs=1e-9)
     assert table["overall"]["rte"] == pytest.approx(np.mean([0.1 / r for r in ranges]))
+    assert table["in_bands"]["rte"] == pytest.approx(np.mean([0.1 / r for r in ranges if r != 8.0]))
     add = M.add_metric(P, R, t, R_hat, t_hat)
     assert table["overall"]["add_0_5"] == pytest.approx(np.mean(add < 0.9))
     # An empty band reports NaN, not zero.
