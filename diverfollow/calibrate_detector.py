@@ -47,6 +47,7 @@ from diverfollow.cli import error_exit, option, parse_options
 from diverfollow.config import RANGE_BANDS_M, Scenario, make_scenario, parse_scenario_names, parse_set_args
 from diverfollow.envs.perception_modes import FullPerception
 from diverfollow.io import check_output_file, write_atomic
+from diverfollow.perception.detector_error_bank import MIN_CELL_ROWS, RANGE_EDGES_M, SHAPE_EDGES, DetectorErrorBank
 from diverfollow.perception.detector_noise import ROLL_BIN_EDGES_DEG, DetectorNoiseModel
 from diverfollow.perception.detector_noise_fit import (
     DetectorErrorFrames,
@@ -85,6 +86,8 @@ class CalibrateDetectorOptions:
     records: str = option("", "also write the per-frame records to this .npz")
     from_records: str = option("", "fit to the records of an earlier run (.npz written by --records) instead of "
                                    "running episodes; give that run's --scenario, --episodes, --seed and --set")
+    bank: str = option("", "also write the detector's recorded errors, replayed by view by "
+                           "perception.detector_noise=replay, to this .npz (its card beside, .md)")
     quiet: bool = option(False, "no progress bar")
 
     def __post_init__(self) -> None:
@@ -98,6 +101,8 @@ class CalibrateDetectorOptions:
             raise ValueError(f"--records must name an .npz file, got {self.records!r}")
         if self.from_records and not self.from_records.endswith(".npz"):
             raise ValueError(f"--from-records must name an .npz file, got {self.from_records!r}")
+        if self.bank and not self.bank.endswith(".npz"):
+            raise ValueError(f"--bank must name an .npz file, got {self.bank!r}")
         if self.from_records and self.records:
             raise ValueError("--from-records and --records exclude each other (the records are already written)")
         if self.detector_weights and self.detector_onnx:
@@ -414,6 +419,9 @@ def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseF
     check_output_file(out.with_suffix(".md"), "--out")
     if options.records:
         check_output_file(options.records, "--records")
+    if options.bank:
+        check_output_file(options.bank, "--bank")
+        check_output_file(Path(options.bank).with_suffix(".md"), "--bank")
     overrides = parse_set_args(options.set)
     scenarios = {name: make_scenario(name, overrides) for name in options.scenarios}
     paths: dict[str, Path] = {
@@ -445,7 +453,84 @@ def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseF
     write_atomic(out.with_suffix(".md"), text.encode())
     if options.records:
         _save_records(Path(options.records), frames, options, command)
+    if options.bank:
+        recording = f"{recorded or command}; {weights['detector']}"
+        bank = DetectorErrorBank.from_records(frames, source=recording)
+        bank.save(options.bank)
+        write_atomic(Path(options.bank).with_suffix(".md"), bank_card(bank, frames, command, weights).encode())
     return fit
+
+
+def _bin_names(edges: tuple[float, ...], unit: str) -> list[str]:
+    """Names of the bins that ``edges`` split a line into ("below 4 m", "4–7.5 m", "above 7.5 m")."""
+    inner = [f"{lo:g}–{hi:g}{unit}" for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+    return [f"below {edges[0]:g}{unit}", *inner, f"above {edges[-1]:g}{unit}"]
+
+
+def bank_card(bank: DetectorErrorBank, frames: DetectorErrorFrames, command: str, weights: dict[str, str]) -> str:
+    """The card (Markdown) of a detector error bank: what it was recorded from, its rows and view cells, and the
+    recorded errors by range and foreshortening bin."""
+    name = "detector_error_bank"
+    levels = []
+    for level, what in enumerate(("range, foreshortening, roll, occlusion", "range, foreshortening, roll",
+                                  "range, foreshortening", "range")):  # fmt: skip
+        _, counts = np.unique(bank.cells[:, level], return_counts=True)
+        sparse = counts < MIN_CELL_ROWS
+        levels.append(f"| {what} | {len(counts)} | {int(sparse.sum())} | {int(counts[sparse].sum())} |")
+    size = np.linalg.norm(bank.errors, axis=-1)  # in units of L_t
+    rows = []
+    range_names = _bin_names(RANGE_EDGES_M, " m")
+    shape_names = _bin_names(SHAPE_EDGES, "")
+    shape_bins = len(shape_names)
+    for r, range_name in enumerate(range_names):
+        for q, shape_name in enumerate(shape_names):
+            pick = bank.cells[:, 2] == r * shape_bins + q
+            errors = size[pick][bank.recorded[pick]]
+            found = errors[np.isfinite(errors)]
+            if not len(found):
+                continue
+            rows.append(f"| {range_name} | {shape_name} | {int(pick.sum())} | {np.median(found):.3f} | "
+                        f"{np.percentile(found, 90):.3f} | {100 * np.mean(found > 0.5):.1f} | "
+                        f"{100 * (1 - len(found) / len(errors)):.2f} |")  # fmt: skip
+    ran = int(np.count_nonzero(frames.detector_ran))
+    return "\n".join([
+        f"# Detector error bank — `{name}.npz`, replayed by `perception.detector_noise=replay`",
+        "",
+        "Written by `python -m diverfollow.calibrate_detector --bank`; do not edit by hand. What it holds and how",
+        "it is replayed: `diverfollow.perception.detector_error_bank`. Use it with",
+        "`python -m diverfollow.eval --perception synthetic --set perception.detector_noise=replay` (the bank",
+        "shipped as `perception/weights/detector_error_bank.npz`; the fitted model beside it, `detector_noise.json`,",
+        "gives the joints the bank did not record and the bias along the bones the pipeline takes out).",
+        "",
+        "## What it was recorded from",
+        "",
+        *(f"* {kind}: {line}" for kind, line in weights.items()),
+        f"* {len(frames)} camera frames of `full`-mode episodes, {ran} with a detection; the bank keeps the "
+        f"{len(bank)} of them with a detection and the diver's size known, one row each",
+        "",
+        "```",
+        command,
+        "```",
+        "",
+        "## View cells",
+        "",
+        f"A frame draws from the finest level whose cell holds at least {MIN_CELL_ROWS} rows.",
+        "",
+        "| level | cells | cells with fewer rows | their rows |",
+        "| --- | --- | --- | --- |",
+        *levels,
+        "",
+        "## Recorded errors",
+        "",
+        "Distance between the detected and the true joint in units of the diver's apparent limb length L_t, over",
+        "the joints in the image the detector found; gross: beyond half a limb; missed: reported missing. The",
+        "foreshortening q = L_t · range / image width is about 0.2 for an adult seen side-on.",
+        "",
+        "| range | q | rows | median | p90 | gross (%) | missed (%) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+        *rows,
+        "",
+    ])
 
 
 def _record(options: CalibrateDetectorOptions, scenarios: dict[str, Scenario], paths: dict[str, Path]

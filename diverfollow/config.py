@@ -140,8 +140,10 @@ SHAPE_REFINEMENTS: tuple[str, ...] = ("none", "bones")
 BONE_BIAS_CORRECTIONS: tuple[str, ...] = ("model", "none")
 #: Which detector-noise model the ``synthetic`` mode draws from: the one fitted to the shipped
 #: detector's measured errors (``perception/weights/detector_noise.json``, written by
-#: ``python -m diverfollow.calibrate_detector``) or the parametric ``perception.detector_*`` keys.
-DETECTOR_NOISE_SOURCES: tuple[str, ...] = ("calibrated", "keys")
+#: ``python -m diverfollow.calibrate_detector``), the shipped detector's recorded whole-frame errors
+#: replayed by view (``perception/weights/detector_error_bank.npz``, ``calibrate_detector --bank``; the
+#: fitted model where a joint's error was not recorded) or the parametric ``perception.detector_*`` keys.
+DETECTOR_NOISE_SOURCES: tuple[str, ...] = ("calibrated", "replay", "keys")
 #: The keys of the parametric detector-noise model (``perception.detector_noise=keys``).
 DETECTOR_NOISE_KEYS: tuple[str, ...] = (
     "detector_jitter_px", "detector_jitter_size_fraction", "detector_swap_probability",
@@ -162,7 +164,9 @@ class PerceptionConfig:
 
     detector_noise: str = _field(
         "calibrated", "synthetic mode's detector noise: calibrated (fitted to the shipped detector's measured 2D "
-        "errors, perception/weights/detector_noise.json) or keys (the parametric perception.detector_* keys)",
+        "errors, perception/weights/detector_noise.json), replay (the shipped detector's recorded errors, whole "
+        "frames of a like view, perception/weights/detector_error_bank.npz) or keys (the parametric "
+        "perception.detector_* keys)",
         choices=DETECTOR_NOISE_SOURCES,
     )
     detector_jitter_px: float = _field(1.0, "keys model: detector jitter floor, std per axis (px)", (0.0, 20.0))

@@ -134,9 +134,12 @@ def noise_free_detector(world: World) -> Any:
     the scenario's model drops them (:func:`~diverfollow.envs.perception_modes.scenario_detector_noise`):
     what the detector cannot see stays unseen; only its errors go.
     """
+    from diverfollow.perception.detector_error_bank import ReplayedDetectorNoise
     from diverfollow.perception.detector_noise import DetectorNoiseModel
 
-    dropped = scenario_detector_noise(world.scenario).occluded_dropout_probability
+    noise = scenario_detector_noise(world.scenario)
+    model = noise.model if isinstance(noise, ReplayedDetectorNoise) else noise  # a replay's missing joints: its model's
+    dropped = model.occluded_dropout_probability
     return dataclasses.replace(DetectorNoiseModel.noiseless(), occluded_dropout_probability=dropped)
 
 

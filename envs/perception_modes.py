@@ -33,6 +33,7 @@ from diverfollow.world.world import World
 
 if TYPE_CHECKING:  # the learned stack (torch) loads only when a mode that needs it is built
     from diverfollow.perception.crop_tracker import FrameLocaliser
+    from diverfollow.perception.detector_error_bank import DetectorErrorReplay, ReplayedDetectorNoise
     from diverfollow.perception.detector_noise import DetectorNoiseModel, DetectorNoiseStream
     from diverfollow.perception.error_model import PerceptionErrorModel
     from diverfollow.perception.full_pipeline import FullPipeline, FullStep
@@ -144,18 +145,23 @@ def _world_filter_estimate(world: World, f: FilteredPose, hold: _HeldEstimate) -
     return hold.keep(estimate, world.time - f.age_s)
 
 
-def scenario_detector_noise(scenario: Scenario) -> DetectorNoiseModel:
+def scenario_detector_noise(scenario: Scenario) -> DetectorNoiseModel | ReplayedDetectorNoise:
     """The ``synthetic`` mode's detector-noise model for the scenario's ``perception.detector_noise``.
 
     ``calibrated``: the model fitted to the shipped detector
-    (:func:`~diverfollow.perception.detector_noise.calibrated_detector_noise`); ``keys``: the
-    parametric model of the ``perception.detector_*`` keys (every other field at its default).
+    (:func:`~diverfollow.perception.detector_noise.calibrated_detector_noise`); ``replay``: the shipped
+    detector's recorded errors (:func:`~diverfollow.perception.detector_error_bank.shipped_replay`);
+    ``keys``: the parametric model of the ``perception.detector_*`` keys (every other field at its default).
     """
     from diverfollow.perception.detector_noise import DetectorNoiseModel, calibrated_detector_noise
 
     keys = scenario.perception
     if keys.detector_noise == "calibrated":
         return calibrated_detector_noise()
+    if keys.detector_noise == "replay":
+        from diverfollow.perception.detector_error_bank import shipped_replay
+
+        return shipped_replay()
     return DetectorNoiseModel(
         sigma0_px=keys.detector_jitter_px, sigma_limb_fraction=keys.detector_jitter_size_fraction,
         swap_probability=keys.detector_swap_probability, outlier_probability=keys.detector_outlier_probability,
@@ -164,7 +170,9 @@ def scenario_detector_noise(scenario: Scenario) -> DetectorNoiseModel:
     )  # fmt: skip
 
 
-def _bone_bias(scenario: Scenario, model: DetectorNoiseModel | None, correction: str | None = None) -> FloatArray:
+def _bone_bias(
+    scenario: Scenario, model: DetectorNoiseModel | ReplayedDetectorNoise | None, correction: str | None = None
+) -> FloatArray:
     """The bias along the bones the pipeline takes out of the detections (``correction``, None: the scenario's
     ``perception.bone_bias_correction``): ``model``'s (None: no model stands for the detector), or zeros."""
     if (correction or scenario.perception.bone_bias_correction) == "none" or model is None:
@@ -274,7 +282,7 @@ class SyntheticPerception:
     def __init__(
         self,
         weights: str | Path | None = None,
-        detector_noise: DetectorNoiseModel | str | Path | None = None,
+        detector_noise: DetectorNoiseModel | ReplayedDetectorNoise | str | Path | None = None,
         filter_config: FilterConfig | None = None,
         points_2d: str = "refined",
         shape_3d: str = "lifter",
@@ -305,7 +313,7 @@ class SyntheticPerception:
         self.pipeline: PerceptionPipeline | None = None
         self.last_step: PipelineStep | None = None
         self.last_detection: np.ndarray | None = None
-        self._noise: DetectorNoiseStream | None = None
+        self._noise: DetectorNoiseStream | DetectorErrorReplay | None = None
         self._hold = _HeldEstimate()
         self._period = 0.0
 
@@ -328,7 +336,8 @@ class SyntheticPerception:
             return _world_filter_estimate(world, self._push_no_detection(world).filtered, self._hold)
         truth = world.diver_keypoints_2d()
         intrinsics = world.intrinsics
-        detected = self._noise(truth.pixels, (intrinsics.width, intrinsics.height), truth.occluded)
+        detected = self._noise(truth.pixels, (intrinsics.width, intrinsics.height), truth.occluded,
+                               float(np.linalg.norm(world.diver_pose_camera().translation)))  # fmt: skip
         camera = world.camera_pose_world()
         truth_3d = world.diver_joints_camera() if self.shape_3d != "lifter" else None
         step = self.pipeline.push(

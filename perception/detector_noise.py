@@ -501,10 +501,14 @@ class DetectorNoiseStream:
         keypoints_2d: ArrayLike,
         image_size: tuple[int, int] | None = None,
         occluded: ArrayLike | None = None,
+        range_m: float | None = None,
     ) -> FloatArray:
         """The detector's output (16, 2) px for this frame's true 2D joints (16, 2) px.
 
         Arguments as :meth:`DetectorNoiseModel.apply` for one frame; ``occluded`` is (16,) bool.
+        ``range_m`` (the diver's range) is not used: this model's errors scale with his apparent
+        size alone (a replayed detector's view cell needs it,
+        :class:`~diverfollow.perception.detector_error_bank.DetectorErrorReplay`).
         """
         k = np.asarray(keypoints_2d, dtype=np.float64)
         if k.shape != (NUM_JOINTS, 2):

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from diverfollow.perception.detector_error_bank import DetectorErrorBank
 from diverfollow.perception.detector_noise import DETECTOR_NOISE_FORMAT, DetectorNoiseModel, calibrated_detector_noise
 from diverfollow.perception.detector_noise_fit import (
     DetectorErrorFrames,
@@ -229,8 +230,15 @@ def test_calibrate_command_on_a_tiny_budget(tmp_path: Path, capsys: pytest.Captu
     refit = ["--scenario", "medium", "--episodes", "1", "--set", "episode.duration_s=3", "--out", str(again),
              "--detector-weights", str(detector), "--localiser-weights", str(localiser), "--from-records", str(records),
              "--quiet"]  # fmt: skip
-    assert calibrate_detector.main(refit) == 0
+    bank = tmp_path / "bank" / "detector_error_bank.npz"
+    assert calibrate_detector.main([*refit, "--bank", str(bank)]) == 0
     assert json.loads(again.read_text())["model"] == json.loads(out.read_text())["model"]
+    replayed = DetectorErrorBank.load(bank)  # the frames with a detection, each error in units of the size
+    with np.load(records) as saved:
+        assert len(replayed) == int(saved["detector_ran"].sum()) > 0
+    assert "detector_tiny.pt" in replayed.source and "## View cells" in bank.with_suffix(".md").read_text()
+    with pytest.raises(SystemExit, match="--bank must name an .npz file"):
+        calibrate_detector.main([*refit, "--bank", str(tmp_path / "bank.json")])
     assert "frames read from the records `records.npz`" in again.with_suffix(".md").read_text()
     # The detector's flip test (the scenario's perception.detector_flip_test) is recorded, carded and checked.
     assert "flip test off (`perception.detector_flip_test`)" in text and source["detector_flip_test"] == "off"

@@ -1,0 +1,316 @@
+"""The learned detector's own recorded errors, replayed: ``synthetic``'s detector noise by example.
+
+The parametric model (:mod:`~diverfollow.perception.detector_noise`) draws each joint's
+error on its own, at rates fitted per joint and per view. The learned detector's errors
+are not independent: its left/right pairs fail together (knees and ankles both swapped or
+collapsed 2.9× as often as the product of their shares), and it fails on the views where
+the lifter is weakest (rolled, end-on, legs towards the camera), so a `synthetic` stack
+fed the fitted model stays below `full`'s pose errors however its rates are fitted
+(``docs/benchmarks.md``, 2026-12-23). A :class:`DetectorErrorBank` keeps the detector's
+whole-frame error patterns instead, recorded in `full`-mode episodes
+(``python -m diverfollow.calibrate_detector --bank``), and
+:class:`ReplayedDetectorNoise` lays them on the true joints of another frame of a like view.
+
+**A recorded error.** Each camera frame of the records on which the detector ran gives
+16 errors (detected − true, px) turned into the diver's image axes (rotated by minus the
+image angle of his Hip → Thorax line, the view bin's roll) and divided by the frame's
+apparent size L_t (the mean image length of the 8 limbs,
+:meth:`~diverfollow.perception.detector_noise.DetectorNoiseModel.apparent_size_px`); a
+joint the detector reported missing is NaN; a joint outside the image has no recorded
+error (``recorded`` False).
+
+**Its view cell.** Frames are grouped by the diver's range (below 4 m, 4–7.5 m, beyond: the
+image's pixels limit the detector far away), by how foreshortened he looks — q = L_t · range /
+image width, which is about 0.2 for an adult seen side-on at any range and drops as his limbs
+turn towards the camera (edges :data:`SHAPE_EDGES`; measured on the shipped detector's records,
+q below 0.12 gave gross errors, over half a limb, on 30 % of the visible joints, q above 0.18 on
+2–4 %) — by the roll bin of :data:`~diverfollow.perception.detector_noise.ROLL_BIN_EDGES_DEG`
+and by the number of the joints in the image that are occluded (0–3, 4–7, 8 or more), 3 × 4 ×
+4 × 3 cells. A cell with fewer than :data:`MIN_CELL_ROWS` rows draws from its coarser cell
+without the occlusion split, then without the roll, then from its range bin alone.
+
+**The replay** (:class:`DetectorErrorReplay`, one frame at a time): a track starts on a
+random row of its frame's cell and then goes on to the next recorded frame of the same
+recorded track while that one is in the cell of the current frame, so that the detector's
+errors keep their own persistence and their joint-to-joint structure; otherwise it jumps
+to a random row of the cell. The output is the true joint plus the row's error turned by
+this frame's roll and scaled by its L_t (NaN where the row's joint was missed); a joint
+in this frame's image whose error the row did not record takes the parametric model's
+draw, and a joint outside the image or behind the camera is missing, as from the model.
+The bias along the bones the pipeline takes out of the detections is the parametric
+model's (the replayed errors carry the detector's own, as `full`'s detections do).
+
+Pixels are OpenCV's (:mod:`diverfollow.camera`), joints the 16 of
+:data:`diverfollow.skeleton.JOINT_NAMES`. numpy only: no torch, no envs.
+"""
+
+from __future__ import annotations
+
+import io
+import zipfile
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from diverfollow.geometry import FloatArray
+from diverfollow.io import write_atomic
+from diverfollow.perception.detector_noise import (
+    CALIBRATED_DETECTOR_NOISE,
+    NUM_ROLL_BINS,
+    DetectorNoiseModel,
+    DetectorNoiseStream,
+    calibrated_detector_noise,
+)
+from diverfollow.perception.detector_noise_fit import DetectorErrorFrames
+from diverfollow.skeleton import HIP, NUM_JOINTS, THORAX
+
+__all__ = [
+    "BANK_FORMAT",
+    "LEVELS",
+    "MIN_CELL_ROWS",
+    "OCCLUDED_EDGES",
+    "RANGE_EDGES_M",
+    "SHAPE_EDGES",
+    "DetectorErrorBank",
+    "DetectorErrorReplay",
+    "ReplayedDetectorNoise",
+    "SHIPPED_BANK",
+    "shipped_replay",
+    "view_cells",
+]
+
+BANK_FORMAT = "diverfollow.detector_error_bank/1"
+#: The shipped detector's bank, beside its fitted noise model.
+SHIPPED_BANK = CALIBRATED_DETECTOR_NOISE.with_name("detector_error_bank.npz")
+#: Range bin edges, m (the paper's close | medium | long bands lie one in each).
+RANGE_EDGES_M = (4.0, 7.5)
+#: Bin edges of the foreshortening q = L_t · range / image width (module docstring).
+SHAPE_EDGES = (0.12, 0.15, 0.18)
+#: Bin edges of the count of occluded joints in the image.
+OCCLUDED_EDGES = (4, 8)
+#: The fewest rows a cell draws from; a sparser one draws from its coarser cell.
+MIN_CELL_ROWS = 30
+#: Levels of detail of a view cell, finest first (:func:`view_cells`).
+LEVELS = 4
+
+
+def _image_angle(true_px: FloatArray) -> FloatArray:
+    """(T,) the image angle (rad) from "up" (−v) to each frame's Hip → Thorax line, clockwise on screen; 0 where
+    either joint is not projected or they coincide."""
+    spine = true_px[:, THORAX] - true_px[:, HIP]
+    with np.errstate(invalid="ignore"):
+        angle = np.arctan2(spine[:, 0], -spine[:, 1])
+    known = np.isfinite(angle) & (np.linalg.norm(np.nan_to_num(spine), axis=-1) > 1e-9)
+    return np.where(known, angle, 0.0)
+
+
+def _turn(vectors: FloatArray, angle: FloatArray) -> FloatArray:
+    """(T, 16, 2) image vectors turned clockwise on screen (y down) by ``angle`` (T,) rad."""
+    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    x, y = vectors[..., 0], vectors[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
+
+
+def view_cells(
+    true_px: ArrayLike, in_image: ArrayLike, occluded: ArrayLike, range_m: ArrayLike, image_width_px: int
+) -> NDArray[np.int64]:
+    """(T, 4) each frame's view cell at the :data:`LEVELS` levels of detail, finest first (module docstring):
+    range, foreshortening, roll and occlusion bins; without the occlusion; without the roll; the range bin
+    alone (numbered per level)."""
+    k = np.asarray(true_px, dtype=np.float64)
+    distance = np.asarray(range_m, dtype=np.float64)
+    size = DetectorNoiseModel.apparent_size_px(k)
+    range_bin = np.digitize(distance, RANGE_EDGES_M)
+    shape_bin = np.digitize(size * distance / image_width_px, SHAPE_EDGES)
+    roll_bin = DetectorNoiseModel.roll_bins(k)
+    hidden = np.count_nonzero(np.asarray(in_image, dtype=bool) & np.asarray(occluded, dtype=bool), axis=1)
+    occluded_bin = np.digitize(hidden, OCCLUDED_EDGES)
+    shaped = range_bin * (len(SHAPE_EDGES) + 1) + shape_bin
+    rolled = shaped * NUM_ROLL_BINS + roll_bin
+    finest = rolled * (len(OCCLUDED_EDGES) + 1) + occluded_bin
+    return np.stack([finest, rolled, shaped, range_bin], axis=1).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class DetectorErrorBank:
+    """A detector's recorded whole-frame errors (module docstring), N rows.
+
+    Attributes:
+        errors: (N, 16, 2) float32, detected − true in the diver's image axes, in units of L_t;
+            NaN where the detector reported the joint missing (or it was not recorded).
+        recorded: (N, 16) bool, the joint was in the image on that frame, so its error is known.
+        cells: (N, 4) int, the row's view cell at each level of :func:`view_cells`.
+        track: (N,) int, the recorded sequence of each row; rows i and i + 1 of one track are
+            consecutive camera frames.
+        source: what the errors were recorded from (detector, scenarios, seeds), for the card.
+    """
+
+    errors: NDArray[np.float32]
+    recorded: NDArray[np.bool_]
+    cells: NDArray[np.int64]
+    track: NDArray[np.int64]
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        n = len(self.track)
+        for name, shape in {"errors": (n, NUM_JOINTS, 2), "recorded": (n, NUM_JOINTS), "cells": (n, LEVELS)}.items():
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"DetectorErrorBank.{name} must have shape {shape} ({n} rows), got "
+                                 f"{np.shape(getattr(self, name))}")  # fmt: skip
+        if n < 1:
+            raise ValueError("DetectorErrorBank needs at least one row (a frame on which the detector ran)")
+        known = self.errors[self.recorded]
+        if np.isinf(known).any() or (np.abs(np.nan_to_num(known)) > 100.0).any():
+            raise ValueError("DetectorErrorBank.errors must be finite (or NaN: missed) and within 100 L_t")
+        object.__setattr__(self, "_rows", self._cell_rows())
+
+    def __len__(self) -> int:
+        return len(self.track)
+
+    def _cell_rows(self) -> list[dict[int, NDArray[np.int64]]]:
+        rows = []
+        for level in range(LEVELS):
+            ids = self.cells[:, level]
+            rows.append({int(c): np.flatnonzero(ids == c) for c in np.unique(ids)})
+        return rows
+
+    def rows_for(self, cells: NDArray[np.int64]) -> tuple[int, NDArray[np.int64]]:
+        """The level (0 finest; :data:`LEVELS`: every row) and the rows a frame of view cells ``cells`` (one per
+        level) draws from: the finest level's cell with at least :data:`MIN_CELL_ROWS` rows."""
+        rows: list[dict[int, NDArray[np.int64]]] = self._rows  # type: ignore[attr-defined]
+        for level, cell in enumerate(cells):
+            found = rows[level].get(int(cell))
+            if found is not None and len(found) >= MIN_CELL_ROWS:
+                return level, found
+        return LEVELS, np.arange(len(self))
+
+    # ------------------------------------------------------------------ making, files
+
+    @classmethod
+    def from_records(cls, frames: DetectorErrorFrames, source: str = "") -> DetectorErrorBank:
+        """The bank of the frames of ``frames`` on which the detector ran with the diver's size known (L_t > 0)."""
+        true = np.asarray(frames.true_px, dtype=np.float64)
+        ran = np.asarray(frames.detector_ran, dtype=bool)
+        if not ran.any():
+            raise ValueError("DetectorErrorBank needs at least one row (a frame on which the detector ran)")
+        size = DetectorNoiseModel.apparent_size_px(true)
+        keep = ran & (size > 0.0)
+        true, size = true[keep], size[keep]
+        recorded = np.asarray(frames.in_image, dtype=bool)[keep] & np.isfinite(true).all(axis=-1)
+        error = _turn(np.asarray(frames.detected_px, dtype=np.float64)[keep] - true, -_image_angle(true))
+        error = np.where(recorded[..., None], error / size[:, None, None], np.nan)
+        cells = view_cells(true, frames.in_image[keep], frames.occluded[keep], frames.range_m[keep],
+                           frames.image_size[0])  # fmt: skip
+        return cls(error.astype(np.float32), recorded, cells, np.asarray(frames.track, dtype=np.int64)[keep], source)
+
+    def save(self, path: Path | str) -> None:
+        """Write the bank to ``path`` (.npz), atomically."""
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, format=np.array(BANK_FORMAT), errors=self.errors, recorded=self.recorded,
+                            cells=self.cells, track=self.track, source=np.array(self.source))  # fmt: skip
+        write_atomic(path, buffer.getvalue())
+
+    @classmethod
+    def load(cls, path: Path | str) -> DetectorErrorBank:
+        """The bank saved at ``path``; FileNotFoundError, or ValueError naming the file if it is not one."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no detector error bank at {path}: record one with python -m "
+                                    "diverfollow.calibrate_detector --bank PATH")  # fmt: skip
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                if str(data["format"]) != BANK_FORMAT:
+                    raise ValueError(f"format {str(data['format'])!r}, expected {BANK_FORMAT!r}")
+                arrays = {name: data[name] for name in ("errors", "recorded", "cells", "track")}
+                source = str(data["source"])
+            return cls(arrays["errors"].astype(np.float32), arrays["recorded"].astype(bool),
+                       arrays["cells"].astype(np.int64), arrays["track"].astype(np.int64), source)  # fmt: skip
+        except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"detector error bank {str(path)!r} is unusable: {exc}") from None
+
+
+@dataclass(frozen=True)
+class ReplayedDetectorNoise:
+    """``synthetic``'s detector noise replayed from ``bank``, the parametric ``model`` where the bank has no
+    error for a joint (module docstring). Used as a :class:`DetectorNoiseModel` is: :meth:`stream`, and the
+    ``bone_bias_limbs`` the pipeline takes out of the detections (the model's)."""
+
+    model: DetectorNoiseModel
+    bank: DetectorErrorBank
+
+    @property
+    def bone_bias_limbs(self) -> tuple[float, ...]:
+        return self.model.bone_bias_limbs
+
+    def stream(self, rng: np.random.Generator) -> DetectorErrorReplay:
+        return DetectorErrorReplay(self, rng)
+
+
+class DetectorErrorReplay:
+    """:class:`ReplayedDetectorNoise` one frame at a time; called as a
+    :class:`~diverfollow.perception.detector_noise.DetectorNoiseStream` is."""
+
+    def __init__(self, noise: ReplayedDetectorNoise, rng: np.random.Generator) -> None:
+        self.noise = noise
+        self.rng = rng
+        self._model: DetectorNoiseStream = noise.model.stream(rng)
+        self._row: int | None = None
+
+    def reset(self) -> None:
+        self._model.reset()
+        self._row = None
+
+    def __call__(
+        self,
+        keypoints_2d: ArrayLike,
+        image_size: tuple[int, int] | None = None,
+        occluded: ArrayLike | None = None,
+        range_m: float | None = None,
+    ) -> FloatArray:
+        """The detector's output (16, 2) px for this frame's true 2D joints (16, 2) px (``occluded``: (16,) bool)
+        of a diver at ``range_m`` (m, the norm of his position in the camera frame) in an image of
+        ``image_size`` (width, height) px, both needed for the view cell."""
+        if image_size is None or range_m is None or not (np.isfinite(range_m) and range_m > 0.0):
+            raise ValueError(f"a replayed detector needs the image size and the diver's range > 0 m, got image_size "
+                             f"{image_size!r} and range_m {range_m!r}")  # fmt: skip
+        drawn = self._model(keypoints_2d, image_size, occluded)  # checks the arguments; keeps its own state
+        k = np.asarray(keypoints_2d, dtype=np.float64)[None]
+        size = DetectorNoiseModel.apparent_size_px(k)
+        if size[0] <= 0.0:
+            self._row = None
+            return drawn
+        w, h = image_size
+        with np.errstate(invalid="ignore"):
+            shown = (k[0, :, 0] >= -0.5) & (k[0, :, 0] <= w - 0.5) & (k[0, :, 1] >= -0.5) & (k[0, :, 1] <= h - 0.5)
+        hidden = np.zeros(NUM_JOINTS, dtype=bool) if occluded is None else np.asarray(occluded, dtype=bool)
+        cells = view_cells(k, shown[None], hidden[None], [range_m], w)[0]
+        row = self._next_row(cells)
+        bank = self.noise.bank
+        error = _turn(bank.errors[row][None].astype(np.float64), _image_angle(k))[0] * size[0]
+        use = shown & bank.recorded[row]
+        out = drawn.copy()
+        out[use] = k[0, use] + error[use]  # NaN where the row's joint was missed
+        out[~shown] = np.nan
+        return out
+
+    def _next_row(self, cells: NDArray[np.int64]) -> int:
+        """The bank row for a frame of view cells ``cells``: the recorded track's next frame while it is in the
+        frame's cell (at the level the cell draws from), else a random row of that cell."""
+        bank = self.noise.bank
+        level, rows = bank.rows_for(cells)
+        r = self._row
+        if (r is not None and r + 1 < len(bank) and bank.track[r + 1] == bank.track[r]
+                and (level == LEVELS or bank.cells[r + 1, level] == cells[level])):  # fmt: skip
+            self._row = r + 1
+        else:
+            self._row = int(rows[self.rng.integers(len(rows))])
+        return self._row
+
+
+@lru_cache(maxsize=1)
+def shipped_replay() -> ReplayedDetectorNoise:
+    """The shipped detector's bank (:data:`SHIPPED_BANK`) over its fitted model, read once."""
+    return ReplayedDetectorNoise(calibrated_detector_noise(), DetectorErrorBank.load(SHIPPED_BANK))

@@ -1,0 +1,176 @@
+"""Promises of the replayed detector errors: a recorded error comes back on another frame turned with the
+diver's roll and scaled by his size, a track replays its recorded frames in order while the view stays in
+the cell, missed joints stay missed, joints the records lack take the fitted model's draw, the bank file
+round-trips and refuses a bad one naming it, and `synthetic` runs on it deterministically per seed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from diverfollow.perception.detector_error_bank import (
+    MIN_CELL_ROWS,
+    DetectorErrorBank,
+    ReplayedDetectorNoise,
+    view_cells,
+)
+from diverfollow.perception.detector_noise import DetectorNoiseModel
+from diverfollow.perception.detector_noise_fit import DetectorErrorFrames
+from diverfollow.skeleton import HIP, NUM_JOINTS
+
+IMAGE = (640, 480)
+#: A frontal 2D pose as fractions of body height (x right, y down), Human3.6M order.
+TEMPLATE = np.array([
+    (0.0, 0.47), (-0.095, 0.47), (-0.1, 0.715), (-0.1, 0.96), (0.095, 0.47), (0.1, 0.715), (0.1, 0.96),
+    (0.0, 0.33), (0.0, 0.18), (0.0, 0.07), (0.13, 0.18), (0.2, 0.35), (0.25, 0.48), (-0.13, 0.18), (-0.2, 0.35),
+    (-0.25, 0.48),
+])  # fmt: skip
+
+
+def _pose(height_px: float, roll_deg: float, centre: tuple[float, float] = (320.0, 240.0)) -> np.ndarray:
+    """(16, 2) the template ``height_px`` tall, turned ``roll_deg`` clockwise on screen about its Hip."""
+    a = np.radians(roll_deg)
+    turn = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    body = (TEMPLATE - TEMPLATE[HIP]) * height_px
+    return body @ turn.T + np.asarray(centre)
+
+
+def _records(errors_body: np.ndarray, height_px: float = 300.0, roll_deg: float = 0.0) -> DetectorErrorFrames:
+    """One track of ``len(errors_body)`` frames of an upright (or rolled) diver whose detections are the truth plus
+    ``errors_body`` (T, 16, 2) in units of his apparent size, in his own image axes."""
+    frames = len(errors_body)
+    true = np.broadcast_to(_pose(height_px, roll_deg), (frames, NUM_JOINTS, 2)).copy()
+    size = DetectorNoiseModel.apparent_size_px(true)[:, None, None]
+    a = np.radians(roll_deg)
+    turn = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    detected = true + (errors_body @ turn.T) * size
+    return DetectorErrorFrames(
+        true_px=true, in_image=np.ones((frames, NUM_JOINTS), bool), occluded=np.zeros((frames, NUM_JOINTS), bool),
+        detected_px=detected, confidence=np.ones((frames, NUM_JOINTS)), detector_ran=np.ones(frames, bool),
+        range_m=np.full(frames, 5.0), water=np.full(frames, "nominal"), track=np.zeros(frames, np.int64),
+        image_size=IMAGE,
+    )  # fmt: skip
+
+
+def _errors(frames: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(0.0, 0.1, (frames, NUM_JOINTS, 2))
+
+
+def test_a_recorded_error_comes_back_turned_with_the_roll_and_scaled_by_the_size() -> None:
+    errors = _errors(MIN_CELL_ROWS)
+    bank = DetectorErrorBank.from_records(_records(errors, height_px=300.0, roll_deg=40.0))
+    np.testing.assert_allclose(bank.errors, errors, atol=1e-5)  # stored in the diver's own axes
+    noise = ReplayedDetectorNoise(DetectorNoiseModel.noiseless(), bank)
+    stream = noise.stream(np.random.default_rng(3))
+    # Another frame in the same cell (same size bin, roll bin 30-60°), twice as far turned and a little smaller.
+    truth = _pose(280.0, 55.0)
+    out = stream(truth, IMAGE, range_m=5.0)
+    row = stream._row
+    assert row is not None
+    size = DetectorNoiseModel.apparent_size_px(truth[None])[0]
+    a = np.radians(55.0)
+    turn = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    np.testing.assert_allclose(out, truth + (errors[row] @ turn.T) * size, atol=1e-4)
+
+
+def test_a_track_replays_its_recorded_frames_in_order_while_the_view_stays_in_the_cell() -> None:
+    errors = _errors(3 * MIN_CELL_ROWS)
+    bank = DetectorErrorBank.from_records(_records(errors))
+    stream = ReplayedDetectorNoise(DetectorNoiseModel.noiseless(), bank).stream(np.random.default_rng(1))
+    truth = _pose(300.0, 0.0)
+    rows = []
+    for _ in range(10):
+        stream(truth, IMAGE, range_m=5.0)
+        rows.append(stream._row)
+    first = rows[0]
+    assert first is not None
+    expected = [first + i if first + i < len(bank) else None for i in range(10)]
+    run = next((i for i, r in enumerate(expected) if r is None), 10)
+    assert rows[:run] == expected[:run]  # consecutive recorded frames until the track ends
+    # The same view at 10 m is in another range bin, whose cell has no rows: it draws from the whole bank.
+    far = view_cells(truth[None], np.ones((1, 16), bool), np.zeros((1, 16), bool), [10.0], IMAGE[0])[0]
+    assert far[3] != bank.cells[0, 3] and bank.rows_for(far)[0] == 4
+    assert np.all(np.isfinite(stream(truth, IMAGE, range_m=10.0)))
+    with pytest.raises(ValueError, match="needs the image size and the diver's range"):
+        stream(truth, IMAGE)
+    stream.reset()
+    assert stream._row is None
+
+
+def test_missed_joints_stay_missed_and_unrecorded_ones_take_the_models_draw() -> None:
+    errors = _errors(MIN_CELL_ROWS)
+    errors[:, 3] = np.nan  # the right ankle always missed
+    records = _records(errors)
+    records.in_image[:, 12] = False  # the left wrist never in the image: no error recorded for it
+    records.detected_px[:, 12] = np.nan
+    bank = DetectorErrorBank.from_records(records)
+    assert not bank.recorded[:, 12].any() and bank.recorded[:, 3].all()
+    model = DetectorNoiseModel(sigma0_px=2.0, sigma_limb_fraction=0.0, swap_probability=0.0,
+                               outlier_probability=0.0, dropout_probability=0.0)  # fmt: skip
+    stream = ReplayedDetectorNoise(model, bank).stream(np.random.default_rng(2))
+    truth = _pose(300.0, 0.0)
+    truth[9] = [700.0, 100.0]  # the head outside the image: missing, as from the model
+    out = stream(truth, IMAGE, range_m=5.0)
+    assert np.all(np.isnan(out[3])) and np.all(np.isnan(out[9]))
+    assert np.all(np.isfinite(out[12])) and 0.0 < np.linalg.norm(out[12] - truth[12]) < 20.0  # the model's jitter
+    row = stream._row
+    assert row is not None
+    size = DetectorNoiseModel.apparent_size_px(truth[None])[0]
+    np.testing.assert_allclose(out[0], truth[0] + errors[row, 0] * size, atol=1e-4)
+
+
+def test_view_cells_split_by_range_foreshortening_roll_and_occlusion() -> None:
+    q = [DetectorNoiseModel.apparent_size_px(_pose(h, 0.0)[None])[0] * 5.0 / IMAGE[0] for h in (130.0, 45.0)]
+    assert q[0] > 0.18 > 0.12 > q[1]  # a diver 130 px tall at 5 m seen side-on; 45 px: limbs towards the camera
+    poses = np.stack([_pose(130.0, 0.0), _pose(130.0, 0.0), _pose(45.0, 0.0), _pose(130.0, 45.0),
+                      _pose(130.0, 45.0)])  # fmt: skip
+    ranges = [3.0, 5.0, 5.0, 5.0, 5.0]
+    occluded = np.zeros((5, 16), bool)
+    occluded[4, :9] = True
+    cells = view_cells(poses, np.ones((5, 16), bool), occluded, ranges, IMAGE[0])
+    assert list(cells[:, 3]) == [0, 1, 1, 1, 1]  # range bins
+    assert cells[1, 2] != cells[2, 2]  # half the image size at the same range: foreshortened
+    assert cells[1, 2] == cells[3, 2] and cells[1, 1] != cells[3, 1]  # the roll splits the next level
+    assert cells[3, 1] == cells[4, 1] and cells[3, 0] != cells[4, 0]  # and the occlusion the finest
+
+
+def test_the_bank_file_round_trips_and_a_bad_one_is_refused_naming_it(tmp_path) -> None:
+    bank = DetectorErrorBank.from_records(_records(_errors(MIN_CELL_ROWS)), source="unit test")
+    path = tmp_path / "bank.npz"
+    bank.save(path)
+    loaded = DetectorErrorBank.load(path)
+    np.testing.assert_array_equal(loaded.errors, bank.errors)
+    np.testing.assert_array_equal(loaded.cells, bank.cells)
+    assert loaded.source == "unit test"
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="bad.npz"):
+        DetectorErrorBank.load(bad)
+    with pytest.raises(FileNotFoundError, match="calibrate_detector --bank"):
+        DetectorErrorBank.load(tmp_path / "none.npz")
+    records = _records(_errors(5))
+    records.detector_ran[:] = False
+    records.detected_px[:] = np.nan
+    with pytest.raises(ValueError, match="at least one row"):
+        DetectorErrorBank.from_records(records)
+
+
+def test_synthetic_runs_on_the_shipped_bank_deterministically_per_seed() -> None:
+    import gymnasium as gym
+
+    import diverfollow  # noqa: F401
+
+    def run(seed: int) -> list[float]:
+        env = gym.make("diverfollow/Follow-v0", perception="synthetic", scenario="medium",
+                       overrides={"perception.detector_noise": "replay"})  # fmt: skip
+        obs, _ = env.reset(seed=seed)
+        values = []
+        for _ in range(30):
+            obs, *_ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+            values.append(float(np.sum(obs)))
+        env.close()
+        return values
+
+    first = run(4)
+    assert first == run(4)
+    assert first != run(5)
