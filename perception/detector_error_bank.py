@@ -65,7 +65,7 @@ from diverfollow.perception.detector_noise import (
     calibrated_detector_noise,
 )
 from diverfollow.perception.detector_noise_fit import DetectorErrorFrames
-from diverfollow.skeleton import HIP, NUM_JOINTS, THORAX
+from diverfollow.skeleton import NUM_JOINTS
 
 __all__ = [
     "BANK_FORMAT",
@@ -95,16 +95,6 @@ OCCLUDED_EDGES = (4, 8)
 MIN_CELL_ROWS = 30
 #: Levels of detail of a view cell, finest first (:func:`view_cells`).
 LEVELS = 4
-
-
-def _image_angle(true_px: FloatArray) -> FloatArray:
-    """(T,) the image angle (rad) from "up" (−v) to each frame's Hip → Thorax line, clockwise on screen; 0 where
-    either joint is not projected or they coincide."""
-    spine = true_px[:, THORAX] - true_px[:, HIP]
-    with np.errstate(invalid="ignore"):
-        angle = np.arctan2(spine[:, 0], -spine[:, 1])
-    known = np.isfinite(angle) & (np.linalg.norm(np.nan_to_num(spine), axis=-1) > 1e-9)
-    return np.where(known, angle, 0.0)
 
 
 def _turn(vectors: FloatArray, angle: FloatArray) -> FloatArray:
@@ -200,7 +190,8 @@ class DetectorErrorBank:
         keep = ran & (size > 0.0)
         true, size = true[keep], size[keep]
         recorded = np.asarray(frames.in_image, dtype=bool)[keep] & np.isfinite(true).all(axis=-1)
-        error = _turn(np.asarray(frames.detected_px, dtype=np.float64)[keep] - true, -_image_angle(true))
+        offset = np.asarray(frames.detected_px, dtype=np.float64)[keep] - true
+        error = _turn(offset, -DetectorNoiseModel.image_roll_rad(true))
         error = np.where(recorded[..., None], error / size[:, None, None], np.nan)
         cells = view_cells(true, frames.in_image[keep], frames.occluded[keep], frames.range_m[keep],
                            frames.image_size[0])  # fmt: skip
@@ -289,7 +280,7 @@ class DetectorErrorReplay:
         cells = view_cells(k, shown[None], hidden[None], [range_m], w)[0]
         row = self._next_row(cells)
         bank = self.noise.bank
-        error = _turn(bank.errors[row][None].astype(np.float64), _image_angle(k))[0] * size[0]
+        error = _turn(bank.errors[row][None].astype(np.float64), DetectorNoiseModel.image_roll_rad(k))[0] * size[0]
         use = shown & bank.recorded[row]
         out = drawn.copy()
         out[use] = k[0, use] + error[use]  # NaN where the row's joint was missed

@@ -304,15 +304,21 @@ class DetectorNoiseModel:
         return np.where(np.isfinite(unit) & (length > 1e-9), unit, 0.0)
 
     @staticmethod
-    def roll_bins(keypoints_2d: ArrayLike) -> np.ndarray:
-        """(T,) each frame's view bin (step 3b): |image angle| between "up" (−v) and Hip → Thorax, binned at
-        :data:`ROLL_BIN_EDGES_DEG`; bin 0 where either joint is not projected or they coincide."""
+    def image_roll_rad(keypoints_2d: ArrayLike) -> FloatArray:
+        """(T,) each frame's image angle (rad) from "up" (−v) to the Hip → Thorax line, clockwise on screen;
+        0 where either joint is not projected or they coincide."""
         k = check_joint_array("keypoints_2d", keypoints_2d, 2)
         spine = k[:, THORAX] - k[:, HIP]
         with np.errstate(invalid="ignore"):
-            roll = np.abs(np.degrees(np.arctan2(spine[:, 0], -spine[:, 1])))
-        known = np.isfinite(roll) & (np.linalg.norm(np.nan_to_num(spine), axis=-1) > 1e-9)
-        return np.where(known, np.digitize(np.nan_to_num(roll), ROLL_BIN_EDGES_DEG), 0)
+            angle = np.arctan2(spine[:, 0], -spine[:, 1])
+        known = np.isfinite(angle) & (np.linalg.norm(np.nan_to_num(spine), axis=-1) > 1e-9)
+        return np.where(known, angle, 0.0)
+
+    @staticmethod
+    def roll_bins(keypoints_2d: ArrayLike) -> np.ndarray:
+        """(T,) each frame's view bin (step 3b): |:meth:`image_roll_rad`| binned at :data:`ROLL_BIN_EDGES_DEG`
+        (bin 0 where the roll is not known)."""
+        return np.digitize(np.abs(np.degrees(DetectorNoiseModel.image_roll_rad(keypoints_2d))), ROLL_BIN_EDGES_DEG)
 
     def sigma_px(self, keypoints_2d: ArrayLike) -> FloatArray:
         """(T, 16) per-joint noise standard deviation σ_tj (px) per axis."""
