@@ -472,8 +472,8 @@ def bank_card(bank: DetectorErrorBank, frames: DetectorErrorFrames, command: str
     recorded errors by range and foreshortening bin."""
     name = "detector_error_bank"
     levels = []
-    for level, what in enumerate(("range, foreshortening, roll, occlusion", "range, foreshortening, roll",
-                                  "range, foreshortening", "range")):  # fmt: skip
+    for level, what in enumerate(("range, side, foreshortening, roll, occlusion", "range, side, foreshortening, roll",
+                                  "range, side, foreshortening", "range, side")):  # fmt: skip
         _, counts = np.unique(bank.cells[:, level], return_counts=True)
         sparse = counts < MIN_CELL_ROWS
         levels.append(f"| {what} | {len(counts)} | {int(sparse.sum())} | {int(counts[sparse].sum())} |")
@@ -484,7 +484,8 @@ def bank_card(bank: DetectorErrorBank, frames: DetectorErrorFrames, command: str
     shape_bins = len(shape_names)
     for r, range_name in enumerate(range_names):
         for q, shape_name in enumerate(shape_names):
-            pick = bank.cells[:, 2] == r * shape_bins + q
+            shaped = bank.cells[:, 2]  # (range · 2 + side) · shape bins + shape bin
+            pick = (shaped // shape_bins // 2 == r) & (shaped % shape_bins == q)
             errors = size[pick][bank.recorded[pick]]
             found = errors[np.isfinite(errors)]
             if not len(found):

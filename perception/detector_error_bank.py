@@ -20,25 +20,33 @@ joint the detector reported missing is NaN; a joint outside the image has no rec
 error (``recorded`` False).
 
 **Its view cell.** Frames are grouped by the diver's range (below 4 m, 4–7.5 m, beyond: the
-image's pixels limit the detector far away), by how foreshortened he looks — q = L_t · range /
-image width, which is about 0.2 for an adult seen side-on at any range and drops as his limbs
-turn towards the camera (edges :data:`SHAPE_EDGES`; measured on the shipped detector's records,
-q below 0.12 gave gross errors, over half a limb, on 30 % of the visible joints, q above 0.18 on
-2–4 %) — by the roll bin of :data:`~diverfollow.perception.detector_noise.ROLL_BIN_EDGES_DEG`
-and by the number of the joints in the image that are occluded (0–3, 4–7, 8 or more), 3 × 4 ×
-4 × 3 cells. A cell with fewer than :data:`MIN_CELL_ROWS` rows draws from its coarser cell
-without the occlusion split, then without the roll, then from its range bin alone.
+image's pixels limit the detector far away), by which side of him the camera sees (his right
+hip and shoulder on the image's left of his spine, seen from the front, or on its right, from
+behind: a left/right swap or collapse moves a joint towards its partner, which lies on the
+other side in the other view, so an error pattern of one view replayed on the other would
+widen the body instead), by how foreshortened he looks — q = L_t · range / image width, which
+is about 0.2 for an adult seen side-on at any range and drops as his limbs turn towards the
+camera (edges :data:`SHAPE_EDGES`; measured on the shipped detector's records, q below 0.12
+gave gross errors, over half a limb, on 30 % of the visible joints, q above 0.18 on 2–4 %) —
+by the roll bin of :data:`~diverfollow.perception.detector_noise.ROLL_BIN_EDGES_DEG` and by the
+number of the joints in the image that are occluded (0–3, 4–7, 8 or more), 3 × 2 × 4 × 4 × 3
+cells. A cell with fewer than :data:`MIN_CELL_ROWS` rows draws from its coarser cell without
+the occlusion split, then without the roll, then from its range and side alone.
 
 **The replay** (:class:`DetectorErrorReplay`, one frame at a time): a track starts on a
 random row of its frame's cell and then goes on to the next recorded frame of the same
-recorded track while that one is in the cell of the current frame, so that the detector's
-errors keep their own persistence and their joint-to-joint structure; otherwise it jumps
-to a random row of the cell. The output is the true joint plus the row's error turned by
-this frame's roll and scaled by its L_t (NaN where the row's joint was missed); a joint
-in this frame's image whose error the row did not record takes the parametric model's
-draw, and a joint outside the image or behind the camera is missing, as from the model.
-The bias along the bones the pipeline takes out of the detections is the parametric
-model's (the replayed errors carry the detector's own, as `full`'s detections do).
+recorded track while that one is in the frame's range bin and sees the same side of him, so
+that the detector's errors keep their own persistence and their joint-to-joint structure;
+otherwise it jumps to a random row of the frame's cell. (Going on only while the finest cell
+holds jumped every 6.5 frames on `medium` and doubled the follower's range error against
+`full`'s: scripted follow on `medium`, seeds 0–19, RMS 0.914 m against `full`'s 0.429 m;
+going on while range and side hold: 0.744 m; `docs/benchmarks.md`.) The output is the true
+joint plus the row's error turned by this frame's roll and scaled by its L_t (NaN where the
+row's joint was missed); a joint in this frame's image whose error the row did not record
+takes the parametric model's draw, and a joint outside the image or behind the camera is
+missing, as from the model. The bias along the bones the pipeline takes out of the
+detections is the parametric model's (the replayed errors carry the detector's own, as
+`full`'s detections do).
 
 Pixels are OpenCV's (:mod:`diverfollow.camera`), joints the 16 of
 :data:`diverfollow.skeleton.JOINT_NAMES`. numpy only: no torch, no envs.
@@ -65,7 +73,7 @@ from diverfollow.perception.detector_noise import (
     calibrated_detector_noise,
 )
 from diverfollow.perception.detector_noise_fit import DetectorErrorFrames
-from diverfollow.skeleton import NUM_JOINTS
+from diverfollow.skeleton import LHIP, LSHOULDER, NUM_JOINTS, RHIP, RSHOULDER
 
 __all__ = [
     "BANK_FORMAT",
@@ -108,20 +116,20 @@ def view_cells(
     true_px: ArrayLike, in_image: ArrayLike, occluded: ArrayLike, range_m: ArrayLike, image_width_px: int
 ) -> NDArray[np.int64]:
     """(T, 4) each frame's view cell at the :data:`LEVELS` levels of detail, finest first (module docstring):
-    range, foreshortening, roll and occlusion bins; without the occlusion; without the roll; the range bin
-    alone (numbered per level)."""
+    range, side, foreshortening, roll and occlusion bins; without the occlusion; without the roll; the range
+    and side bins alone (numbered per level)."""
     k = np.asarray(true_px, dtype=np.float64)
     distance = np.asarray(range_m, dtype=np.float64)
     size = DetectorNoiseModel.apparent_size_px(k)
-    range_bin = np.digitize(distance, RANGE_EDGES_M)
-    shape_bin = np.digitize(size * distance / image_width_px, SHAPE_EDGES)
-    roll_bin = DetectorNoiseModel.roll_bins(k)
+    roll = DetectorNoiseModel.image_roll_rad(k)
+    across = np.nan_to_num((k[:, RHIP] - k[:, LHIP]) + (k[:, RSHOULDER] - k[:, LSHOULDER]))  # his right minus left
+    from_behind = _turn(across[:, None], -roll)[:, 0, 0] > 0.0  # in his image axes: his right on the image's right
+    sided = np.digitize(distance, RANGE_EDGES_M) * 2 + from_behind
+    shaped = sided * (len(SHAPE_EDGES) + 1) + np.digitize(size * distance / image_width_px, SHAPE_EDGES)
+    rolled = shaped * NUM_ROLL_BINS + DetectorNoiseModel.roll_bins(k)
     hidden = np.count_nonzero(np.asarray(in_image, dtype=bool) & np.asarray(occluded, dtype=bool), axis=1)
-    occluded_bin = np.digitize(hidden, OCCLUDED_EDGES)
-    shaped = range_bin * (len(SHAPE_EDGES) + 1) + shape_bin
-    rolled = shaped * NUM_ROLL_BINS + roll_bin
-    finest = rolled * (len(OCCLUDED_EDGES) + 1) + occluded_bin
-    return np.stack([finest, rolled, shaped, range_bin], axis=1).astype(np.int64)
+    finest = rolled * (len(OCCLUDED_EDGES) + 1) + np.digitize(hidden, OCCLUDED_EDGES)
+    return np.stack([finest, rolled, shaped, sided], axis=1).astype(np.int64)
 
 
 @dataclass(frozen=True)
@@ -289,14 +297,14 @@ class DetectorErrorReplay:
 
     def _next_row(self, cells: NDArray[np.int64]) -> int:
         """The bank row for a frame of view cells ``cells``: the recorded track's next frame while it is in the
-        frame's cell (at the level the cell draws from), else a random row of that cell."""
+        frame's range bin and side (the coarsest level), else a random row of the frame's cell."""
         bank = self.noise.bank
-        level, rows = bank.rows_for(cells)
         r = self._row
         if (r is not None and r + 1 < len(bank) and bank.track[r + 1] == bank.track[r]
-                and (level == LEVELS or bank.cells[r + 1, level] == cells[level])):  # fmt: skip
+                and bank.cells[r + 1, LEVELS - 1] == cells[LEVELS - 1]):  # fmt: skip
             self._row = r + 1
         else:
+            _, rows = bank.rows_for(cells)
             self._row = int(rows[self.rng.integers(len(rows))])
         return self._row
 

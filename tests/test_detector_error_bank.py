@@ -5,6 +5,8 @@ round-trips and refuses a bad one naming it, and `synthetic` runs on it determin
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -73,21 +75,24 @@ def test_a_recorded_error_comes_back_turned_with_the_roll_and_scaled_by_the_size
     np.testing.assert_allclose(out, truth + (errors[row] @ turn.T) * size, atol=1e-4)
 
 
-def test_a_track_replays_its_recorded_frames_in_order_while_the_view_stays_in_the_cell() -> None:
+def test_a_track_replays_its_recorded_frames_in_order_while_range_and_side_hold() -> None:
     errors = _errors(3 * MIN_CELL_ROWS)
-    bank = DetectorErrorBank.from_records(_records(errors))
+    rolled = _records(_errors(MIN_CELL_ROWS, seed=1), roll_deg=50.0)  # a second track, in another roll bin
+    rolled = dataclasses.replace(rolled, track=np.ones(MIN_CELL_ROWS, np.int64))
+    bank = DetectorErrorBank.from_records(DetectorErrorFrames.concatenate([_records(errors), rolled]))
     stream = ReplayedDetectorNoise(DetectorNoiseModel.noiseless(), bank).stream(np.random.default_rng(1))
-    truth = _pose(300.0, 0.0)
     rows = []
-    for _ in range(10):
-        stream(truth, IMAGE, range_m=5.0)
+    for i in range(10):  # the roll changes the finest cell every other frame, not the range bin or the side
+        stream(_pose(300.0, 50.0 * (i % 2)), IMAGE, range_m=5.0)
         rows.append(stream._row)
     first = rows[0]
     assert first is not None
-    expected = [first + i if first + i < len(bank) else None for i in range(10)]
+    end = len(errors) if first < len(errors) else len(bank)
+    expected = [first + i if first + i < end else None for i in range(10)]
     run = next((i for i, r in enumerate(expected) if r is None), 10)
-    assert rows[:run] == expected[:run]  # consecutive recorded frames until the track ends
+    assert run >= 5 and rows[:run] == expected[:run]  # consecutive recorded frames until the track ends
     # The same view at 10 m is in another range bin, whose cell has no rows: it draws from the whole bank.
+    truth = _pose(300.0, 0.0)
     far = view_cells(truth[None], np.ones((1, 16), bool), np.zeros((1, 16), bool), [10.0], IMAGE[0])[0]
     assert far[3] != bank.cells[0, 3] and bank.rows_for(far)[0] == 4
     assert np.all(np.isfinite(stream(truth, IMAGE, range_m=10.0)))
@@ -119,7 +124,7 @@ def test_missed_joints_stay_missed_and_unrecorded_ones_take_the_models_draw() ->
     np.testing.assert_allclose(out[0], truth[0] + errors[row, 0] * size, atol=1e-4)
 
 
-def test_view_cells_split_by_range_foreshortening_roll_and_occlusion() -> None:
+def test_view_cells_split_by_range_side_foreshortening_roll_and_occlusion() -> None:
     q = [DetectorNoiseModel.apparent_size_px(_pose(h, 0.0)[None])[0] * 5.0 / IMAGE[0] for h in (130.0, 45.0)]
     assert q[0] > 0.18 > 0.12 > q[1]  # a diver 130 px tall at 5 m seen side-on; 45 px: limbs towards the camera
     poses = np.stack([_pose(130.0, 0.0), _pose(130.0, 0.0), _pose(45.0, 0.0), _pose(130.0, 45.0),
@@ -128,7 +133,11 @@ def test_view_cells_split_by_range_foreshortening_roll_and_occlusion() -> None:
     occluded = np.zeros((5, 16), bool)
     occluded[4, :9] = True
     cells = view_cells(poses, np.ones((5, 16), bool), occluded, ranges, IMAGE[0])
-    assert list(cells[:, 3]) == [0, 1, 1, 1, 1]  # range bins
+    assert list(cells[:, 3]) == [0, 2, 2, 2, 2]  # range bins (the template seen from the front: side 0)
+    behind = poses[3].copy()
+    behind[:, 0] = 2 * behind[HIP, 0] - behind[:, 0]  # mirrored: his right on the image's right, turned -45°
+    turned = view_cells(behind[None], np.ones((1, 16), bool), np.zeros((1, 16), bool), [5.0], IMAGE[0])[0]
+    assert turned[3] == 3
     assert cells[1, 2] != cells[2, 2]  # half the image size at the same range: foreshortened
     assert cells[1, 2] == cells[3, 2] and cells[1, 1] != cells[3, 1]  # the roll splits the next level
     assert cells[3, 1] == cells[4, 1] and cells[3, 0] != cells[4, 0]  # and the occlusion the finest
