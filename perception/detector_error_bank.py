@@ -11,13 +11,20 @@ whole-frame error patterns instead, recorded in `full`-mode episodes
 (``python -m diverfollow.calibrate_detector --bank``), and
 :class:`ReplayedDetectorNoise` lays them on the true joints of another frame of a like view.
 
-**A recorded error.** Each camera frame of the records on which the detector ran gives
-16 errors (detected − true, px) turned into the diver's image axes (rotated by minus the
-image angle of his Hip → Thorax line, the view bin's roll) and divided by the frame's
-apparent size L_t (the mean image length of the 8 limbs,
-:meth:`~diverfollow.perception.detector_noise.DetectorNoiseModel.apparent_size_px`); a
-joint the detector reported missing is NaN; a joint outside the image has no recorded
-error (``recorded`` False).
+**A recorded error.** Each camera frame of the records on which the detector ran gives,
+per joint, the true joint its detection landed on — its own, or another whose true position
+is nearer than :data:`ANCHOR_RATIO` times the distance to its own (a left knee found on
+the right knee, a wrist on the head) — and the offset from that joint (px), turned into the
+diver's image axes (rotated by minus the image angle of his Hip → Thorax line, the view
+bin's roll) and divided by the frame's apparent size L_t (the mean image length of the 8
+limbs, :meth:`~diverfollow.perception.detector_noise.DetectorNoiseModel.apparent_size_px`);
+a joint the detector reported missing is NaN; a joint outside the image has no recorded
+error (``recorded`` False). The angle of the landed-on joint's bone (from its
+:data:`~diverfollow.perception.detector_noise.BIAS_REFERENCE` joint to it, in the diver's
+image axes) is kept beside it (NaN where the bone is shorter than
+``detector_noise_fit.BIAS_MIN_BONE`` · L_t in the image): laid on another frame, the offset
+is also turned by the change of that bone's angle, so that an error along the limb stays
+along it.
 
 **Its view cell.** Frames are grouped by the diver's range (below 4 m, 4–7.5 m, beyond: the
 image's pixels limit the detector far away), by which side of him the camera sees (his right
@@ -33,14 +40,19 @@ number of the joints in the image that are occluded (0–3, 4–7, 8 or more), 3
 cells. A cell with fewer than :data:`MIN_CELL_ROWS` rows draws from its coarser cell without
 the occlusion split, then without the roll, then from its range and side alone.
 
-**The replay** (:class:`DetectorErrorReplay`, one frame at a time): a track starts on a
-random row of its frame's cell and then goes on to the next recorded frame of the same
-recorded track while that one is in the frame's range bin and sees the same side of him, so
-that the detector's errors keep their own persistence and their joint-to-joint structure;
-otherwise it jumps to a random row of the frame's cell. (Going on only while the finest cell
-holds jumped every 6.5 frames on `medium` and doubled the follower's range error against
-`full`'s: scripted follow on `medium`, seeds 0–19, RMS 0.914 m against `full`'s 0.429 m;
-going on while range and side hold: 0.744 m; `docs/benchmarks.md`.) The output is the true
+**The replay** (:class:`DetectorErrorReplay`, one frame at a time): the learned detector's
+errors depend on the diver's posture as much as on the view (it shortens a limb seen
+foreshortened, puts a hidden wrist on the hip), so each frame draws from the rows of its
+cell whose recorded posture is nearest its own — the true joints about the Hip in the
+diver's image axes over L_t, mean squared distance over the joints both frames project —
+one of the :data:`NEAREST_POSTURES` nearest at random. A recorded sequence then plays on,
+the next recorded frame of the same track, while that one is in the frame's range bin, sees
+the same side of him and is at least as near in posture as the frame's
+:data:`NEAREST_POSTURES`-th nearest row, so that the errors keep their own persistence and
+their joint-to-joint structure. Measured (``docs/benchmarks.md``, 2026-12-24, Table 2 layout
+on seeds 0–2 against `full`): drawing at random within the cell instead gave `full`'s
+translation error per band within 2–12 % but the follower's range error 1.5× `full`'s; with
+the nearest postures, within 1–10 % and 1.09×. The output is the true
 joint plus the row's error turned by this frame's roll and scaled by its L_t (NaN where the
 row's joint was missed); a joint in this frame's image whose error the row did not record
 takes the parametric model's draw, and a joint outside the image or behind the camera is
@@ -72,13 +84,15 @@ from diverfollow.perception.detector_noise import (
     DetectorNoiseStream,
     calibrated_detector_noise,
 )
-from diverfollow.perception.detector_noise_fit import DetectorErrorFrames
-from diverfollow.skeleton import LHIP, LSHOULDER, NUM_JOINTS, RHIP, RSHOULDER
+from diverfollow.perception.detector_noise_fit import BIAS_MIN_BONE, SWAP_RATIO, DetectorErrorFrames
+from diverfollow.skeleton import HIP, LHIP, LSHOULDER, NUM_JOINTS, RHIP, RSHOULDER
 
 __all__ = [
+    "ANCHOR_RATIO",
     "BANK_FORMAT",
     "LEVELS",
     "MIN_CELL_ROWS",
+    "NEAREST_POSTURES",
     "OCCLUDED_EDGES",
     "RANGE_EDGES_M",
     "SHAPE_EDGES",
@@ -93,6 +107,9 @@ __all__ = [
 BANK_FORMAT = "diverfollow.detector_error_bank/1"
 #: The shipped detector's bank, beside its fitted noise model.
 SHIPPED_BANK = CALIBRATED_DETECTOR_NOISE.with_name("detector_error_bank.npz")
+#: A detection belongs to another true joint than its own where it lies nearer than this share of its
+#: distance to its own (the noise fit's swap criterion, ``detector_noise_fit.SWAP_RATIO``).
+ANCHOR_RATIO = SWAP_RATIO
 #: Range bin edges, m (the paper's close | medium | long bands lie one in each).
 RANGE_EDGES_M = (4.0, 7.5)
 #: Bin edges of the foreshortening q = L_t · range / image width (module docstring).
@@ -101,8 +118,33 @@ SHAPE_EDGES = (0.12, 0.15, 0.18)
 OCCLUDED_EDGES = (4, 8)
 #: The fewest rows a cell draws from; a sparser one draws from its coarser cell.
 MIN_CELL_ROWS = 30
+#: A frame draws from this many rows of its cell nearest its posture.
+NEAREST_POSTURES = 8
+#: The fewest joints two frames must both project for their postures to be compared.
+MIN_SHARED_JOINTS = 6
 #: Levels of detail of a view cell, finest first (:func:`view_cells`).
 LEVELS = 4
+
+
+def _anchors(detected: FloatArray, true: FloatArray) -> NDArray[np.int64]:
+    """(T, 16) the true joint each detection landed on: the nearest true joint where it is nearer than
+    :data:`ANCHOR_RATIO` times the distance to its own, else its own (also where it was missed)."""
+    distance = np.linalg.norm(detected[:, :, None, :] - true[:, None, :, :], axis=-1)  # (T, detected j, true m)
+    distance = np.where(np.isfinite(distance), distance, np.inf)
+    own = np.broadcast_to(np.arange(NUM_JOINTS), detected.shape[:2])
+    nearest = np.argmin(distance, axis=-1)
+    own_distance = np.take_along_axis(distance, own[..., None], axis=-1)[..., 0]
+    nearer = np.take_along_axis(distance, nearest[..., None], axis=-1)[..., 0] < ANCHOR_RATIO * own_distance
+    return np.where(nearer, nearest, own).astype(np.int64)
+
+
+def _bone_angles(k: FloatArray, roll: FloatArray, size: FloatArray) -> FloatArray:
+    """(T, 16) each joint's bone angle (rad) in the diver's image axes (turned by minus ``roll``); NaN where the
+    bone is shorter than BIAS_MIN_BONE · L_t (``size``) in the image."""
+    unit, length = DetectorNoiseModel.bone_directions(k)
+    body = _turn(unit, -roll)
+    angle = np.arctan2(body[..., 1], body[..., 0])
+    return np.where(length >= BIAS_MIN_BONE * size[:, None], angle, np.nan)
 
 
 def _turn(vectors: FloatArray, angle: FloatArray) -> FloatArray:
@@ -137,8 +179,14 @@ class DetectorErrorBank:
     """A detector's recorded whole-frame errors (module docstring), N rows.
 
     Attributes:
-        errors: (N, 16, 2) float32, detected − true in the diver's image axes, in units of L_t;
-            NaN where the detector reported the joint missing (or it was not recorded).
+        errors: (N, 16, 2) float32, each detection's offset from the true joint it landed on (``anchors``)
+            in the diver's image axes, in units of L_t; NaN where the detector reported the joint
+            missing (or it was not recorded).
+        anchors: (N, 16) int, the true joint each detection landed on (its own, mostly).
+        bone_angles: (N, 16) float32, the image angle (rad, the diver's image axes) of the bone of
+            each anchor; NaN where that bone was too short in the image to have a direction.
+        postures: (N, 16, 2) float32, the true joints about the Hip in the diver's image axes, in
+            units of L_t (NaN where not projected).
         recorded: (N, 16) bool, the joint was in the image on that frame, so its error is known.
         cells: (N, 4) int, the row's view cell at each level of :func:`view_cells`.
         track: (N,) int, the recorded sequence of each row; rows i and i + 1 of one track are
@@ -147,6 +195,9 @@ class DetectorErrorBank:
     """
 
     errors: NDArray[np.float32]
+    anchors: NDArray[np.int64]
+    bone_angles: NDArray[np.float32]
+    postures: NDArray[np.float32]
     recorded: NDArray[np.bool_]
     cells: NDArray[np.int64]
     track: NDArray[np.int64]
@@ -154,12 +205,16 @@ class DetectorErrorBank:
 
     def __post_init__(self) -> None:
         n = len(self.track)
-        for name, shape in {"errors": (n, NUM_JOINTS, 2), "recorded": (n, NUM_JOINTS), "cells": (n, LEVELS)}.items():
+        shapes = {"errors": (n, NUM_JOINTS, 2), "anchors": (n, NUM_JOINTS), "bone_angles": (n, NUM_JOINTS),
+                  "postures": (n, NUM_JOINTS, 2), "recorded": (n, NUM_JOINTS), "cells": (n, LEVELS)}  # fmt: skip
+        for name, shape in shapes.items():
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"DetectorErrorBank.{name} must have shape {shape} ({n} rows), got "
                                  f"{np.shape(getattr(self, name))}")  # fmt: skip
         if n < 1:
             raise ValueError("DetectorErrorBank needs at least one row (a frame on which the detector ran)")
+        if np.any((self.anchors < 0) | (self.anchors >= NUM_JOINTS)):
+            raise ValueError(f"DetectorErrorBank.anchors must be joint indices 0–{NUM_JOINTS - 1}")
         known = self.errors[self.recorded]
         if np.isinf(known).any() or (np.abs(np.nan_to_num(known)) > 100.0).any():
             raise ValueError("DetectorErrorBank.errors must be finite (or NaN: missed) and within 100 L_t")
@@ -198,18 +253,26 @@ class DetectorErrorBank:
         keep = ran & (size > 0.0)
         true, size = true[keep], size[keep]
         recorded = np.asarray(frames.in_image, dtype=bool)[keep] & np.isfinite(true).all(axis=-1)
-        offset = np.asarray(frames.detected_px, dtype=np.float64)[keep] - true
-        error = _turn(offset, -DetectorNoiseModel.image_roll_rad(true))
+        detected = np.asarray(frames.detected_px, dtype=np.float64)[keep]
+        anchors = _anchors(detected, true)
+        offset = detected - np.take_along_axis(true, anchors[..., None], axis=1)
+        roll = DetectorNoiseModel.image_roll_rad(true)
+        error = _turn(offset, -roll)
+        angles = np.take_along_axis(_bone_angles(true, roll, size), anchors, axis=1)
         error = np.where(recorded[..., None], error / size[:, None, None], np.nan)
         cells = view_cells(true, frames.in_image[keep], frames.occluded[keep], frames.range_m[keep],
                            frames.image_size[0])  # fmt: skip
-        return cls(error.astype(np.float32), recorded, cells, np.asarray(frames.track, dtype=np.int64)[keep], source)
+        return cls(error.astype(np.float32), anchors, angles.astype(np.float32),
+                   _postures(true, roll, size).astype(np.float32), recorded, cells,
+                   np.asarray(frames.track, dtype=np.int64)[keep], source)  # fmt: skip
 
     def save(self, path: Path | str) -> None:
         """Write the bank to ``path`` (.npz), atomically."""
         buffer = io.BytesIO()
-        np.savez_compressed(buffer, format=np.array(BANK_FORMAT), errors=self.errors, recorded=self.recorded,
-                            cells=self.cells, track=self.track, source=np.array(self.source))  # fmt: skip
+        np.savez_compressed(buffer, format=np.array(BANK_FORMAT), errors=self.errors,
+                            anchors=self.anchors.astype(np.int8), bone_angles=self.bone_angles,
+                            postures=self.postures, recorded=self.recorded, cells=self.cells,
+                            track=self.track, source=np.array(self.source))  # fmt: skip
         write_atomic(path, buffer.getvalue())
 
     @classmethod
@@ -223,10 +286,13 @@ class DetectorErrorBank:
             with np.load(path, allow_pickle=False) as data:
                 if str(data["format"]) != BANK_FORMAT:
                     raise ValueError(f"format {str(data['format'])!r}, expected {BANK_FORMAT!r}")
-                arrays = {name: data[name] for name in ("errors", "recorded", "cells", "track")}
+                names = ("errors", "anchors", "bone_angles", "postures", "recorded", "cells", "track")
+                arrays = {name: data[name] for name in names}
                 source = str(data["source"])
-            return cls(arrays["errors"].astype(np.float32), arrays["recorded"].astype(bool),
-                       arrays["cells"].astype(np.int64), arrays["track"].astype(np.int64), source)  # fmt: skip
+            return cls(arrays["errors"].astype(np.float32), arrays["anchors"].astype(np.int64),
+                       arrays["bone_angles"].astype(np.float32), arrays["postures"].astype(np.float32),
+                       arrays["recorded"].astype(bool), arrays["cells"].astype(np.int64),
+                       arrays["track"].astype(np.int64), source)  # fmt: skip
         except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
             raise ValueError(f"detector error bank {str(path)!r} is unusable: {exc}") from None
 
@@ -286,27 +352,53 @@ class DetectorErrorReplay:
             shown = (k[0, :, 0] >= -0.5) & (k[0, :, 0] <= w - 0.5) & (k[0, :, 1] >= -0.5) & (k[0, :, 1] <= h - 0.5)
         hidden = np.zeros(NUM_JOINTS, dtype=bool) if occluded is None else np.asarray(occluded, dtype=bool)
         cells = view_cells(k, shown[None], hidden[None], [range_m], w)[0]
-        row = self._next_row(cells)
+        roll = DetectorNoiseModel.image_roll_rad(k)
+        row = self._next_row(cells, _postures(k, roll, size)[0])
         bank = self.noise.bank
-        error = _turn(bank.errors[row][None].astype(np.float64), DetectorNoiseModel.image_roll_rad(k))[0] * size[0]
-        use = shown & bank.recorded[row]
+        anchors = bank.anchors[row]
+        turn = _bone_angles(k, roll, size)[0, anchors] - bank.bone_angles[row]  # each anchor bone's change of angle
+        error = _turn(bank.errors[row][:, None].astype(np.float64), np.nan_to_num(turn))[:, 0]
+        error = _turn(error[None], roll)[0] * size[0]
+        landed = k[0, anchors]  # the true joints the row's detections landed on, in this frame
+        use = shown & bank.recorded[row] & np.isfinite(landed).all(axis=-1)
         out = drawn.copy()
-        out[use] = k[0, use] + error[use]  # NaN where the row's joint was missed
+        out[use] = landed[use] + error[use]  # NaN where the row's joint was missed
         out[~shown] = np.nan
         return out
 
-    def _next_row(self, cells: NDArray[np.int64]) -> int:
-        """The bank row for a frame of view cells ``cells``: the recorded track's next frame while it is in the
-        frame's range bin and side (the coarsest level), else a random row of the frame's cell."""
+    def _next_row(self, cells: NDArray[np.int64], posture: FloatArray) -> int:
+        """The bank row for a frame of view cells ``cells`` and posture ``posture`` (16, 2): the recorded track's
+        next frame while it is in the frame's range bin and side and as near in posture as the frame's
+        :data:`NEAREST_POSTURES`-th nearest row of its cell, else one of those nearest rows at random."""
         bank = self.noise.bank
+        _, rows = bank.rows_for(cells)
+        distance = _posture_distance(bank.postures[rows], posture)
+        k = min(NEAREST_POSTURES, len(rows))
+        kth = np.partition(distance, k - 1)[k - 1]
         r = self._row
         if (r is not None and r + 1 < len(bank) and bank.track[r + 1] == bank.track[r]
-                and bank.cells[r + 1, LEVELS - 1] == cells[LEVELS - 1]):  # fmt: skip
+                and bank.cells[r + 1, LEVELS - 1] == cells[LEVELS - 1]
+                and _posture_distance(bank.postures[r + 1:r + 2], posture)[0] <= kth):  # fmt: skip
             self._row = r + 1
         else:
-            _, rows = bank.rows_for(cells)
-            self._row = int(rows[self.rng.integers(len(rows))])
+            nearest = np.argsort(distance, kind="stable")[:k]
+            self._row = int(rows[nearest[self.rng.integers(k)]])
         return self._row
+
+
+def _postures(k: FloatArray, roll: FloatArray, size: FloatArray) -> FloatArray:
+    """(T, 16, 2) the joints ``k`` about the Hip, turned by minus ``roll`` into the diver's image axes, over L_t."""
+    return _turn(k - k[:, HIP:HIP + 1], -roll) / np.maximum(size, 1e-9)[:, None, None]
+
+
+def _posture_distance(postures: NDArray[np.float32], posture: FloatArray) -> FloatArray:
+    """(n,) mean squared distance between each of ``postures`` (n, 16, 2) and ``posture`` (16, 2) over the joints
+    both project; inf where they share fewer than :data:`MIN_SHARED_JOINTS`."""
+    squared = np.sum((postures - posture[None]) ** 2, axis=-1)
+    shared = np.isfinite(squared)
+    count = shared.sum(axis=1)
+    mean = np.where(shared, squared, 0.0).sum(axis=1) / np.maximum(count, 1)
+    return np.where(count >= MIN_SHARED_JOINTS, mean, np.inf)
 
 
 @lru_cache(maxsize=1)

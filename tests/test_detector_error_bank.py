@@ -183,3 +183,43 @@ def test_synthetic_runs_on_the_shipped_bank_deterministically_per_seed() -> None
     first = run(4)
     assert first == run(4)
     assert first != run(5)
+
+
+def _arms_up(height_px: float) -> np.ndarray:
+    """The template with both arms raised above the shoulders (elbows and wrists mirrored about them)."""
+    pose = _pose(height_px, 0.0)
+    for shoulder, elbow, wrist in ((10, 11, 12), (13, 14, 15)):
+        for joint in (elbow, wrist):
+            pose[joint, 1] = 2 * pose[shoulder, 1] - pose[joint, 1]
+    return pose
+
+
+def test_a_frame_draws_from_the_rows_nearest_its_posture() -> None:
+    down = _records(np.full((MIN_CELL_ROWS, NUM_JOINTS, 2), [0.1, 0.0]))
+    up = _records(np.zeros((MIN_CELL_ROWS, NUM_JOINTS, 2)))
+    up = dataclasses.replace(up, track=np.ones(MIN_CELL_ROWS, np.int64),
+                             true_px=np.broadcast_to(_arms_up(300.0), up.true_px.shape).copy())  # fmt: skip
+    up.detected_px[:] = up.true_px - [0.1 * DetectorNoiseModel.apparent_size_px(up.true_px[:1])[0], 0.0]
+    bank = DetectorErrorBank.from_records(DetectorErrorFrames.concatenate([down, up]))
+    assert len(set(bank.cells[:, 0])) == 1  # one cell: only the posture tells the two apart
+    stream = ReplayedDetectorNoise(DetectorNoiseModel.noiseless(), bank).stream(np.random.default_rng(0))
+    for pose, shift in ((_arms_up(280.0), -0.1), (_pose(280.0, 0.0), 0.1), (_arms_up(280.0), -0.1)):
+        out = stream(pose, IMAGE, range_m=5.0)
+        size = DetectorNoiseModel.apparent_size_px(pose[None])[0]
+        np.testing.assert_allclose(out - pose, np.broadcast_to([shift * size, 0.0], pose.shape), atol=1e-3)
+
+
+def test_a_detection_on_another_joint_lands_on_that_joint_again() -> None:
+    records = _records(_errors(MIN_CELL_ROWS) * 0.05)
+    knees = records.true_px[:, [2, 5]]  # the right and the left knee
+    records.detected_px[:, 5] = knees[:, 0] + [1.0, 0.0]  # the left knee found on the right one, 1 px off
+    bank = DetectorErrorBank.from_records(records)
+    assert np.all(bank.anchors[:, 5] == 2) and np.all(bank.anchors[:, 0] == 0)
+    truth = _pose(280.0, 0.0)
+    truth[2] += [-20.0, 0.0]  # the right knee further out than in any recorded frame
+    out = ReplayedDetectorNoise(DetectorNoiseModel.noiseless(), bank).stream(np.random.default_rng(0))(
+        truth, IMAGE, range_m=5.0)
+    size_ratio = DetectorNoiseModel.apparent_size_px(truth[None])[0] / DetectorNoiseModel.apparent_size_px(
+        records.true_px[:1])[0]
+    # On the right knee's new place (it moved 20 px); the 1 px offset scaled, and turned with the knee's bone.
+    assert np.linalg.norm(out[5] - truth[2]) == pytest.approx(size_ratio, abs=0.01)
