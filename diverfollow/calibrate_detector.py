@@ -285,7 +285,8 @@ Written by `python -m diverfollow.calibrate_detector` with `{Path(options.out).n
 hand. The model is described in `diverfollow.perception.detector_noise`, the fit in
 `diverfollow.perception.detector_noise_fit`. Use it with
 `python -m diverfollow.eval --perception synthetic --detector-noise {options.out}`; the one shipped as
-`perception/weights/detector_noise.json` is `synthetic`'s default (`perception.detector_noise=calibrated`).
+`perception/weights/detector_noise.json` is `synthetic`'s `perception.detector_noise=calibrated` (and, under its
+default `replay`, gives the joints the replayed detector error bank did not record and the bone bias).
 
 ## What it was fitted to
 

@@ -138,12 +138,13 @@ SHAPE_REFINEMENTS: tuple[str, ...] = ("none", "bones")
 #: Whether the detections are moved back by the detector's bias along the bones before the stack (beyond the
 #: paper): ``model``, the bias of the detector-noise model that stands for the detector, or ``none``.
 BONE_BIAS_CORRECTIONS: tuple[str, ...] = ("model", "none")
-#: Which detector-noise model the ``synthetic`` mode draws from: the one fitted to the shipped
-#: detector's measured errors (``perception/weights/detector_noise.json``, written by
-#: ``python -m diverfollow.calibrate_detector``), the shipped detector's recorded whole-frame errors
-#: replayed by view (``perception/weights/detector_error_bank.npz``, ``calibrate_detector --bank``; the
-#: fitted model where a joint's error was not recorded) or the parametric ``perception.detector_*`` keys.
-DETECTOR_NOISE_SOURCES: tuple[str, ...] = ("calibrated", "replay", "keys")
+#: Which detector-noise model the ``synthetic`` mode draws from: the shipped detector's recorded
+#: whole-frame errors replayed by view and posture (``perception/weights/detector_error_bank.npz``,
+#: ``python -m diverfollow.calibrate_detector --bank``; the fitted model where a joint's error was not
+#: recorded), the parametric model fitted to them (``perception/weights/detector_noise.json``: its pose
+#: errors 26-43 % below ``full``'s at medium and long range, docs/benchmarks.md 2026-12-24) or the
+#: parametric ``perception.detector_*`` keys.
+DETECTOR_NOISE_SOURCES: tuple[str, ...] = ("replay", "calibrated", "keys")
 #: The keys of the parametric detector-noise model (``perception.detector_noise=keys``).
 DETECTOR_NOISE_KEYS: tuple[str, ...] = (
     "detector_jitter_px", "detector_jitter_size_fraction", "detector_swap_probability",
@@ -163,9 +164,9 @@ class PerceptionConfig:
     """The perception stack's settings: the synthetic mode's detector-noise model, the shape, the crop, the filter."""
 
     detector_noise: str = _field(
-        "calibrated", "synthetic mode's detector noise: calibrated (fitted to the shipped detector's measured 2D "
-        "errors, perception/weights/detector_noise.json), replay (the shipped detector's recorded errors, whole "
-        "frames of a like view, perception/weights/detector_error_bank.npz) or keys (the parametric "
+        "replay", "synthetic mode's detector noise: replay (the shipped detector's recorded 2D errors, whole "
+        "frames of a like view and posture, perception/weights/detector_error_bank.npz), calibrated (a parametric "
+        "model fitted to them, perception/weights/detector_noise.json) or keys (the parametric "
         "perception.detector_* keys)",
         choices=DETECTOR_NOISE_SOURCES,
     )

@@ -107,7 +107,8 @@ class EvalOptions:
     detector_noise: str = option(
         "",
         "synthetic: a fitted detector-noise model JSON (python -m diverfollow.calibrate_detector; "
-        "default: the scenario's perception.detector_noise, the shipped calibrated model or the keys)",
+        "default: the scenario's perception.detector_noise: the shipped detector's replayed errors, the model "
+        "fitted to them or the keys)",
     )
     error_model: str = option("", "noise: error model JSON (default: the shipped one)")
     fit_error_model: str = option(

@@ -9,7 +9,8 @@ fed the fitted model stays below `full`'s pose errors however its rates are fitt
 (``docs/benchmarks.md``, 2026-12-23). A :class:`DetectorErrorBank` keeps the detector's
 whole-frame error patterns instead, recorded in `full`-mode episodes
 (``python -m diverfollow.calibrate_detector --bank``), and
-:class:`ReplayedDetectorNoise` lays them on the true joints of another frame of a like view.
+:class:`ReplayedDetectorNoise` lays them on the true joints of another frame of a like view
+and posture.
 
 **A recorded error.** Each camera frame of the records on which the detector ran gives,
 per joint, the true joint its detection landed on — its own, or another whose true position
@@ -52,9 +53,10 @@ the same side of him and is at least as near in posture as the frame's
 their joint-to-joint structure. Measured (``docs/benchmarks.md``, 2026-12-24, Table 2 layout
 on seeds 0–2 against `full`): drawing at random within the cell instead gave `full`'s
 translation error per band within 2–12 % but the follower's range error 1.5× `full`'s; with
-the nearest postures, within 1–10 % and 1.09×. The output is the true
-joint plus the row's error turned by this frame's roll and scaled by its L_t (NaN where the
-row's joint was missed); a joint in this frame's image whose error the row did not record
+the nearest postures, within 1–10 % and 1.09×. The output is, per joint, this frame's true
+position of the joint the row's detection landed on plus the row's offset, turned by this
+frame's roll and its bone's change of angle and scaled by its L_t (NaN where the row's joint
+was missed); a joint in this frame's image whose error the row did not record
 takes the parametric model's draw, and a joint outside the image or behind the camera is
 missing, as from the model. The bias along the bones the pipeline takes out of the
 detections is the parametric model's (the replayed errors carry the detector's own, as

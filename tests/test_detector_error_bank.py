@@ -9,6 +9,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from test_detector_noise_fit import TEMPLATE  # a frontal 2D pose as fractions of body height
 
 from diverfollow.perception.detector_error_bank import (
     MIN_CELL_ROWS,
@@ -21,12 +22,6 @@ from diverfollow.perception.detector_noise_fit import DetectorErrorFrames
 from diverfollow.skeleton import HIP, NUM_JOINTS
 
 IMAGE = (640, 480)
-#: A frontal 2D pose as fractions of body height (x right, y down), Human3.6M order.
-TEMPLATE = np.array([
-    (0.0, 0.47), (-0.095, 0.47), (-0.1, 0.715), (-0.1, 0.96), (0.095, 0.47), (0.1, 0.715), (0.1, 0.96),
-    (0.0, 0.33), (0.0, 0.18), (0.0, 0.07), (0.13, 0.18), (0.2, 0.35), (0.25, 0.48), (-0.13, 0.18), (-0.2, 0.35),
-    (-0.25, 0.48),
-])  # fmt: skip
 
 
 def _pose(height_px: float, roll_deg: float, centre: tuple[float, float] = (320.0, 240.0)) -> np.ndarray:

@@ -64,7 +64,9 @@ def test_synthetic_estimates_track_the_diver_while_following():
     fresh = [i for i in infos[50:] if i["estimate_valid"]]
     rte = np.array([i["estimate_position_error_m"] / np.linalg.norm(i["true_diver_position_camera"]) for i in fresh])
     angles = np.degrees([i["estimate_rotation_error_rad"] for i in fresh])
-    assert len(fresh) > 0.75 * 150
+    # Steps 50-200 with a valid estimate, seeds 0-2: full 118 / 117 / 129, synthetic with the replayed detector
+    # errors (the default) 97 / 116 / 136, with the fitted model 143 / 132 / 135; a broken chain gives none.
+    assert len(fresh) > 0.6 * 150
     # The shipped 256-channel lifter measures 10 % RTE and 10° at medium range (README); a
     # frame or sign error in the chain gives metres and tens of degrees.
     assert np.median(rte) < 0.2 and np.median(angles) < 20.0
@@ -165,18 +167,25 @@ def test_scenario_perception_keys_reach_the_detector_and_filter():
     assert terminated and info["lost"] and info["in_view"]
 
 
-def test_synthetic_draws_from_the_calibrated_detector_noise_unless_the_keys_are_asked_for():
-    """The default is the model fitted to the shipped detector; ``keys`` builds the parametric one; a mix is refused."""
+def test_synthetic_replays_the_shipped_detectors_errors_unless_another_model_is_asked_for():
+    """The default replays the shipped detector's recorded errors over the model fitted to them; ``calibrated``
+    is that fitted model alone; ``keys`` builds the parametric one; a mix is refused."""
+    from diverfollow.perception.detector_error_bank import DetectorErrorReplay, shipped_replay
+
     shipped = DetectorNoiseModel.load(CALIBRATED_DETECTOR_NOISE)
     env = make("synthetic")
     env.reset(seed=0)
-    assert env.unwrapped.perception._noise.model == shipped == scenario_detector_noise(make_scenario("medium"))
+    assert isinstance(env.unwrapped.perception._noise, DetectorErrorReplay)
+    assert env.unwrapped.perception._noise.noise == shipped_replay() == scenario_detector_noise(make_scenario("medium"))
+    assert shipped_replay().model == shipped and len(shipped_replay().bank) > 1000
+    fitted = scenario_detector_noise(make_scenario("medium", {"perception.detector_noise": "calibrated"}))
+    assert fitted == shipped
     assert any(shipped.bone_bias_limbs) and any(shipped.pair_collapse_probability)  # a fitted model, not defaults
     keys = scenario_detector_noise(make_scenario("medium", {"perception.detector_noise": "keys",
                                                              "perception.detector_jitter_px": 2.5}))  # fmt: skip
     assert keys == DetectorNoiseModel(sigma0_px=2.5)
     with pytest.raises(ValueError, match=r"perception.detector_jitter_px=2.5 set the parametric detector-noise model, "
-                                         r"which perception.detector_noise='calibrated' does not use; set "
+                                         r"which perception.detector_noise='replay' does not use; set "
                                          r"perception.detector_noise=keys as well"):  # fmt: skip
         make_scenario("medium", {"perception.detector_jitter_px": 2.5})
 
