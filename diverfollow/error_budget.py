@@ -1,8 +1,8 @@
 """``python -m diverfollow.error_budget``: where the perception stack's error comes from, stage by stage.
 
 Each variant replaces ONE stage of the shipped ``synthetic`` stack (the scenario's detector
-noise, by default the shipped detector's replayed errors → VideoPose5CH lifter → scale correction → torso frame → RANSAC PnP → Kalman) by
-the truth:
+noise, by default the shipped detector's replayed errors → VideoPose5CH lifter → scale
+correction → torso frame → RANSAC PnP → Kalman) by the truth:
 
 * ``paper`` — the paper's stack (the shipped one without the shape refinement that is now its default);
 * ``true_3d`` — the pose solver gets the diver's true 3D joints (the lifted shape made perfect);
