@@ -301,8 +301,27 @@ def _depth_design(depth: FloatArray, form: str) -> FloatArray:
     return np.column_stack(columns)
 
 
+def _within_limit(line: FloatArray, measured_from: float, measured_to: float, limit: float) -> FloatArray:
+    """The (2, 3) intercepts and slopes of ``line`` with each axis's line kept within ±``limit`` over
+    [MIN_DEPTH_M, MAX_DEPTH_M]: where it leaves that band at an end of the range, it is turned about its value at
+    the nearest measured depth so that it reaches the band's edge (0.999 of it) there. A fit of a few metres'
+    depths whose slope is steep then stays a model (its lines beyond the data are extrapolations either way)."""
+    line = line.copy()
+    edge = 0.999 * limit
+    for axis in range(line.shape[1]):
+        for end, pivot in ((MIN_DEPTH_M, measured_from), (MAX_DEPTH_M, measured_to)):
+            b0, b1 = line[:, axis]
+            value = b0 + b1 * end
+            if abs(value) > edge and end != pivot:
+                at_pivot = float(np.clip(b0 + b1 * pivot, -edge, edge))
+                b1 = (math.copysign(edge, value) - at_pivot) / (end - pivot)
+                line[:, axis] = (at_pivot - b1 * pivot, b1)
+    return line
+
+
 def _fit_channel(
-    errors: list[FloatArray], depths: list[FloatArray], measured: list[np.ndarray], proportional: bool
+    errors: list[FloatArray], depths: list[FloatArray], measured: list[np.ndarray], proportional: bool,
+    limit: float = math.inf,
 ) -> ChannelError:
     """Affine-in-depth bias and spread, and the lag-1 coefficient, per axis.
 
@@ -310,7 +329,8 @@ def _fit_channel(
     least-squares line through the errors against depth; the spread the line through the
     absolute residuals, times √(π/2) (for Gaussian residuals E|r| = σ·√(2/π)); ρ the lag-1
     correlation of the residuals divided by their spread. When the depths spread less than
-    :data:`MIN_DEPTH_SPREAD_M`, both lines go through the origin (``proportional``) or are flat.
+    :data:`MIN_DEPTH_SPREAD_M`, both lines go through the origin (``proportional``) or are flat. Both lines
+    are kept within the channel's ``limit`` (:func:`_within_limit`).
     """
     e = np.concatenate([x[m] for x, m in zip(errors, measured, strict=True)])
     z = np.concatenate([d[m] for d, m in zip(depths, measured, strict=True)])
@@ -320,6 +340,8 @@ def _fit_channel(
     spread = math.sqrt(math.pi / 2.0) * np.linalg.lstsq(design, np.abs(e - design @ bias), rcond=None)[0]
     # A steep fitted spread line may cross zero inside the measured depths: lift it there.
     spread[0] -= np.minimum(spread[0] + spread[1] * z.min(), 0.0)
+    bias = _within_limit(bias, float(z.min()), float(z.max()), limit)
+    spread = _within_limit(spread, float(z.min()), float(z.max()), limit)
     # ρ is the lag-1 correlation of the normalised residuals over consecutive measured
     # frames, divided by their own spread there (heavy tails make that spread exceed 1).
     products, before, after = np.zeros(3), np.zeros(3), np.zeros(3)
@@ -378,7 +400,8 @@ def fit_error_model(
     fitted_depths = np.concatenate([z[m] for z, m in zip(depth, measured, strict=True)])
     depth_range = [round(float(fitted_depths.min()), 2), round(float(fitted_depths.max()), 2)]
     return PerceptionErrorModel(
-        **{name: _fit_channel(errors[name], depth, measured, proportional) for name, proportional in CHANNELS.items()},
+        **{name: _fit_channel(errors[name], depth, measured, proportional, CHANNEL_LIMITS[name][0])
+           for name, proportional in CHANNELS.items()},
         miss_after_hit=hit_to_miss / max(hits, 1),
         hit_after_miss=miss_to_hit / misses if misses else 1.0,
         camera_rate_hz=float(camera_rate_hz),

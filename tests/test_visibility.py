@@ -68,7 +68,9 @@ def test_a_diver_beyond_visibility_is_not_seen_and_within_it_is(mode: str) -> No
     assert np.count_nonzero(world.diver_projection().in_image) >= MIN_VISIBLE_JOINTS
     assert np.linalg.norm(world.diver_pose_camera().translation) > world.visibility_range_m
     assert all(i["in_view"] for i in clear) and not any(i["in_view"] for i in murky)
-    assert clear[-1]["estimate_valid"] and not any(i["estimate_valid"] for i in murky)
+    # In clear water the diver is seen (synthetic's replayed detector errors get a frame gated out now and then),
+    # beyond the visibility range never.
+    assert any(i["estimate_valid"] for i in clear[-4:]) and not any(i["estimate_valid"] for i in murky)
     assert murky[-1]["estimate_age_s"] == pytest.approx(murky[-1]["time_s"])  # nothing seen since the reset
 
 
