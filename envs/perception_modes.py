@@ -234,8 +234,11 @@ class SyntheticPerception:
     """The VideoPose5CH stack on the true 2D joints corrupted by a detector-noise model.
 
     Per camera frame: the world's projections of the 16 joints (with its in-image and
-    ray-cast occlusion flags) go through a :class:`~diverfollow.perception.detector_noise.DetectorNoiseStream`
-    (jitter, swaps, outliers, dropouts; joints outside the image or occluded are missing),
+    ray-cast occlusion flags and the diver's range) go through the scenario's detector noise — by default
+    the shipped detector's own recorded errors of a like view and posture
+    (:class:`~diverfollow.perception.detector_error_bank.DetectorErrorReplay`), else a parametric
+    :class:`~diverfollow.perception.detector_noise.DetectorNoiseStream` (jitter, swaps, outliers,
+    dropouts); joints outside the image are missing —
     then through :class:`~diverfollow.perception.pipeline.PerceptionPipeline` with the
     diver's known limb lengths. Beyond the water's visibility range
     (:meth:`~diverfollow.world.world.World.diver_within_visibility`) the detector finds
@@ -254,8 +257,9 @@ class SyntheticPerception:
     Args:
         weights: lifter weights file (default: the shipped one); its training rate must
             equal the scenario's camera rate.
-        detector_noise: the detector-noise model, or the path of a fitted one's JSON
-            (``python -m diverfollow.calibrate_detector``; read here, ValueError naming the
+        detector_noise: the detector-noise model (parametric, or a
+            :class:`~diverfollow.perception.detector_error_bank.ReplayedDetectorNoise`), or the path
+            of a fitted one's JSON (``python -m diverfollow.calibrate_detector``; read here, ValueError naming the
             file if it is unusable); default: the scenario's ``perception.detector_noise``
             (:func:`scenario_detector_noise`) at each reset.
         filter_config: Kalman parameters (default: :class:`~diverfollow.perception.kalman.FilterConfig`

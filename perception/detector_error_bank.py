@@ -176,9 +176,10 @@ def view_cells(
     return np.stack([finest, rolled, shaped, sided], axis=1).astype(np.int64)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DetectorErrorBank:
-    """A detector's recorded whole-frame errors (module docstring), N rows.
+    """A detector's recorded whole-frame errors (module docstring), N rows; compared by identity (its arrays are
+    large).
 
     Attributes:
         errors: (N, 16, 2) float32, each detection's offset from the true joint it landed on (``anchors``)
@@ -299,7 +300,7 @@ class DetectorErrorBank:
             raise ValueError(f"detector error bank {str(path)!r} is unusable: {exc}") from None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ReplayedDetectorNoise:
     """``synthetic``'s detector noise replayed from ``bank``, the parametric ``model`` where the bank has no
     error for a joint (module docstring). Used as a :class:`DetectorNoiseModel` is: :meth:`stream`, and the
