@@ -287,12 +287,14 @@ def _cell(key: str, value: float | None) -> str:
 
 def _readme(options: ErrorBudgetOptions, command: str, result: dict[str, Any], wall_s: float) -> str:
     common, own, shares = result["common_frames"], result["own_frames"], result["shares"]
+    first = parse_scenario_names(options.scenario)[0]
+    noise = make_scenario(first, dict(parse_set_args(options.set))).perception.detector_noise
     lines = [
         "# Error budget — which stage of the perception stack the error comes from",
         "",
         "Written by `python -m diverfollow.error_budget`; do not edit by hand.",
         "",
-        f"Scripted follower, `synthetic` perception (the scenario's calibrated detector noise), scenarios "
+        f"Scripted follower, `synthetic` perception (detector noise `perception.detector_noise={noise}`), scenarios "
         f"{options.scenario}, {options.episodes} episodes each from seed {options.seed}. Open loop on one "
         "trajectory: the follower acts on the `paper` variant; every other variant runs beside it on the same "
         "frames with the same detector noise. Figures per band on the camera frames on which every variant has a "
