@@ -458,7 +458,8 @@ def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseF
         recording = f"{recorded or command}; {weights['detector']}"
         bank = DetectorErrorBank.from_records(frames, source=recording)
         bank.save(options.bank)
-        write_atomic(Path(options.bank).with_suffix(".md"), bank_card(bank, frames, command, weights).encode())
+        card_text = bank_card(bank, frames, command, weights, recorded, time.perf_counter() - started)
+        write_atomic(Path(options.bank).with_suffix(".md"), card_text.encode())
     return fit
 
 
@@ -468,9 +469,13 @@ def _bin_names(edges: tuple[float, ...], unit: str) -> list[str]:
     return [f"below {edges[0]:g}{unit}", *inner, f"above {edges[-1]:g}{unit}"]
 
 
-def bank_card(bank: DetectorErrorBank, frames: DetectorErrorFrames, command: str, weights: dict[str, str]) -> str:
-    """The card (Markdown) of a detector error bank: what it was recorded from, its rows and view cells, and the
-    recorded errors by range and foreshortening bin."""
+def bank_card(
+    bank: DetectorErrorBank, frames: DetectorErrorFrames, command: str, weights: dict[str, str], recorded: str,
+    wall_s: float,
+) -> str:
+    """The card (Markdown) of a detector error bank: what it was recorded from (``recorded``: the records'
+    own command with ``--from-records``, else empty), its rows and view cells, and the recorded errors by range
+    and foreshortening bin."""
     name = "detector_error_bank"
     levels = []
     for level, what in enumerate(("range, side, foreshortening, roll, occlusion", "range, side, foreshortening, roll",
@@ -509,10 +514,15 @@ def bank_card(bank: DetectorErrorBank, frames: DetectorErrorFrames, command: str
         *(f"* {kind}: {line}" for kind, line in weights.items()),
         f"* {len(frames)} camera frames of `full`-mode episodes, {ran} with a detection; the bank keeps the "
         f"{len(bank)} of them with a detection and the diver's size known, one row each",
+        *([f"* the episodes recorded by {recorded}"] if recorded else []),
         "",
         "```",
         command,
         "```",
+        "",
+        f"This command's wall time {wall_s / 60.0:.1f} min. How well `synthetic` on this bank stands for `full`",
+        "(Table 2 per band, closed loop, against `full` on the same seeds) is measured in `docs/benchmarks.md`,",
+        "2026-12-24 (third session).",
         "",
         "## View cells",
         "",
