@@ -48,7 +48,7 @@ from diverfollow.config import RANGE_BANDS_M, Scenario, make_scenario, parse_sce
 from diverfollow.envs.perception_modes import FullPerception
 from diverfollow.io import check_output_file, write_atomic
 from diverfollow.perception.detector_error_bank import MIN_CELL_ROWS, RANGE_EDGES_M, SHAPE_EDGES, DetectorErrorBank
-from diverfollow.perception.detector_noise import ROLL_BIN_EDGES_DEG, DetectorNoiseModel
+from diverfollow.perception.detector_noise import ROLL_BIN_EDGES_DEG, DetectorNoiseModel, in_image
 from diverfollow.perception.detector_noise_fit import (
     DetectorErrorFrames,
     DetectorNoiseFit,
@@ -149,9 +149,8 @@ class FrameRecorder:
         detected = np.full((NUM_JOINTS, 2), np.nan)
         confidence = np.zeros(NUM_JOINTS)
         if detection is not None:
-            u, v = detection.keypoints_px[:, 0], detection.keypoints_px[:, 1]
             # As the full pipeline passes them on: confident and inside the image (pixel edges).
-            usable = ~detection.missing & (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
+            usable = ~detection.missing & in_image(detection.keypoints_px, (width, height))
             detected = np.where(usable[:, None], detection.keypoints_px, np.nan)
             confidence = np.asarray(detection.confidence, dtype=np.float64)
         values = {

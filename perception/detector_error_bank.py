@@ -85,6 +85,7 @@ from diverfollow.perception.detector_noise import (
     DetectorNoiseModel,
     DetectorNoiseStream,
     calibrated_detector_noise,
+    in_image,
 )
 from diverfollow.perception.detector_noise_fit import BIAS_MIN_BONE, SWAP_RATIO, DetectorErrorFrames
 from diverfollow.skeleton import HIP, LHIP, LSHOULDER, NUM_JOINTS, RHIP, RSHOULDER
@@ -163,9 +164,16 @@ def view_cells(
     range, side, foreshortening, roll and occlusion bins; without the occlusion; without the roll; the range
     and side bins alone (numbered per level)."""
     k = np.asarray(true_px, dtype=np.float64)
+    return _view_cells(k, DetectorNoiseModel.apparent_size_px(k), DetectorNoiseModel.image_roll_rad(k), in_image,
+                       occluded, range_m, image_width_px)  # fmt: skip
+
+
+def _view_cells(
+    k: FloatArray, size: FloatArray, roll: FloatArray, in_image: ArrayLike, occluded: ArrayLike, range_m: ArrayLike,
+    image_width_px: int,
+) -> NDArray[np.int64]:
+    """:func:`view_cells` of joints ``k`` whose (T,) sizes and image rolls are already known."""
     distance = np.asarray(range_m, dtype=np.float64)
-    size = DetectorNoiseModel.apparent_size_px(k)
-    roll = DetectorNoiseModel.image_roll_rad(k)
     across = np.nan_to_num((k[:, RHIP] - k[:, LHIP]) + (k[:, RSHOULDER] - k[:, LSHOULDER]))  # his right minus left
     from_behind = _turn(across[:, None], -roll)[:, 0, 0] > 0.0  # in his image axes: his right on the image's right
     sided = np.digitize(distance, RANGE_EDGES_M) * 2 + from_behind
@@ -350,12 +358,10 @@ class DetectorErrorReplay:
         if size[0] <= 0.0:
             self._row = None
             return drawn
-        w, h = image_size
-        with np.errstate(invalid="ignore"):
-            shown = (k[0, :, 0] >= -0.5) & (k[0, :, 0] <= w - 0.5) & (k[0, :, 1] >= -0.5) & (k[0, :, 1] <= h - 0.5)
+        shown = in_image(k[0], image_size)
         hidden = np.zeros(NUM_JOINTS, dtype=bool) if occluded is None else np.asarray(occluded, dtype=bool)
-        cells = view_cells(k, shown[None], hidden[None], [range_m], w)[0]
         roll = DetectorNoiseModel.image_roll_rad(k)
+        cells = _view_cells(k, size, roll, shown[None], hidden[None], [range_m], image_size[0])[0]
         row = self._next_row(cells, _postures(k, roll, size)[0])
         bank = self.noise.bank
         anchors = bank.anchors[row]

@@ -38,7 +38,7 @@ from diverfollow.skeleton import FLIP_PERMUTATION, HIP, LIMBS, NUM_JOINTS, PAREN
 __all__ = [
     "BIAS_REFERENCE", "CALIBRATED_DETECTOR_NOISE", "DETECTOR_NOISE_FORMAT", "LR_PAIRS", "NUM_ROLL_BINS",
     "ROLL_BIN_EDGES_DEG",
-    "DetectorNoiseModel", "DetectorNoiseStream", "calibrated_detector_noise", "remove_bone_bias",
+    "DetectorNoiseModel", "DetectorNoiseStream", "calibrated_detector_noise", "in_image", "remove_bone_bias",
 ]  # fmt: skip
 
 DETECTOR_NOISE_FORMAT = "diverfollow.detector_noise_model/4"
@@ -466,10 +466,7 @@ class DetectorNoiseModel:
 
         missing = ~np.isfinite(k).all(axis=-1) | (rng.random((T, NUM_JOINTS)) < self.dropout_probability)
         if image_size is not None:
-            w, h = image_size
-            with np.errstate(invalid="ignore"):
-                inside = (k[..., 0] >= -0.5) & (k[..., 0] <= w - 0.5) & (k[..., 1] >= -0.5) & (k[..., 1] <= h - 0.5)
-            missing |= ~inside
+            missing |= ~in_image(k, image_size)
         if occluded is not None:
             missing |= occluded & (rng.random((T, NUM_JOINTS)) < self.occluded_dropout_probability)
         out[missing] = np.nan
@@ -577,6 +574,15 @@ def remove_bone_bias(keypoints_px: ArrayLike, bone_bias_limbs: ArrayLike) -> Flo
         raise ValueError(f"bone_bias_limbs must be {NUM_JOINTS} finite values (shares of the limb size), got "
                          f"shape {bias.shape}")  # fmt: skip
     return _along_bones(check_joint_array("keypoints_px", keypoints_px, 2), -bias)
+
+
+def in_image(keypoints_px: FloatArray, image_size: tuple[int, int]) -> np.ndarray:
+    """(..., 16) bool: each joint (..., 16, 2) px lies in an image of ``image_size`` (width, height), pixel edges
+    included; False where it is not projected (NaN)."""
+    w, h = image_size
+    u, v = keypoints_px[..., 0], keypoints_px[..., 1]
+    with np.errstate(invalid="ignore"):
+        return (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)
 
 
 def _along_bones(k: FloatArray, shift: FloatArray, size: FloatArray | None = None) -> FloatArray:
