@@ -15,10 +15,18 @@ correction → torso frame → RANSAC PnP → Kalman) by the truth:
   detections moved back by the detector's bias along the bones
   (``perception.bone_bias_correction=model``), and the shape fitted to the diver's bone
   lengths and the detected 2D, posed by the fitted joints (``perception.shape_refinement=bones``,
-  :mod:`~diverfollow.perception.shape_refinement`).
+  :mod:`~diverfollow.perception.shape_refinement`);
+* ``refined_true_3d`` — the ``refined`` stack with the lifted shape made perfect: the fit
+  starts from, and keeps the bone directions of, the diver's true 3D joints; what is left is
+  the detector noise, the fit, the torso frame and the filter — the shipped stack's own floor.
+  Against the detector's structured errors PnP on the true joints alone (``true_3d``) is no
+  floor for the refined stack (it lacks the fit to the bones and the bias correction).
 
 Every variant runs with the shape refinement and the bias correction as named here
-(``refined`` on, the others off), whatever the scenario's ``perception.*`` keys say.
+(``refined`` and ``refined_true_3d`` on, the others off), whatever the scenario's
+``perception.*`` keys say. With ``refined`` and ``refined_true_3d`` both run, the report gives
+per band the ratio of their translation errors (``floor_ratio``): how far the shipped stack is
+from its own floor.
 
 The variants are scored open-loop on one recorded trajectory: the scripted follower acts on
 the ``paper`` variant's estimate (so ``paper`` is exactly ``python -m diverfollow.eval
@@ -73,6 +81,7 @@ VARIANTS: dict[str, str] = {
     "true_2d": "detector noise",
     "no_filter": "Kalman filter (removed)",
     "refined": "none: shape fitted to bones + 2D",
+    "refined_true_3d": "lifted 3D shape, in the refined stack",
 }
 #: The variants that run a pipeline of their own, with its ``shape_3d`` (``no_filter`` reads the paper one's PnP).
 PIPELINE_VARIANTS: dict[str, str] = {
@@ -81,7 +90,10 @@ PIPELINE_VARIANTS: dict[str, str] = {
     "true_scale": "true_scale",
     "true_2d": "lifter",
     "refined": "lifter",
+    "refined_true_3d": "true",
 }
+#: The variants that run the stack beyond the paper (the shape refinement and the bone-bias correction on).
+REFINED_VARIANTS = ("refined", "refined_true_3d")
 #: The figures of the tables (keys of the Table-2 rows), with their headings.
 COLUMNS: dict[str, str] = {
     "trans_err_cm": "translation (cm)",
@@ -158,8 +170,8 @@ class BudgetPerception:
         self.variants = variants
         self.stacks: dict[str, SyntheticPerception] = {
             name: SyntheticPerception(weights=lifter_weights, shape_3d=PIPELINE_VARIANTS[name],
-                                      shape_refinement="bones" if name == "refined" else "none",
-                                      bone_bias_correction="model" if name == "refined" else "none")  # fmt: skip
+                                      shape_refinement="bones" if name in REFINED_VARIANTS else "none",
+                                      bone_bias_correction="model" if name in REFINED_VARIANTS else "none")  # fmt: skip
             for name in variants
             if name in PIPELINE_VARIANTS
         }
@@ -261,7 +273,7 @@ def run_budget(options: ErrorBudgetOptions) -> dict[str, Any]:
     common = {name: perception_metrics(log) for name, log in _common_frames(logs).items()}
     own = {name: perception_metrics(log) for name, log in logs.items()}
     return {"variants": variants, "episodes": endings, "common_frames": common, "own_frames": own,
-            "shares": _shares(common)}  # fmt: skip
+            "shares": _shares(common), "floor_ratio": _floor_ratio(common)}  # fmt: skip
 
 
 def _shares(figures: dict[str, dict[str, Any]]) -> dict[str, dict[str, dict[str, float | None]]]:
@@ -277,6 +289,21 @@ def _shares(figures: dict[str, dict[str, Any]]) -> dict[str, dict[str, dict[str,
                 continue
             shares[name][band] = {"delta_cm": full - variant, "share_pct": 100.0 * (full - variant) / full}
     return shares
+
+
+def _floor_ratio(figures: dict[str, dict[str, Any]]) -> dict[str, float | None] | None:
+    """Per band: the shipped stack's translation error over its own floor's (``refined`` / ``refined_true_3d``).
+
+    None when either variant did not run; a band's None where either has no figure there.
+    """
+    if "refined" not in figures or "refined_true_3d" not in figures:
+        return None
+    ratios: dict[str, float | None] = {}
+    for band in BANDS:
+        shipped = (figures["refined"].get(band) or {}).get("trans_err_cm")
+        floor = (figures["refined_true_3d"].get(band) or {}).get("trans_err_cm")
+        ratios[band] = shipped / floor if shipped is not None and floor else None
+    return ratios
 
 
 def _cell(key: str, value: float | None) -> str:
@@ -319,6 +346,18 @@ def _readme(options: ErrorBudgetOptions, command: str, result: dict[str, Any], w
             lines.append(f"| {name} | {VARIANTS[name]} | {cells} | {_cell('', share['delta_cm'])} | "
                          f"{_cell('', share['share_pct'])} |")  # fmt: skip
         lines.append("")
+    if result.get("floor_ratio"):
+        lines += [
+            "## The shipped stack against its own floor",
+            "",
+            "Translation error of `refined` (the stack as shipped) over that of `refined_true_3d` (the same stack "
+            "with the lifter's shape made perfect), per band, on the common frames.",
+            "",
+            "| " + " | ".join(BANDS) + " |",
+            "|" + " --- |" * len(BANDS),
+            "| " + " | ".join("—" if r is None else f"{r:.2f}×" for r in result["floor_ratio"].values()) + " |",
+            "",
+        ]
     lines += [
         "## Coverage",
         "",

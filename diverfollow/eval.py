@@ -99,9 +99,9 @@ class EvalOptions:
     )
     shape_3d: str = option(
         "lifter",
-        "synthetic: the 3D joints the pose solver takes (the lifter's, or the true "
-        "ones: the error floor of detector noise, PnP and filter, or the lifter's with the true bone lengths: "
-        "a perfect scale correction)",
+        "synthetic: the 3D joints the pose solver and the shape refinement take (the lifter's, or the true "
+        "ones: the error floor of detector noise, the fit, PnP and filter, or the lifter's with the true bone "
+        "lengths: a perfect scale correction)",
         choices=SHAPES_3D,
     )
     detector_noise: str = option(

@@ -265,9 +265,10 @@ class SyntheticPerception:
         filter_config: Kalman parameters (default: :class:`~diverfollow.perception.kalman.FilterConfig`
             with the scenario's ``perception.filter_*`` keys).
         points_2d: "refined" (the lifter's refined 2D, the paper's) or "detector" for PnP.
-        shape_3d: "lifter" (the paper's) or "true": the pose solver gets the diver's true
-            3D joints instead of the lifter's, everything else unchanged — the error floor
-            that the detector noise, PnP and the filter set, for error-budget studies;
+        shape_3d: "lifter" (the paper's) or "true": the pose solver (and the shape refinement,
+            where it runs, as its lifted shape) gets the diver's true 3D joints instead of the
+            lifter's, everything else unchanged — the error floor that the detector noise, the
+            fit, PnP and the filter set, for error-budget studies;
             "true_scale": the lifter's 3D with every bone given its true length (a perfect
             scale correction, :func:`~diverfollow.perception.pose_solver.with_bone_lengths`).
         shape_refinement: "none" or "bones" (:mod:`~diverfollow.perception.shape_refinement`);

@@ -230,9 +230,9 @@ class PerceptionPipeline:
             camera_pose: (R_nav_cam, p_nav_cam), the camera's pose in a navigation frame at
                 this frame, to filter there; ``filtered`` is then in that frame. None: the
                 filter runs in the camera frame (a fixed camera, or no navigation).
-            true_joints_3d: (16, 3) true joints (m, camera frame) to give the pose solver
-                instead of the lifter's 3D (``shape_3d="true"`` of the caller); the lifter
-                still runs (its state, its refined 2D).
+            true_joints_3d: (16, 3) true joints (m, camera frame) to give the pose solver, and
+                the shape refinement where it runs, instead of the lifter's 3D (``shape_3d="true"``
+                of the caller); the lifter still runs (its state, its refined 2D).
             true_bones_3d: (16, 3) true joints (m) whose bone lengths the lifter's 3D takes,
                 its bone directions kept (:func:`~diverfollow.perception.pose_solver.with_bone_lengths`;
                 ``shape_3d="true_scale"``: the scale correction made perfect); excludes
@@ -286,8 +286,11 @@ class PerceptionPipeline:
             correct_scale=self.scale_correction == "limbs",
         )  # fmt: skip
         pnp_own = solution.pnp  # PnP's seed and jump reference: its own solution, not the refined pose
-        if self.shape_refinement == "bones" and true_joints_3d is None and true_bones_3d is None:
-            solution = self._refined(solution, np.asarray(lifted[:, 0:3], np.float64), detected, keypoint_confidence)
+        if self.shape_refinement == "bones" and true_bones_3d is None:
+            # With the true joints, the refinement's shape (its start's and its bone directions') is the true one:
+            # the refined stack with a perfect lifter, the floor its detector noise and fit set.
+            shape = joints_3d if true_joints_3d is not None else np.asarray(lifted[:, 0:3], np.float64)
+            solution = self._refined(solution, shape, detected, keypoint_confidence)
         solved_at = time.perf_counter()
         measurement = None
         if solution.pnp.valid:

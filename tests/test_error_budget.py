@@ -44,12 +44,17 @@ def test_writes_the_table_of_every_variant(budget: tuple[Path, dict[str, Any]]) 
             assert report["shares"][name][band]["share_pct"] == pytest.approx(
                 100 * delta / common["paper"][band]["trans_err_cm"]
             )
+    assert "## The shipped stack against its own floor" in readme
+    for band in ("close", "overall"):
+        ratio = common["refined"][band]["trans_err_cm"] / common["refined_true_3d"][band]["trans_err_cm"]
+        assert report["floor_ratio"][band] == pytest.approx(ratio)
 
 
 def test_true_3d_beats_the_lifted_shape_on_the_same_frames(budget: tuple[Path, dict[str, Any]]) -> None:
     common = budget[1]["common_frames"]
     for band in ("close", "overall"):
         assert common["true_3d"][band]["trans_err_cm"] < common["paper"][band]["trans_err_cm"]
+        assert common["refined_true_3d"][band]["trans_err_cm"] < common["refined"][band]["trans_err_cm"]
 
 
 def test_paper_variant_is_the_eval_of_the_same_seeds(budget: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:

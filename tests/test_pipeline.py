@@ -208,3 +208,30 @@ def test_a_detectors_bone_bias_is_taken_out_before_the_stack():
     with pytest.raises(ValueError, match="bone_bias_limbs must be 16 finite values"):
         PerceptionPipeline(RecordingLifter(frames, 1.0), world.intrinsics, world.diver_limb_lengths(),
                            bone_bias_limbs=np.full(16, np.nan))  # fmt: skip
+
+
+def test_true_joints_replace_the_lifters_shape_in_the_refinement_too(monkeypatch: pytest.MonkeyPatch) -> None:
+    """shape_3d="true" with the shape refinement on: the fit starts from, and keeps the bone directions of, the
+    true joints (the refined stack's floor), not the lifter's; true bone lengths alone leave the fit out."""
+    import diverfollow.perception.pipeline as pipeline_module
+
+    shapes: list[np.ndarray] = []
+    real = pipeline_module.refine_shape
+
+    def recording(initial, keypoints, bones, lifted, camera, config=None, confidence=None):  # type: ignore[no-untyped-def]
+        shapes.append(np.array(lifted))
+        return real(initial, keypoints, bones, lifted, camera, config, confidence)
+
+    monkeypatch.setattr(pipeline_module, "refine_shape", recording)
+    world, frames = true_frames(steps=6)
+    pipeline = PerceptionPipeline(TruthLifter(frames, scale=0.8), world.intrinsics, world.diver_limb_lengths(),
+                                  shape_refinement="bones", bone_lengths_m=world.diver_bone_lengths())  # fmt: skip
+    for joints, pixels, pose in frames:
+        truth = joints + np.array([0.0, 0.0, 0.5])  # any placement: only the root-relative shape is used
+        step = pipeline.push(pixels, dt=0.1, true_joints_3d=truth)
+        np.testing.assert_allclose(shapes[-1], truth - truth[0], atol=1e-12)
+        assert np.linalg.norm(step.solution.pnp.translation - pose.translation) < 0.01
+    assert len(shapes) == len(frames)
+    for _joints, pixels, _pose in frames:
+        pipeline.push(pixels, dt=0.1, true_bones_3d=frames[0][0])
+    assert len(shapes) == len(frames)
