@@ -181,6 +181,7 @@ def model_card(
     loop_windows, loop_seconds, loop_rate = training_throughput(history)
     rf = opts.receptive_field
     noise = dataclasses.asdict(recipe["noise"])
+    noise_source = f"fitted, read from `{opts.detector_noise}`" if opts.detector_noise else "the model's defaults"
     camera = recipe["camera"]
     K = camera.intrinsics
     augment = {
@@ -348,7 +349,7 @@ Seed {opts.seed}; epoch e's batch order and dropout from `SeedSequence([{opts.se
   {camera.elevation_deg}°, roll ±{camera.roll_deg:g}°, image margin {camera.image_margin:g}, follow time
   constant {camera.follow_time_constant_s:g} s. {recipe["views_dropped_too_close"]} views whose diver came within
   {recipe["min_joint_depth_m"]} m of the camera plane (the lagging rig was overtaken) were dropped.
-* Detector noise (`DetectorNoiseModel`): {", ".join(f"{k} = {v}" for k, v in noise.items())}.
+* Detector noise (`DetectorNoiseModel`, {noise_source}): {", ".join(f"{k} = {v}" for k, v in noise.items())}.
 * Augmentation (training split only): {augment}; {recipe["sequences_after_augmentation"]} sequences after it.
 * Windows: {train_windows} receptive-field windows (frame stride {opts.frame_stride}); per epoch
   {"all of them" if opts.samples_per_epoch == 0 else f"{opts.samples_per_epoch} drawn without replacement"}\

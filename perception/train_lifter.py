@@ -151,7 +151,7 @@ CHECKPOINT_FIELDS = (
 #: ``device`` and ``threads`` may change the float rounding, and the card names each invocation's device).
 RESUMABLE_CHANGES = ("resume", "max_minutes", "threads", "quiet", "device", "epochs", "out", "checkpoint_dir")
 #: The values of options newer than a checkpoint's run: that run had them so (they did not exist).
-OPTIONS_BEFORE_RECORDED = {"range_balance": False, "select_by": "mpjpe"}
+OPTIONS_BEFORE_RECORDED = {"range_balance": False, "select_by": "mpjpe", "detector_noise": ""}
 #: ``--select-by``: the validation score that picks the best epoch (lower is better).
 SELECTION_SCORES = ("mpjpe", "translation")
 DEVICE_FORMS = "cpu, cuda, cuda:N or auto"
@@ -202,6 +202,11 @@ class TrainLifterOptions:
         "translation (median error of the diver's position as the run-time pose solver places it)",
         choices=SELECTION_SCORES,
     )
+    detector_noise: str = option(
+        "", "a fitted detector-noise model JSON (python -m diverfollow.calibrate_detector; the shipped detector's: "
+        "perception/weights/detector_noise.json) that noises the 2D of the training and validation views; empty: "
+        "DetectorNoiseModel's own defaults",
+    )
     seed: int = option(0, "seed of every random draw (data, initialisation, batch order)")
     camera_rate_hz: float = option(10.0, "frame rate (Hz) of the data: the camera rate the lifter will run at")
     out: str = option("perception/weights", "directory of the weights file and its model card")
@@ -250,6 +255,8 @@ class TrainLifterOptions:
             raise ValueError(f"--max-minutes must be >= 0 (0: no budget), got {self.max_minutes!r}")
         if not self.out:
             raise ValueError("--out must name a directory")
+        if self.detector_noise:
+            DetectorNoiseModel.load(self.detector_noise)  # a bad file fails here, before any data is made
         if self.select_by not in SELECTION_SCORES:
             raise ValueError(f"--select-by must be one of {', '.join(SELECTION_SCORES)}, got {self.select_by!r}")
         if self.range_balance and self.samples_per_epoch == 0:
@@ -368,6 +375,14 @@ def _in_front(views: list[CameraSequence]) -> list[CameraSequence]:
     return [v for v in views if float(np.min(v.joints_3d[..., 2])) > MIN_JOINT_DEPTH_M]
 
 
+def training_noise(opts: TrainLifterOptions) -> DetectorNoiseModel:
+    """The detector-noise model of the training and validation views: ``--detector-noise``'s file, or the defaults.
+
+    Raises ValueError naming the file when it cannot be read as a fitted model.
+    """
+    return DetectorNoiseModel.load(opts.detector_noise) if opts.detector_noise else DetectorNoiseModel()
+
+
 def build_training_views(opts: TrainLifterOptions) -> tuple[list[CameraSequence], dict[str, Any]]:
     """The training split after augmentation, and a description of it for the model card."""
     rng = _split_rng(opts.seed, 0)
@@ -378,7 +393,7 @@ def build_training_views(opts: TrainLifterOptions) -> tuple[list[CameraSequence]
         motions += generate_diver_sequences(n_diver, opts.frames, rng, opts.camera_rate_hz)
     if n_land:
         motions += generate_terrestrial_sequences(n_land, opts.frames, rng, opts.camera_rate_hz)
-    camera, noise = VirtualCamera(), DetectorNoiseModel()
+    camera, noise = VirtualCamera(), training_noise(opts)
     views = make_camera_sequences(motions, rng, VIEWS_PER_ACTION, camera, noise)
     kept = _in_front(views)
     if opts.augment == "none":
@@ -405,9 +420,10 @@ def build_validation_views(opts: TrainLifterOptions) -> list[CameraSequence]:
     views: list[CameraSequence] = []
     # Redraw placements that come too close, so the split always has val_sequences views.
     motions = generate_diver_sequences(opts.val_sequences, opts.frames, rng, opts.camera_rate_hz)
+    noise = training_noise(opts)
     for motion in motions:
         for _ in range(20):
-            kept = _in_front(make_camera_sequences([motion], rng, 1))
+            kept = _in_front(make_camera_sequences([motion], rng, 1, noise=noise))
             if kept:
                 views.append(kept[0])
                 break

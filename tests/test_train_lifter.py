@@ -1,6 +1,7 @@
 """Tiny-budget tests of the lifter training command and of the weights loader."""
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -583,3 +584,33 @@ def test_the_card_names_each_device_a_resume_moved_the_run_to():
     moved = [{"device": cpu, "first_epoch": 1, "last_epoch": 2}, {"device": cpu, "first_epoch": 3, "last_epoch": 2},
              {"device": gpu, "first_epoch": 3, "last_epoch": 5}]  # fmt: skip
     assert trained_on(moved) == f"{cpu} (epochs 1–2); {gpu} (epochs 3–5)"  # the middle one trained no epoch
+
+
+def test_detector_noise_file_noises_the_training_and_validation_views(tmp_path, capsys):
+    """--detector-noise: the fitted model's noise reaches both splits (the defaults' without it); the card names
+    the file; an unreadable file is refused in one line before any data is made."""
+    from diverfollow.perception.detector_noise import DetectorNoiseModel
+
+    fitted = DetectorNoiseModel(sigma0_px=0.0, sigma_limb_fraction=0.08, outlier_probability=0.05)
+    path = tmp_path / "noise.json"
+    fitted.save(path)
+    tiny: dict[str, Any] = {"channels": 16, "filter_widths": "3,3", "train_sequences": 2, "frames": 40,
+                            "val_sequences": 2}
+    default_opts, fitted_opts = TrainLifterOptions(**tiny), TrainLifterOptions(**tiny, detector_noise=str(path))
+    for build in (train_lifter.build_training_views, train_lifter.build_validation_views):
+        plain, noised = build(default_opts), build(fitted_opts)
+        first_plain, first_noised = (views[0] if isinstance(views, list) else views[0][0]
+                                     for views in (plain, noised))  # fmt: skip
+        np.testing.assert_array_equal(first_plain.joints_3d, first_noised.joints_3d)  # same motions and cameras
+        assert not np.allclose(first_plain.keypoints_2d, first_noised.keypoints_2d, equal_nan=True)
+    assert train_lifter.build_training_views(fitted_opts)[1]["noise"] == fitted
+    assert train_lifter.build_training_views(default_opts)[1]["noise"] == DetectorNoiseModel()
+
+    out = tmp_path / "w"
+    assert train_lifter.main([*TINY, "--epochs", "1", "--detector-noise", str(path), "--out", str(out)]) == 0
+    assert f"fitted, read from `{path}`" in (out / "README.md").read_text()
+
+    (tmp_path / "bad.json").write_text("{")
+    assert train_lifter.main([*TINY, "--detector-noise", str(tmp_path / "bad.json"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "train_lifter: error:" in err and "bad.json" in err and err.count("\n") == 1
