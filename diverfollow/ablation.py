@@ -50,9 +50,9 @@ ARMS: dict[int, dict[str, tuple[str, str, str]]] = {
     },
 }
 PAPER = {7: TABLE7_ABLATION_OVERALL, 9: TABLE9_AUGMENTATION_OVERALL}
-#: every arm is scored with the paper's stack (no bias correction of the 2D, no shape refinement), so that the
-#: lifter alone differs
-PAPER_STACK = ("perception.shape_refinement=none", "perception.bone_bias_correction=none")
+#: every arm is scored with the paper's stack (no bias correction of the 2D, no shape refinement, no pose checks),
+#: so that the lifter alone differs
+PAPER_STACK = ("perception.shape_refinement=none", "perception.bone_bias_correction=none", "perception.pose_checks=off")
 
 
 @dataclass

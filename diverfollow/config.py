@@ -157,6 +157,10 @@ CROP_ORIENTATIONS: tuple[str, ...] = ("roll", "upright")
 #: and averages the two: +0.9 PCK points in follow views, +1.6 over every view, twice the network's time, no
 #: measured closed-loop gain (docs/benchmarks.md, 2026-12-24).
 DETECTOR_FLIP_TESTS: tuple[str, ...] = ("off", "on")
+#: Whether the learned modes (``synthetic`` and ``full``) check each fresh pose before the filter takes it (the
+#: lifter's scale correction and the pose's reprojection onto the detections:
+#: :meth:`~diverfollow.perception.pipeline.PerceptionPipeline.push`), or take every PnP pose (the paper's stack).
+POSE_CHECKS: tuple[str, ...] = ("on", "off")
 
 
 @dataclass(frozen=True)
@@ -211,6 +215,11 @@ class PerceptionConfig:
         "(on: +0.9 PCK points in follow views, no measured closed-loop gain, +7 ms a frame on 2 cores), or not "
         "(off); a ready detector passed to the mode keeps its own setting",
         choices=DETECTOR_FLIP_TESTS,
+    )
+    pose_checks: str = _field(
+        "on", "synthetic and full modes: a fresh pose the lifter's scale correction or the detections do not bear "
+        "out gives no measurement (on), or every PnP pose reaches the filter, as in the paper (off)",
+        choices=POSE_CHECKS,
     )
     filter_accel_psd: float = _field(
         0.1, "Kalman filter: spectral density of the diver's acceleration (m²/s³)", (1e-4, 100.0)

@@ -22,7 +22,8 @@ correction → torso frame → RANSAC PnP → Kalman) by the truth:
   Against the detector's structured errors PnP on the true joints alone (``true_3d``) is no
   floor for the refined stack (it lacks the fit to the bones and the bias correction).
 
-Every variant runs with the shape refinement and the bias correction as named here
+Every variant runs with the scenario's pose checks (``perception.pose_checks``, on by default, as
+``full`` runs them), and with the shape refinement and the bias correction as named here
 (``refined`` and ``refined_true_3d`` on, the others off), whatever the scenario's
 ``perception.*`` keys say. With ``refined`` and ``refined_true_3d`` both run, the report gives
 per band the ratio of their translation errors (``floor_ratio``): how far the shipped stack is

@@ -186,15 +186,21 @@ def _episode_pipeline(
 ) -> tuple[PerceptionPipeline, FilterConfig]:
     """The learned stack for this episode's world, and the filter settings to reset it with.
 
-    ``current`` is kept when it suits the world's camera, ``perception.scale_correction`` and
-    the shape refinement (``shape_refinement``, None: the scenario's ``perception.shape_refinement``);
-    otherwise a pipeline is built from the lifter ``weights`` with ``options``. The filter
-    settings are ``filter_config`` or the scenario's ``perception.filter_*`` keys.
+    ``current`` is kept when it suits the world's camera, ``perception.scale_correction``,
+    ``perception.pose_checks`` and the shape refinement (``shape_refinement``, None: the
+    scenario's ``perception.shape_refinement``); otherwise a pipeline is built from the lifter
+    ``weights`` with ``options``. The filter settings are ``filter_config`` or the scenario's
+    ``perception.filter_*`` keys. With ``perception.pose_checks=on`` the pipeline checks each
+    fresh pose as the ``full`` mode always has (:data:`~diverfollow.perception.pipeline.SCALE_RANGE`,
+    :data:`~diverfollow.perception.pipeline.DETECTION_RESIDUAL`), so that ``synthetic`` runs the
+    stack ``full`` runs downstream of the detector.
     """
     from diverfollow.perception.kalman import FilterConfig
-    from diverfollow.perception.pipeline import PerceptionPipeline
+    from diverfollow.perception.pipeline import DETECTION_RESIDUAL, SCALE_RANGE, PerceptionPipeline
 
     keys = world.scenario.perception
+    checked = keys.pose_checks == "on"
+    residual, scale_range = (DETECTION_RESIDUAL, SCALE_RANGE) if checked else (None, None)
     defaults = FilterConfig()
     config = filter_config or FilterConfig(
         position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s,
@@ -203,10 +209,12 @@ def _episode_pipeline(
     )  # fmt: skip
     refinement = shape_refinement or keys.shape_refinement
     if (current is None or current.intrinsics != world.intrinsics or current.scale_correction != keys.scale_correction
-            or current.shape_refinement != refinement):  # fmt: skip
+            or current.shape_refinement != refinement or current.scale_range != scale_range
+            or current.max_detection_residual != residual):  # fmt: skip
         current = PerceptionPipeline.from_weights(
             world.intrinsics, world.diver_limb_lengths(), world.scenario.camera.rate_hz, weights,
-            filter_config=config, scale_correction=keys.scale_correction, shape_refinement=refinement, **options,
+            filter_config=config, scale_correction=keys.scale_correction, shape_refinement=refinement,
+            max_detection_residual=residual, scale_range=scale_range, **options,
         )  # fmt: skip
     return current, config
 
@@ -511,13 +519,12 @@ class FullPerception:
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
         from diverfollow.perception.crop_orientation import CropOrientationConfig
-        from diverfollow.perception.full_pipeline import DETECTION_RESIDUAL, SCALE_RANGE, FullPipeline
+        from diverfollow.perception.full_pipeline import FullPipeline
         from diverfollow.perception.keypoint_detector import HeatmapKeypointDetector
 
         self._period = 1.0 / world.scenario.camera.rate_hz
         pipeline, filter_config = _episode_pipeline(
             world, self.full.pipeline if self.full is not None else None, self.lifter_weights, self.filter_config,
-            max_detection_residual=DETECTION_RESIDUAL, scale_range=SCALE_RANGE,
         )  # fmt: skip
         if self.full is None or self.full.pipeline is not pipeline:
             self.full = FullPipeline(self.detector, self.localiser, pipeline)

@@ -64,7 +64,9 @@ from diverfollow.perception.keypoint_detector import (
 from diverfollow.perception.localiser import Localiser, LocatedDiver, box_iou
 from diverfollow.perception.pipeline import (
     DEFAULT_LIFTER_WEIGHTS,
+    DETECTION_RESIDUAL,
     MIN_DETECTED_JOINTS,
+    SCALE_RANGE,
     PerceptionPipeline,
     PipelineStep,
 )
@@ -88,18 +90,11 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 #: Which keypoint network runs: "torch", our weights file (a PyTorch HeatmapNet, run by onnxruntime:
 #: ``TorchKeypointDetector``'s default engine), or "onnx", a user's ONNX model in onnxruntime.
 DETECTOR_BACKENDS: tuple[str, ...] = ("torch", "onnx")
-#: A fresh pose must reproject onto the detected joints within this share of their box's
-#: diagonal (median over joints; PerceptionPipeline's ``max_detection_residual``): a
-#: lifter misled by a partial view or stale joints gives no measurement, not a wrong one.
-DETECTION_RESIDUAL = 0.1
 #: A frame whose intensities all lie within this many levels of each other (a dark or saturated
 #: blackout, a lens cap) shows no diver: neither the localiser nor the detector runs on it. A
 #: learned detector still puts joints over its threshold on such a uniform crop (the stage-4
 #: one: 8 of 16, as many as a detection needs), and nothing it could find there is a diver.
 FEATURELESS_RANGE = 2
-#: The scale correction s a fresh pose may need (PerceptionPipeline's ``scale_range``): the
-#: lifter learnt metric divers, so a skeleton it made 25 % too small or large is not trusted.
-SCALE_RANGE = (0.8, 1.25)
 #: The stages :attr:`FullStep.stage_ms` times, in the order they run (``render`` is the env's).
 STAGES: tuple[str, ...] = ("tracker", "localiser", "detector", "lifter", "pnp", "kalman")
 _TRAIN_COMMANDS = {

@@ -77,6 +77,13 @@ MAX_MISSES_WITH_PREVIOUS = 3
 #: diver after it for seconds (measured: after a 4-s look-away in ``synthetic``, the scale
 #: correction swung 1.3–4.7 and PnP jumped metres for 2.4 s before settling).
 RESTART_AFTER_FRAMES = 3
+#: A fresh pose must reproject onto the detected joints within this share of their box's
+#: diagonal (median over joints; the pipeline's ``max_detection_residual`` as the modes run it):
+#: a lifter misled by a partial view or stale joints gives no measurement, not a wrong one.
+DETECTION_RESIDUAL = 0.1
+#: The scale correction s a fresh pose may need (the pipeline's ``scale_range`` as the modes run it):
+#: the lifter learnt metric divers, so a skeleton it made 25 % too small or large is not trusted.
+SCALE_RANGE = (0.8, 1.25)
 #: Which 2D joints PnP takes: the lifter's refined 2D (the paper's) or the detector's.
 POINTS_2D = ("refined", "detector")
 #: 3D joints the pose solver takes: the lifter's, the true ones given by the caller (an

@@ -133,7 +133,7 @@ def test_eval_scores_synthetic_perception_per_band_and_fits_the_noise_model(tmp_
 
     model = tmp_path / "error_model.json"
     code = evaluate.main(["--perception", "synthetic", "--scenario", "close,medium", "--episodes", "1", "--quiet",
-                          "--set", "episode.duration_s=8", "--out", str(tmp_path / "run"),
+                          "--set", "episode.duration_s=15", "--out", str(tmp_path / "run"),
                           "--fit-error-model", str(model)])  # fmt: skip
     assert code == 0
     report = json.loads((tmp_path / "run" / "report.json").read_text())

@@ -290,7 +290,7 @@ def test_synthetic_stack_moves_on_through_frames_that_give_it_nothing():
         assert 5 <= sum(nothing) < len(camera)
         assert not any(info["estimate_valid"] for info, none in zip(camera, nothing, strict=True) if none)
         fresh = [info for info, none in zip(camera, nothing, strict=True) if not none and info["estimate_valid"]]
-        assert len(fresh) >= 10, seed
+        assert len(fresh) >= 5, seed  # 7-17 of 23-28 usable frames with the pose checks (2026-12-24); none if stuck
         relative_errors += [i["estimate_position_error_m"] / np.linalg.norm(i["true_diver_position_camera"])
                             for i in fresh[3:]]  # fmt: skip
     # The filter's clock ran on through the gaps: its fresh estimates still sit on the diver. Pooled over six

@@ -65,8 +65,9 @@ def test_synthetic_estimates_track_the_diver_while_following():
     rte = np.array([i["estimate_position_error_m"] / np.linalg.norm(i["true_diver_position_camera"]) for i in fresh])
     angles = np.degrees([i["estimate_rotation_error_rad"] for i in fresh])
     # Steps 50-200 with a valid estimate, seeds 0-2: full 118 / 117 / 129, synthetic with the replayed detector
-    # errors (the default) 97 / 116 / 136, with the fitted model 143 / 132 / 135; a broken chain gives none.
-    assert len(fresh) > 0.6 * 150
+    # errors and the pose checks (the default) 75 / 109 / 140, without the checks 97 / 116 / 136, with the fitted
+    # model 143 / 132 / 135; a broken chain gives none.
+    assert len(fresh) > 0.4 * 150
     # The shipped 256-channel lifter measures 10 % RTE and 10° at medium range (README); a
     # frame or sign error in the chain gives metres and tens of degrees.
     assert np.median(rte) < 0.2 and np.median(angles) < 20.0
@@ -211,3 +212,18 @@ def test_the_pipeline_takes_out_the_bias_of_the_model_that_stands_for_the_detect
     assert FullPerception(detector_weights=detector, localiser_weights=localiser).calibration is None
     with pytest.raises(ValueError, match="bone_bias_correction must be one of"):
         SyntheticPerception(bone_bias_correction="on")
+
+
+@pytest.mark.parametrize("mode", ["synthetic", "full"])
+def test_both_learned_modes_check_poses_unless_the_scenario_turns_it_off(mode):
+    from diverfollow.perception.pipeline import DETECTION_RESIDUAL, SCALE_RANGE
+
+    for value, expected in (("on", (DETECTION_RESIDUAL, SCALE_RANGE)), ("off", (None, None))):
+        env = make(mode, scenario=make_scenario("medium", {"perception.pose_checks": value}))
+        try:
+            env.reset(seed=0)
+            perception = env.unwrapped.perception
+            pipeline = perception.pipeline if mode == "synthetic" else perception.full.pipeline
+            assert (pipeline.max_detection_residual, pipeline.scale_range) == expected
+        finally:
+            env.close()

@@ -235,3 +235,23 @@ def test_true_joints_replace_the_lifters_shape_in_the_refinement_too(monkeypatch
     for _joints, pixels, _pose in frames:
         pipeline.push(pixels, dt=0.1, true_bones_3d=frames[0][0])
     assert len(shapes) == len(frames)
+
+
+def test_the_pose_checks_turn_an_implausible_pose_into_no_measurement():
+    """scale_range: a lifter's skeleton half the diver's size (s = 2) is not trusted; max_detection_residual: a
+    pose that does not reproject onto the detections (shifted 150 px) is not either; without the checks the
+    filter takes both. Plausible poses pass the checks."""
+    from diverfollow.perception.pipeline import DETECTION_RESIDUAL, SCALE_RANGE
+
+    world, frames = true_frames(steps=8)
+    cases = [(0.5, 0.0, "scale"), (1.0, 150.0, "residual"), (1.0, 0.0, None)]
+    for scale, shift, refused_by in cases:
+        for checked in (True, False):
+            pipeline = PerceptionPipeline(
+                TruthLifter(frames, scale=scale), world.intrinsics, world.diver_limb_lengths(),
+                max_detection_residual=DETECTION_RESIDUAL if checked else None,
+                scale_range=SCALE_RANGE if checked else None,
+            )  # fmt: skip
+            accepted = [pipeline.push(pixels + shift, dt=0.1).filtered.accepted for _j, pixels, _p in frames]
+            assert all(accepted) == (not checked or refused_by is None), (scale, shift, checked)
+            assert any(accepted) == (not checked or refused_by is None), (scale, shift, checked)
