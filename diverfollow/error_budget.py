@@ -277,14 +277,18 @@ def run_budget(options: ErrorBudgetOptions) -> dict[str, Any]:
             "shares": _shares(common), "floor_ratio": _floor_ratio(common)}  # fmt: skip
 
 
+def _translation(figures: dict[str, dict[str, Any]], name: str, band: str) -> float | None:
+    """Variant ``name``'s translation error (cm) in ``band``, None where it has no figure there."""
+    return (figures[name].get(band) or {}).get("trans_err_cm")
+
+
 def _shares(figures: dict[str, dict[str, Any]]) -> dict[str, dict[str, dict[str, float | None]]]:
     """Per variant and band: paper's translation error minus the variant's (cm), and its share (%) of the paper's."""
     shares: dict[str, dict[str, dict[str, float | None]]] = {}
-    for name, metrics in figures.items():
+    for name in figures:
         shares[name] = {}
         for band in BANDS:
-            full = (figures["paper"].get(band) or {}).get("trans_err_cm")
-            variant = (metrics.get(band) or {}).get("trans_err_cm")
+            full, variant = _translation(figures, "paper", band), _translation(figures, name, band)
             if full is None or variant is None:
                 shares[name][band] = {"delta_cm": None, "share_pct": None}
                 continue
@@ -301,8 +305,7 @@ def _floor_ratio(figures: dict[str, dict[str, Any]]) -> dict[str, float | None] 
         return None
     ratios: dict[str, float | None] = {}
     for band in BANDS:
-        shipped = (figures["refined"].get(band) or {}).get("trans_err_cm")
-        floor = (figures["refined_true_3d"].get(band) or {}).get("trans_err_cm")
+        shipped, floor = _translation(figures, "refined", band), _translation(figures, "refined_true_3d", band)
         ratios[band] = shipped / floor if shipped is not None and floor else None
     return ratios
 

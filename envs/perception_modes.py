@@ -199,8 +199,7 @@ def _episode_pipeline(
     from diverfollow.perception.pipeline import DETECTION_RESIDUAL, SCALE_RANGE, PerceptionPipeline
 
     keys = world.scenario.perception
-    checked = keys.pose_checks == "on"
-    residual, scale_range = (DETECTION_RESIDUAL, SCALE_RANGE) if checked else (None, None)
+    residual, scale_range = (DETECTION_RESIDUAL, SCALE_RANGE) if keys.pose_checks == "on" else (None, None)
     defaults = FilterConfig()
     config = filter_config or FilterConfig(
         position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s,

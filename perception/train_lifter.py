@@ -255,8 +255,7 @@ class TrainLifterOptions:
             raise ValueError(f"--max-minutes must be >= 0 (0: no budget), got {self.max_minutes!r}")
         if not self.out:
             raise ValueError("--out must name a directory")
-        if self.detector_noise:
-            DetectorNoiseModel.load(self.detector_noise)  # a bad file fails here, before any data is made
+        training_noise(self)  # a bad --detector-noise file fails here, before any data is made
         if self.select_by not in SELECTION_SCORES:
             raise ValueError(f"--select-by must be one of {', '.join(SELECTION_SCORES)}, got {self.select_by!r}")
         if self.range_balance and self.samples_per_epoch == 0:
