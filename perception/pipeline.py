@@ -82,8 +82,16 @@ RESTART_AFTER_FRAMES = 3
 #: a lifter misled by a partial view or stale joints gives no measurement, not a wrong one.
 DETECTION_RESIDUAL = 0.1
 #: The scale correction s a fresh pose may need (the pipeline's ``scale_range`` as the modes run it):
-#: the lifter learnt metric divers, so a skeleton it made 25 % too small or large is not trusted.
+#: the lifter learnt metric divers, so a skeleton it made 25 % too small or large is not trusted — unless the
+#: shape refinement fitted the pose to the diver's own bones within :data:`NEAR_EXEMPT_M`.
 SCALE_RANGE = (0.8, 1.25)
+#: A pose the shape refinement fitted nearer than this (m) is exempt from :data:`SCALE_RANGE`. That near,
+#: the lifter, which saw few divers so close, shrinks a diver it otherwise gets right (station keeping at
+#: 1.6–2 m: s 1.2–1.75, every pose refused and the track lost), and the fit to the diver's bones places him
+#: anyway: `synthetic`, close / medium / long seeds 0–2, per-frame PnP error of the poses with s outside the
+#: range, median 26.5 cm under 4 m (118 frames; 18.1 cm inside the range), 4.5 m beyond 8 m (85 frames: there a
+#: scale out of range is a lifter that mixed the views before and after a gap, which no fit mends).
+NEAR_EXEMPT_M = 4.0
 #: Which 2D joints PnP takes: the lifter's refined 2D (the paper's) or the detector's.
 POINTS_2D = ("refined", "detector")
 #: 3D joints the pose solver takes: the lifter's, the true ones given by the caller (an
@@ -293,11 +301,13 @@ class PerceptionPipeline:
             correct_scale=self.scale_correction == "limbs",
         )  # fmt: skip
         pnp_own = solution.pnp  # PnP's seed and jump reference: its own solution, not the refined pose
+        fitted = False
         if self.shape_refinement == "bones" and true_bones_3d is None:
             # With the true joints, the refinement's shape (its start's and its bone directions') is the true one:
             # the refined stack with a perfect lifter, the floor its detector noise and fit set.
             shape = joints_3d if true_joints_3d is not None else np.asarray(lifted[:, 0:3], np.float64)
-            solution = self._refined(solution, shape, detected, keypoint_confidence)
+            refined = self._refined(solution, shape, detected, keypoint_confidence)
+            fitted, solution = refined is not solution, refined
         solved_at = time.perf_counter()
         measurement = None
         if solution.pnp.valid:
@@ -308,7 +318,8 @@ class PerceptionPipeline:
                     R_nav_cam @ solution.pnp.rotation, R_nav_cam @ solution.pnp.translation + p_nav_cam,
                     R_nav_cam, p_nav_cam,
                 )  # fmt: skip
-        if measurement is not None and not self._explains_detection(solution, detected):
+        near = fitted and float(np.linalg.norm(solution.pnp.translation)) <= NEAR_EXEMPT_M
+        if measurement is not None and not self._explains_detection(solution, detected, check_scale=not near):
             measurement = None
         filtered = self.filter.update(measurement, dt)
         self._track_previous(pnp_own, filtered.accepted, camera_pose)
@@ -346,14 +357,17 @@ class PerceptionPipeline:
         posed = PnPResult(body.frame.rotation, body.frame.origin, seen, fitted.reprojection_rms_px, True, "")
         return DiverPoseSolution(posed, solution.scale, body.joints_body)
 
-    def _explains_detection(self, solution: DiverPoseSolution, detected: FloatArray) -> bool:
+    def _explains_detection(self, solution: DiverPoseSolution, detected: FloatArray, check_scale: bool = True) -> bool:
         """Whether a valid PnP pose is plausible for the detection (always, without the two checks' settings).
 
         ``scale_range``: the scale correction s (eqs 4–5) must lie in it. The lifter learnt
         metric divers, so s far from 1 means its 3D is not to be trusted (a temporal window
         that mixes the pose before a gap with the one after it shrinks the skeleton, and
         the pose then lands metres too far along the ray, where the reprojection check
-        below cannot see it).
+        below cannot see it). Not checked (``check_scale`` False) for a pose the shape
+        refinement fitted within :data:`NEAR_EXEMPT_M`: its joints have the diver's own
+        bone lengths, and there the lifter's scale strays for a diver it otherwise gets
+        right (the constant's measurements).
 
         ``max_detection_residual``: PnP fits the lifter's 3D to its own refined 2D, so a lifter misled by a
         partial view or stale filled-in joints can give a self-consistent pose far from the
@@ -361,7 +375,8 @@ class PerceptionPipeline:
         joints and the joints the detector found is at most ``max_detection_residual`` ×
         the diagonal of the found joints' box, or the solver's inlier threshold if larger.
         """
-        if self.scale_range is not None and not (self.scale_range[0] <= solution.scale <= self.scale_range[1]):
+        if check_scale and self.scale_range is not None \
+                and not (self.scale_range[0] <= solution.scale <= self.scale_range[1]):  # fmt: skip
             return False
         if self.max_detection_residual is None:
             return True

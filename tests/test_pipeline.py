@@ -13,8 +13,8 @@ from diverfollow.skeleton import HIP, JOINT_INDEX
 from diverfollow.world.world import World
 
 
-def true_frames(steps=40, seed=0):
-    world = World(make_scenario("medium", {"follow.start_jitter_m": 0.0}))
+def true_frames(steps=40, seed=0, scenario="medium"):
+    world = World(make_scenario(scenario, {"follow.start_jitter_m": 0.0}))
     world.reset(np.random.default_rng(seed))
     frames = []
     for _ in range(steps):
@@ -255,3 +255,29 @@ def test_the_pose_checks_turn_an_implausible_pose_into_no_measurement():
             accepted = [pipeline.push(pixels + shift, dt=0.1).filtered.accepted for _j, pixels, _p in frames]
             assert all(accepted) == (not checked or refused_by is None), (scale, shift, checked)
             assert any(accepted) == (not checked or refused_by is None), (scale, shift, checked)
+
+
+def test_a_near_pose_fitted_to_the_divers_bones_is_not_refused_for_the_lifters_scale():
+    """Within NEAR_EXEMPT_M the refined pose's depth comes from the diver's bone lengths and the detections, not from
+    the lifter's scale: a lifter that made the diver 0.7 of his size (s = 1.43, outside SCALE_RANGE) still gives
+    measurements at close range, at the true pose, where its unrefined pose is refused; farther away the scale
+    check holds for refined poses too."""
+    from diverfollow.perception.pipeline import DETECTION_RESIDUAL, NEAR_EXEMPT_M, SCALE_RANGE
+
+    for scenario, refinement, expected in (("close", "bones", True), ("close", "none", False),
+                                           ("medium", "bones", False)):  # fmt: skip
+        world, frames = true_frames(steps=8, scenario=scenario)
+        near = [np.linalg.norm(pose.translation) <= NEAR_EXEMPT_M for _j, _p, pose in frames]
+        assert all(near) == (scenario == "close") and any(near) == (scenario == "close")
+        pipeline = PerceptionPipeline(
+            TruthLifter(frames, scale=0.7), world.intrinsics, world.diver_limb_lengths(),
+            max_detection_residual=DETECTION_RESIDUAL, scale_range=SCALE_RANGE, shape_refinement=refinement,
+            bone_lengths_m=world.diver_bone_lengths(),
+        )  # fmt: skip
+        steps = [(pipeline.push(pixels, dt=0.1), pose) for _j, pixels, pose in frames]
+        assert all(step.filtered.accepted for step, _ in steps) == expected, (scenario, refinement)
+        assert any(step.filtered.accepted for step, _ in steps) == expected, (scenario, refinement)
+        for step, pose in steps:
+            assert step.solution.scale == pytest.approx(1 / 0.7, rel=1e-6)  # the lifter's scale, reported either way
+            if expected:
+                assert np.linalg.norm(step.solution.pnp.translation - pose.translation) < 0.02
