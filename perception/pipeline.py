@@ -318,8 +318,7 @@ class PerceptionPipeline:
                     R_nav_cam @ solution.pnp.rotation, R_nav_cam @ solution.pnp.translation + p_nav_cam,
                     R_nav_cam, p_nav_cam,
                 )  # fmt: skip
-        near = fitted and float(np.linalg.norm(solution.pnp.translation)) <= NEAR_EXEMPT_M
-        if measurement is not None and not self._explains_detection(solution, detected, check_scale=not near):
+        if measurement is not None and not self._explains_detection(solution, detected, fitted):
             measurement = None
         filtered = self.filter.update(measurement, dt)
         self._track_previous(pnp_own, filtered.accepted, camera_pose)
@@ -357,15 +356,15 @@ class PerceptionPipeline:
         posed = PnPResult(body.frame.rotation, body.frame.origin, seen, fitted.reprojection_rms_px, True, "")
         return DiverPoseSolution(posed, solution.scale, body.joints_body)
 
-    def _explains_detection(self, solution: DiverPoseSolution, detected: FloatArray, check_scale: bool = True) -> bool:
+    def _explains_detection(self, solution: DiverPoseSolution, detected: FloatArray, fitted: bool = False) -> bool:
         """Whether a valid PnP pose is plausible for the detection (always, without the two checks' settings).
 
         ``scale_range``: the scale correction s (eqs 4–5) must lie in it. The lifter learnt
         metric divers, so s far from 1 means its 3D is not to be trusted (a temporal window
         that mixes the pose before a gap with the one after it shrinks the skeleton, and
         the pose then lands metres too far along the ray, where the reprojection check
-        below cannot see it). Not checked (``check_scale`` False) for a pose the shape
-        refinement fitted within :data:`NEAR_EXEMPT_M`: its joints have the diver's own
+        below cannot see it). Not checked for a pose the shape refinement ``fitted``
+        within :data:`NEAR_EXEMPT_M`: its joints have the diver's own
         bone lengths, and there the lifter's scale strays for a diver it otherwise gets
         right (the constant's measurements).
 
@@ -375,7 +374,8 @@ class PerceptionPipeline:
         joints and the joints the detector found is at most ``max_detection_residual`` ×
         the diagonal of the found joints' box, or the solver's inlier threshold if larger.
         """
-        if check_scale and self.scale_range is not None \
+        near = fitted and float(np.linalg.norm(solution.pnp.translation)) <= NEAR_EXEMPT_M
+        if self.scale_range is not None and not near \
                 and not (self.scale_range[0] <= solution.scale <= self.scale_range[1]):  # fmt: skip
             return False
         if self.max_detection_residual is None:
