@@ -253,26 +253,26 @@ def decode_heatmaps(
     if method == "argmax":
         return DecodedKeypoints(location, confidence)
 
+    height, width = raw.shape[-2:]
     axes = (raw.ndim - 2, raw.ndim - 1)
     smooth = gaussian_filter(raw, sigma=sigma, axes=axes, mode="constant", truncate=3.0)
     peak = smooth.max(axis=axes, keepdims=True)
     smooth = smooth * (np.maximum(raw.max(axis=axes, keepdims=True), 0.0) / np.where(peak > 0, peak, 1.0))
-    log_hm = np.log(np.maximum(smooth, _LOG_FLOOR))
-    pad = [(0, 0)] * (raw.ndim - 2) + [(1, 1), (1, 1)]
-    padded = np.pad(log_hm, pad, mode="edge")
-    r, c = row + 1, col + 1
-
-    def at(dr: int, dc: int) -> FloatArray:
-        flat = padded.reshape(*padded.shape[:-2], -1)
-        index = (r + dr) * padded.shape[-1] + (c + dc)
-        return np.take_along_axis(flat, index[..., None], axis=-1)[..., 0]
-
-    centre = at(0, 0)
-    dx = 0.5 * (at(0, 1) - at(0, -1))
-    dy = 0.5 * (at(1, 0) - at(-1, 0))
-    dxx = at(0, 1) - 2 * centre + at(0, -1)
-    dyy = at(1, 0) - 2 * centre + at(-1, 0)
-    dxy = 0.25 * (at(1, 1) - at(1, -1) - at(-1, 1) + at(-1, -1))
+    # The 3×3 neighbourhood of the maximum in one gather, the edge row or column repeated
+    # past the border (a maximum on the edge gets a zero one-sided difference there).
+    offsets = np.array([-1, 0, 1])
+    rows = np.clip(row[..., None] + offsets, 0, height - 1)  # (…, 3)
+    cols = np.clip(col[..., None] + offsets, 0, width - 1)
+    index = rows[..., :, None] * width + cols[..., None, :]  # (…, 3, 3)
+    flat = smooth.reshape(*smooth.shape[:-2], -1)
+    near = np.take_along_axis(flat, index.reshape(*index.shape[:-2], 9), axis=-1).reshape(index.shape)
+    log_hm = np.log(np.maximum(near, _LOG_FLOOR))  # [1 + dr, 1 + dc]
+    centre = log_hm[..., 1, 1]
+    dx = 0.5 * (log_hm[..., 1, 2] - log_hm[..., 1, 0])
+    dy = 0.5 * (log_hm[..., 2, 1] - log_hm[..., 0, 1])
+    dxx = log_hm[..., 1, 2] - 2 * centre + log_hm[..., 1, 0]
+    dyy = log_hm[..., 2, 1] - 2 * centre + log_hm[..., 0, 1]
+    dxy = 0.25 * (log_hm[..., 2, 2] - log_hm[..., 2, 0] - log_hm[..., 0, 2] + log_hm[..., 0, 0])
     det = dxx * dyy - dxy**2
     concave = (dxx < 0) & (det > 1e-12)
     safe_det = np.where(concave, det, 1.0)
