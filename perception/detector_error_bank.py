@@ -88,6 +88,7 @@ from diverfollow.perception.detector_noise import (
     in_image,
 )
 from diverfollow.perception.detector_noise_fit import BIAS_MIN_BONE, SWAP_RATIO, DetectorErrorFrames
+from diverfollow.perception.sequences import check_joint_array
 from diverfollow.skeleton import HIP, LHIP, LSHOULDER, NUM_JOINTS, RHIP, RSHOULDER
 
 __all__ = [
@@ -323,6 +324,43 @@ class ReplayedDetectorNoise:
 
     def stream(self, rng: np.random.Generator) -> DetectorErrorReplay:
         return DetectorErrorReplay(self, rng)
+
+    def apply(
+        self,
+        keypoints_2d: ArrayLike,
+        rng: np.random.Generator,
+        image_size: tuple[int, int] | None = None,
+        occluded: ArrayLike | None = None,
+        range_m: ArrayLike | None = None,
+    ) -> FloatArray:
+        """The detector's output (T, 16, 2) px for a sequence of true 2D joints (T, 16, 2) px, as
+        :meth:`~diverfollow.perception.detector_noise.DetectorNoiseModel.apply` gives it for the parametric
+        model: one :meth:`stream` (one track) run over the frames.
+
+        Args:
+            keypoints_2d: true projections (px); NaN for joints behind the camera.
+            rng: the source of every draw.
+            image_size: (width, height) px; needed for the view cells.
+            occluded: optional (T, 16) bool mask of occluded joints; None: none occluded.
+            range_m: (T,) the diver's range in each frame (m, his Spine joint's distance from the camera);
+                needed for the view cells.
+
+        Raises:
+            ValueError: a missing image size or range, or arrays of the wrong shape.
+        """
+        k = check_joint_array("keypoints_2d", keypoints_2d, 2)
+        T = k.shape[0]
+        if image_size is None or range_m is None:
+            raise ValueError(f"a replayed detector needs image_size and range_m (the view cells), got image_size "
+                             f"{image_size!r} and range_m {'None' if range_m is None else 'given'}")  # fmt: skip
+        ranges = np.asarray(range_m, dtype=np.float64)
+        if ranges.shape != (T,):
+            raise ValueError(f"range_m must have one range per frame, shape ({T},), got {ranges.shape}")
+        hidden = np.zeros((T, NUM_JOINTS), dtype=bool) if occluded is None else np.asarray(occluded, dtype=bool)
+        if hidden.shape != (T, NUM_JOINTS):
+            raise ValueError(f"occluded must have shape ({T}, {NUM_JOINTS}), got {hidden.shape}")
+        replay = self.stream(rng)
+        return np.stack([replay(k[t], image_size, hidden[t], float(ranges[t])) for t in range(T)])
 
 
 class DetectorErrorReplay:

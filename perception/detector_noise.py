@@ -334,6 +334,7 @@ class DetectorNoiseModel:
         rng: np.random.Generator,
         image_size: tuple[int, int] | None = None,
         occluded: ArrayLike | None = None,
+        range_m: ArrayLike | None = None,
     ) -> FloatArray:
         """The detector's output (T, 16, 2) (px) for true 2D joints ``keypoints_2d`` (T, 16, 2) (px).
 
@@ -343,6 +344,9 @@ class DetectorNoiseModel:
             image_size: (width, height) px; joints whose true position lies outside the
                 image are NaN in the output. None: no image bounds.
             occluded: optional (T, 16) bool mask of occluded joints (step 6).
+            range_m: not used here (this model's errors follow the image alone); taken so that a
+                sequence is noised alike by this model and by a replayed detector's
+                (:meth:`~diverfollow.perception.detector_error_bank.ReplayedDetectorNoise.apply`), which needs it.
         """
         k = check_joint_array("keypoints_2d", keypoints_2d, 2)
         T = k.shape[0]

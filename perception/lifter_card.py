@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from diverfollow.config import RANGE_BANDS_M
+from diverfollow.perception.detector_error_bank import ReplayedDetectorNoise
+from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.perception.lifter import TemporalLifter
 from diverfollow.perception.lifter_validation import POSE_BANDS, POSE_FRAME_STRIDE
 from diverfollow.perception.lifter_weights import INPUT_NORMALISATION, OUTPUT_LAYOUT
@@ -180,8 +182,7 @@ def model_card(
     final = history[-1]
     loop_windows, loop_seconds, loop_rate = training_throughput(history)
     rf = opts.receptive_field
-    noise = dataclasses.asdict(recipe["noise"])
-    noise_source = f"fitted, read from `{opts.detector_noise}`" if opts.detector_noise else "the model's defaults"
+    noise_line = _noise_line(recipe["noise"], opts.detector_noise)
     camera = recipe["camera"]
     K = camera.intrinsics
     augment = {
@@ -349,7 +350,7 @@ Seed {opts.seed}; epoch e's batch order and dropout from `SeedSequence([{opts.se
   {camera.elevation_deg}°, roll ±{camera.roll_deg:g}°, image margin {camera.image_margin:g}, follow time
   constant {camera.follow_time_constant_s:g} s. {recipe["views_dropped_too_close"]} views whose diver came within
   {recipe["min_joint_depth_m"]} m of the camera plane (the lagging rig was overtaken) were dropped.
-* Detector noise (`DetectorNoiseModel`, {noise_source}): {", ".join(f"{k} = {v}" for k, v in noise.items())}.
+* Detector noise: {noise_line}.
 * Augmentation (training split only): {augment}; {recipe["sequences_after_augmentation"]} sequences after it.
 * Windows: {train_windows} receptive-field windows (frame stride {opts.frame_stride}); per epoch
   {"all of them" if opts.samples_per_epoch == 0 else f"{opts.samples_per_epoch} drawn without replacement"}\
@@ -374,3 +375,18 @@ generation and validation included; the training loop took {loop_seconds:.0f} s 
 windows/s at batch {opts.batch_size}. These figures are this run's, on this device; another machine or load \
 gives others.
 """
+
+
+def _noise_line(noise: DetectorNoiseModel | ReplayedDetectorNoise, path: str) -> str:
+    """The card's words for the training views' detector noise (``path``: ``--detector-noise``, empty for defaults)."""
+    def parameters(model: DetectorNoiseModel) -> str:
+        return ", ".join(f"{k} = {v}" for k, v in dataclasses.asdict(model).items())
+
+    if isinstance(noise, ReplayedDetectorNoise):
+        bank = noise.bank
+        return (f"a detector's recorded errors replayed by view and posture (`ReplayedDetectorNoise`, the bank "
+                f"`{path}`: {len(bank)} recorded frames of {bank.source or 'an unnamed source'}), one track per "
+                f"view; joints the bank did not record from the shipped fitted model "
+                f"(`perception/weights/detector_noise.json`: {parameters(noise.model)})")  # fmt: skip
+    source = f"fitted, read from `{path}`" if path else "the model's defaults"
+    return f"`DetectorNoiseModel`, {source}: {parameters(noise)}"

@@ -94,7 +94,8 @@ from diverfollow.camera import normalise_pixels, pixels_from_normalised
 from diverfollow.cli import option, parse_integers, parse_options
 from diverfollow.io import write_atomic
 from diverfollow.perception.augmentation import augment_dataset
-from diverfollow.perception.detector_noise import DetectorNoiseModel
+from diverfollow.perception.detector_error_bank import DetectorErrorBank, ReplayedDetectorNoise
+from diverfollow.perception.detector_noise import DetectorNoiseModel, calibrated_detector_noise
 from diverfollow.perception.lifter import TemporalLifter, pad_edges
 from diverfollow.perception.lifter_card import describe_device, model_card, trained_on
 from diverfollow.perception.lifter_validation import NO_POSE_SCORE, PoseScore, pose_score
@@ -203,9 +204,11 @@ class TrainLifterOptions:
         choices=SELECTION_SCORES,
     )
     detector_noise: str = option(
-        "", "a fitted detector-noise model JSON (python -m diverfollow.calibrate_detector; the shipped detector's: "
-        "perception/weights/detector_noise.json) that noises the 2D of the training and validation views; empty: "
-        "DetectorNoiseModel's own defaults",
+        "", "the detector noise of the 2D of the training and validation views: a fitted detector-noise model "
+        "JSON (python -m diverfollow.calibrate_detector; the shipped detector's: "
+        "perception/weights/detector_noise.json), or a detector error bank .npz whose recorded errors are "
+        "replayed by view and posture as the synthetic mode replays them (calibrate_detector --bank; the "
+        "shipped detector's: perception/weights/detector_error_bank.npz); empty: DetectorNoiseModel's own defaults",
     )
     seed: int = option(0, "seed of every random draw (data, initialisation, batch order)")
     camera_rate_hz: float = option(10.0, "frame rate (Hz) of the data: the camera rate the lifter will run at")
@@ -374,12 +377,18 @@ def _in_front(views: list[CameraSequence]) -> list[CameraSequence]:
     return [v for v in views if float(np.min(v.joints_3d[..., 2])) > MIN_JOINT_DEPTH_M]
 
 
-def training_noise(opts: TrainLifterOptions) -> DetectorNoiseModel:
-    """The detector-noise model of the training and validation views: ``--detector-noise``'s file, or the defaults.
+def training_noise(opts: TrainLifterOptions) -> DetectorNoiseModel | ReplayedDetectorNoise:
+    """The detector noise of the training and validation views: ``--detector-noise``'s file — a fitted model
+    (``.json``) or a detector's recorded errors replayed (a bank, ``.npz``, over the shipped fitted model for
+    the joints it did not record) — or the parametric model's defaults.
 
-    Raises ValueError naming the file when it cannot be read as a fitted model.
+    Raises ValueError naming the file when it cannot be read as either.
     """
-    return DetectorNoiseModel.load(opts.detector_noise) if opts.detector_noise else DetectorNoiseModel()
+    if not opts.detector_noise:
+        return DetectorNoiseModel()
+    if Path(opts.detector_noise).suffix == ".npz":
+        return ReplayedDetectorNoise(calibrated_detector_noise(), DetectorErrorBank.load(opts.detector_noise))
+    return DetectorNoiseModel.load(opts.detector_noise)
 
 
 def build_training_views(opts: TrainLifterOptions) -> tuple[list[CameraSequence], dict[str, Any]]:

@@ -20,9 +20,10 @@ from scipy.signal import lfilter
 
 from diverfollow.camera import CameraIntrinsics, normalise_pixels, project_to_pixels
 from diverfollow.geometry import FloatArray, rot_z
+from diverfollow.perception.detector_error_bank import ReplayedDetectorNoise
 from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.perception.sequences import CameraSequence, DiverSequence
-from diverfollow.skeleton import HIP
+from diverfollow.skeleton import HIP, SPINE
 
 __all__ = ["VirtualCamera", "make_camera_sequences"]
 
@@ -119,14 +120,16 @@ class VirtualCamera:
         self,
         sequence: DiverSequence,
         rng: np.random.Generator,
-        noise: DetectorNoiseModel,
+        noise: DetectorNoiseModel | ReplayedDetectorNoise,
         view: int = 0,
     ) -> CameraSequence:
-        """A random view of ``sequence`` with detector noise: a :class:`CameraSequence`."""
+        """A random view of ``sequence`` with detector noise (the parametric model's or a detector's recorded
+        errors replayed): a :class:`CameraSequence`."""
         R, position = self.view(sequence, rng)
         joints_cam = np.einsum("tji,tik->tjk", sequence.joints_world - position[:, None], R)
         true_2d = project_to_pixels(joints_cam, self.intrinsics)
-        noisy = noise.apply(true_2d, rng, image_size=(self.intrinsics.width, self.intrinsics.height))
+        noisy = noise.apply(true_2d, rng, image_size=(self.intrinsics.width, self.intrinsics.height),
+                            range_m=np.linalg.norm(joints_cam[:, SPINE], axis=-1))  # fmt: skip
         subject = f"{sequence.source}-h{sequence.height_m:.3f}"
         return CameraSequence(joints_cam, noisy, self.intrinsics, sequence.rate_hz, sequence.action, view, subject)
 
@@ -136,7 +139,7 @@ def make_camera_sequences(
     rng: np.random.Generator,
     views_per_action: int = 4,
     camera: VirtualCamera | None = None,
-    noise: DetectorNoiseModel | None = None,
+    noise: DetectorNoiseModel | ReplayedDetectorNoise | None = None,
 ) -> list[CameraSequence]:
     """``views_per_action`` random views of every sequence (Human3.6M has 4 cameras per action).
 

@@ -218,3 +218,20 @@ def test_a_detection_on_another_joint_lands_on_that_joint_again() -> None:
         records.true_px[:1])[0]
     # On the right knee's new place (it moved 20 px); the 1 px offset scaled, and turned with the knee's bone.
     assert np.linalg.norm(out[5] - truth[2]) == pytest.approx(size_ratio, abs=0.01)
+
+
+def test_a_sequence_is_noised_as_one_replayed_track_frame_by_frame() -> None:
+    bank = DetectorErrorBank.from_records(_records(_errors(3 * MIN_CELL_ROWS)))
+    noise = ReplayedDetectorNoise(DetectorNoiseModel.noiseless(), bank)
+    truth = np.stack([_pose(300.0 - 2.0 * t, 5.0 * t) for t in range(8)])
+    ranges = np.full(8, 5.0)
+    out = noise.apply(truth, np.random.default_rng(4), IMAGE, range_m=ranges)
+    stream = noise.stream(np.random.default_rng(4))
+    none = np.zeros(NUM_JOINTS, bool)  # no occlusion mask: no joint occluded
+    np.testing.assert_array_equal(out, np.stack([stream(truth[t], IMAGE, none, range_m=5.0) for t in range(8)]))
+    with pytest.raises(ValueError, match="needs image_size and range_m"):
+        noise.apply(truth, np.random.default_rng(4), IMAGE)
+    with pytest.raises(ValueError, match=r"range_m must have one range per frame, shape \(8,\)"):
+        noise.apply(truth, np.random.default_rng(4), IMAGE, range_m=ranges[:3])
+    with pytest.raises(ValueError, match=r"occluded must have shape \(8, 16\)"):
+        noise.apply(truth, np.random.default_rng(4), IMAGE, occluded=np.zeros(16, bool), range_m=ranges)

@@ -614,3 +614,32 @@ def test_detector_noise_file_noises_the_training_and_validation_views(tmp_path, 
     assert train_lifter.main([*TINY, "--detector-noise", str(tmp_path / "bad.json"), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "train_lifter: error:" in err and "bad.json" in err and err.count("\n") == 1
+
+
+def test_a_detector_error_bank_replays_its_errors_on_the_training_views(tmp_path, capsys):
+    """--detector-noise with a bank (.npz): the training views carry the shipped detector's recorded errors, as
+    `synthetic` replays them (one track per view, frame by frame), the card says so, and a bad bank is refused."""
+    from diverfollow.perception.detector_error_bank import SHIPPED_BANK, ReplayedDetectorNoise
+
+    tiny: dict[str, Any] = {"channels": 16, "filter_widths": "3,3", "train_sequences": 2, "frames": 40,
+                            "val_sequences": 2, "augment": "none"}  # fmt: skip
+    opts = TrainLifterOptions(**tiny, detector_noise=str(SHIPPED_BANK))
+    views, recipe = train_lifter.build_training_views(opts)
+    noise = recipe["noise"]
+    assert isinstance(noise, ReplayedDetectorNoise) and len(noise.bank) > 1000
+    plain = train_lifter.build_training_views(TrainLifterOptions(**tiny))[0]
+    np.testing.assert_array_equal(views[0].joints_3d, plain[0].joints_3d)  # the noise draws come after the cameras
+    seq = views[0]
+    error = np.linalg.norm(seq.keypoints_2d - seq.keypoints_2d_true, axis=-1)
+    size = train_lifter.DetectorNoiseModel.apparent_size_px(seq.keypoints_2d_true)
+    assert np.nanmedian(error / size[:, None]) < 0.3  # errors in units of the diver's size, as recorded
+    again = train_lifter.build_training_views(opts)[0]
+    np.testing.assert_array_equal(again[0].keypoints_2d, seq.keypoints_2d)  # deterministic per seed
+
+    out = tmp_path / "w"
+    assert train_lifter.main([*TINY, "--epochs", "1", "--detector-noise", str(SHIPPED_BANK), "--out", str(out)]) == 0
+    assert "recorded errors replayed by view and posture" in (out / "README.md").read_text()
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    assert train_lifter.main([*TINY, "--detector-noise", str(tmp_path / "bad.npz"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "train_lifter: error:" in err and "bad.npz" in err and err.count("\n") == 1
