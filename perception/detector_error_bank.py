@@ -104,6 +104,7 @@ __all__ = [
     "DetectorErrorReplay",
     "ReplayedDetectorNoise",
     "SHIPPED_BANK",
+    "bank_replay",
     "shipped_replay",
     "view_cells",
 ]
@@ -448,7 +449,17 @@ def _posture_distance(postures: NDArray[np.float32], posture: FloatArray) -> Flo
     return np.where(count >= MIN_SHARED_JOINTS, mean, np.inf)
 
 
+def bank_replay(path: str | Path) -> ReplayedDetectorNoise:
+    """The bank at ``path`` replayed over the shipped detector's fitted model
+    (:data:`~diverfollow.perception.detector_noise.CALIBRATED_DETECTOR_NOISE`, for the joints the bank did not record).
+
+    Raises:
+        ValueError: the bank file is unusable (naming it).
+    """
+    return ReplayedDetectorNoise(calibrated_detector_noise(), DetectorErrorBank.load(path))
+
+
 @lru_cache(maxsize=1)
 def shipped_replay() -> ReplayedDetectorNoise:
     """The shipped detector's bank (:data:`SHIPPED_BANK`) over its fitted model, read once."""
-    return ReplayedDetectorNoise(calibrated_detector_noise(), DetectorErrorBank.load(SHIPPED_BANK))
+    return bank_replay(SHIPPED_BANK)

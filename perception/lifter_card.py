@@ -21,7 +21,7 @@ import torch
 
 from diverfollow.config import RANGE_BANDS_M
 from diverfollow.perception.detector_error_bank import ReplayedDetectorNoise
-from diverfollow.perception.detector_noise import DetectorNoiseModel
+from diverfollow.perception.detector_noise import CALIBRATED_DETECTOR_NOISE, DetectorNoiseModel
 from diverfollow.perception.lifter import TemporalLifter
 from diverfollow.perception.lifter_validation import POSE_BANDS, POSE_FRAME_STRIDE
 from diverfollow.perception.lifter_weights import INPUT_NORMALISATION, OUTPUT_LAYOUT
@@ -377,6 +377,10 @@ gives others.
 """
 
 
+#: The shipped fitted noise model a replayed bank falls back on, as the repository names it.
+_FITTED_MODEL = CALIBRATED_DETECTOR_NOISE.relative_to(CALIBRATED_DETECTOR_NOISE.parents[2]).as_posix()
+
+
 def _noise_line(noise: DetectorNoiseModel | ReplayedDetectorNoise, path: str) -> str:
     """The card's words for the training views' detector noise (``path``: ``--detector-noise``, empty for defaults)."""
     def parameters(model: DetectorNoiseModel) -> str:
@@ -387,6 +391,6 @@ def _noise_line(noise: DetectorNoiseModel | ReplayedDetectorNoise, path: str) ->
         return (f"a detector's recorded errors replayed by view and posture (`ReplayedDetectorNoise`, the bank "
                 f"`{path}`: {len(bank)} recorded frames of {bank.source or 'an unnamed source'}), one track per "
                 f"view; joints the bank did not record from the shipped fitted model "
-                f"(`perception/weights/detector_noise.json`: {parameters(noise.model)})")  # fmt: skip
+                f"(`{_FITTED_MODEL}`: {parameters(noise.model)})")  # fmt: skip
     source = f"fitted, read from `{path}`" if path else "the model's defaults"
     return f"`DetectorNoiseModel`, {source}: {parameters(noise)}"

@@ -94,8 +94,8 @@ from diverfollow.camera import normalise_pixels, pixels_from_normalised
 from diverfollow.cli import option, parse_integers, parse_options
 from diverfollow.io import write_atomic
 from diverfollow.perception.augmentation import augment_dataset
-from diverfollow.perception.detector_error_bank import DetectorErrorBank, ReplayedDetectorNoise
-from diverfollow.perception.detector_noise import DetectorNoiseModel, calibrated_detector_noise
+from diverfollow.perception.detector_error_bank import ReplayedDetectorNoise, bank_replay
+from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.perception.lifter import TemporalLifter, pad_edges
 from diverfollow.perception.lifter_card import describe_device, model_card, trained_on
 from diverfollow.perception.lifter_validation import NO_POSE_SCORE, PoseScore, pose_score
@@ -387,7 +387,7 @@ def training_noise(opts: TrainLifterOptions) -> DetectorNoiseModel | ReplayedDet
     if not opts.detector_noise:
         return DetectorNoiseModel()
     if Path(opts.detector_noise).suffix == ".npz":
-        return ReplayedDetectorNoise(calibrated_detector_noise(), DetectorErrorBank.load(opts.detector_noise))
+        return bank_replay(opts.detector_noise)
     return DetectorNoiseModel.load(opts.detector_noise)
 
 
