@@ -23,9 +23,10 @@ from diverfollow.config import RANGE_BANDS_M
 from diverfollow.perception.detector_error_bank import ReplayedDetectorNoise
 from diverfollow.perception.detector_noise import CALIBRATED_DETECTOR_NOISE, DetectorNoiseModel
 from diverfollow.perception.lifter import TemporalLifter
-from diverfollow.perception.lifter_validation import POSE_BANDS, POSE_FRAME_STRIDE
+from diverfollow.perception.lifter_validation import POSE_BANDS, POSE_FRAME_STRIDE, TRACK_START_S
 from diverfollow.perception.lifter_weights import INPUT_NORMALISATION, OUTPUT_LAYOUT
 from diverfollow.perception.lifter_windows import RANGE_BIN_QUANTILES, RangeBins
+from diverfollow.perception.pipeline import SCALE_RANGE
 
 if TYPE_CHECKING:
     from diverfollow.perception.train_lifter import EpochRecord, TrainLifterOptions, ValidationResult
@@ -92,6 +93,13 @@ def _pose_columns(val: ValidationResult) -> str:
     pose = val.pose
     return (f"{_cm(pose.median_cm)} | {_cm(pose.mean_cm)} | {_bands([pose.band_median_cm(b) for b in POSE_BANDS])} | "
             f"{_cm(pose.depth_error_cm, signed=True)}")  # fmt: skip
+
+
+def _refused(val: ValidationResult) -> str:
+    """The scale-check cell: the share of frames refused, over all frames / at track starts (%), – before it existed."""
+    if not (math.isfinite(val.scale_refused) and math.isfinite(val.start_scale_refused)):
+        return "–"
+    return f"{100 * val.scale_refused:.1f} / {100 * val.start_scale_refused:.1f}"
 
 
 def _range_table(bins: RangeBins, history: Sequence[EpochRecord], balanced: bool) -> str:
@@ -193,14 +201,14 @@ def model_card(
     }[opts.augment]
     rows = "\n".join(
         f"| {r.epoch} | {r.samples} | {r.lr:.3g} | {r.train_loss:.4f} | {r.val.mpjpe_mm:.1f} | "
-        f"{r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | {r.val.limb_ratio:.3f} | {_pose_columns(r.val)} | "
-        f"{r.seconds:.0f} | "
+        f"{r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | {r.val.limb_ratio:.3f} | {_refused(r.val)} | "
+        f"{_pose_columns(r.val)} | {r.seconds:.0f} | "
         f"{r.samples / r.train_seconds if r.train_seconds > 0 else float('nan'):.0f} |"
         for r in history
     )
     results = "\n".join(
         f"| {label} | {r.epoch} | {r.val.mpjpe_mm:.1f} | {r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | "
-        f"{r.val.limb_ratio:.3f} |"
+        f"{r.val.limb_ratio:.3f} | {_refused(r.val)} |"
         for label, r in (("best (shipped)", best), ("final", final))
     )
     pose_results = "\n".join(
@@ -300,8 +308,9 @@ the file holds only tensors and plain values and is read with `weights_only=True
 {paper_note}
 ## Results (validation divers, full-sequence form on whole sequences, eval mode)
 
-| | epoch | 3D MPJPE (mm) | refined 2D (px) | detector 2D (px, input) | limb ratio (est./true) |
-| --- | --- | --- | --- | --- | --- |
+| | epoch | 3D MPJPE (mm) | refined 2D (px) | detector 2D (px, input) | limb ratio (est./true) | \
+scale refused, all / track starts (%) |
+| --- | --- | --- | --- | --- | --- | --- |
 {results}
 
 The shipped weights are those of the best epoch by {selected_by} (`--select-by {opts.select_by}`). \
@@ -309,7 +318,10 @@ Refined 2D is measured
 against the clean projection of the true 3D; the detector column is the raw (noisy) 2D the
 lifter was fed, for comparison. The limb ratio is the mean estimated / true length of the 8 limbs
 of the scale correction: below 1, that correction scales the pose up and the diver is placed too
-far by the shortfall. {best.val.frames} validation frames.
+far by the shortfall. Scale refused: the share of frames whose scale correction lies outside the run-time pose
+checks' range ({SCALE_RANGE[0]:g}–{SCALE_RANGE[1]:g}: their poses give no measurement), over every frame and over each
+sequence's first {TRACK_START_S:g} s, a track's start, when the streaming lifter's window is mostly its first frame
+repeated. {best.val.frames} validation frames.
 
 Pose level: the run-time pose solver (limb-length scale correction from the true limb lengths, torso frame,
 RANSAC PnP on the {"refined" if opts.architecture == "videopose5ch" else "detector's"} 2D) places the diver from \
@@ -327,9 +339,9 @@ z error (cm) | z error close / medium / long (cm) |
 ### Per epoch
 
 | epoch | windows | lr | train loss | val MPJPE (mm) | val refined 2D (px) | val detector 2D (px) | \
-val limb ratio | val t median (cm) | val t mean (cm) | val t close / medium / long (cm) | val z error (cm) | \
-seconds | windows/s (training loop) |
-| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |
+val limb ratio | val scale refused, all / starts (%) | val t median (cm) | val t mean (cm) | \
+val t close / medium / long (cm) | val z error (cm) | seconds | windows/s (training loop) |
+| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |
 {rows}
 
 ## Command

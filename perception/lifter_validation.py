@@ -17,6 +17,16 @@ range band of the eval (:func:`~diverfollow.perception.metrics.range_band`, by t
 range ‖t‖), and the signed mean depth error t̂_z − t_z (cm; positive: placed too far) so
 that a depth bias shows. Frames where PnP gives no valid pose are counted
 (:attr:`PoseScore.valid_share`) and left out of the errors.
+
+:func:`scale_checks` judges the lifted skeleton's size as the run-time pose checks do: the
+share of frames whose limb-length scale correction s lies outside the pipeline's
+:data:`~diverfollow.perception.pipeline.SCALE_RANGE` (their poses give no measurement), over
+every frame and over each sequence's first :data:`TRACK_START_S`, when the streaming lifter's
+window is still mostly the track's first frame repeated. A lifter can be right on average and
+wrong there: a candidate fine-tuned on the detector's replayed errors (validation MPJPE 124 mm
+against the shipped 146, mean limb ratio 0.987) shrank the diver at a track's start (s 4.1 →
+1.3 over its first 2 s), so the checks refused its first seconds of poses and lost a
+closed-loop episode (``docs/benchmarks.md``, 2026-12-24, sixth session).
 """
 
 from __future__ import annotations
@@ -30,11 +40,21 @@ from numpy.typing import ArrayLike
 
 from diverfollow.camera import CameraIntrinsics, pixels_from_normalised
 from diverfollow.perception.metrics import range_band
-from diverfollow.perception.pose_solver import PoseSolver, solve_diver_pose
+from diverfollow.perception.pipeline import SCALE_RANGE
+from diverfollow.perception.pose_solver import PoseSolver, scale_correction, solve_diver_pose
 from diverfollow.perception.sequences import CameraSequence
 from diverfollow.skeleton import SPINE, limb_lengths
 
-__all__ = ["POSE_BANDS", "POSE_FRAME_STRIDE", "NO_POSE_SCORE", "PoseScore", "pose_score"]
+__all__ = [
+    "NO_POSE_SCORE",
+    "POSE_BANDS",
+    "POSE_FRAME_STRIDE",
+    "TRACK_START_S",
+    "PoseScore",
+    "ScaleChecks",
+    "pose_score",
+    "scale_checks",
+]
 
 #: The eval's range bands, as :func:`~diverfollow.perception.metrics.range_band` names them.
 POSE_BANDS = ("close", "medium", "long")
@@ -42,6 +62,8 @@ POSE_BANDS = ("close", "medium", "long")
 #: pose. Measured with the shipped lifter on the default 64 × 200 validation frames (2-core CPU, busy):
 #: every 5th frame 3.4 s, every frame 16.7 s, medians 37.14 and 37.13 cm.
 POSE_FRAME_STRIDE = 5
+#: A track's start, as :func:`scale_checks` judges it (s): the first seconds of a sequence.
+TRACK_START_S = 2.0
 
 
 class PoseScore(NamedTuple):
@@ -157,3 +179,59 @@ def pose_score(
         solved, len(errors) / solved if solved else math.nan, _median(e), _mean(e), _mean(dz),
         *medians, *depth, *counts,
     )  # fmt: skip
+
+
+class ScaleChecks(NamedTuple):
+    """The share of frames whose scale correction the pose checks refuse (:func:`scale_checks`).
+
+    refused_share: over every frame; start_refused_share: over each sequence's first
+    :data:`TRACK_START_S`; start_frames: the frames that counted as starts, all sequences together.
+    """
+
+    refused_share: float
+    start_refused_share: float
+    start_frames: int
+
+
+def scale_checks(
+    views: Sequence[CameraSequence], lifted: Sequence[ArrayLike], scale_range: tuple[float, float] = SCALE_RANGE
+) -> ScaleChecks:
+    """The share of frames whose limb-length scale correction s of the lifted 3D lies outside ``scale_range``.
+
+    s is :func:`~diverfollow.perception.pose_solver.scale_correction`'s from the view's true
+    limb lengths; a frame it cannot scale (too few usable limbs) counts as refused. Sequences
+    are taken from their first frame, as a track starts (the caller runs the lifter on them
+    edge-padded in front); a sequence's start is its first :data:`TRACK_START_S` at its own rate.
+
+    Args:
+        views: the validation sequences.
+        lifted: per view, the lifter's (T, 16, ≥3) output on it; the first three channels are
+            root-relative 3D (m).
+        scale_range: (low, high) s the checks accept.
+
+    Raises:
+        ValueError: views and outputs that do not match.
+    """
+    if len(views) != len(lifted):
+        raise ValueError(f"got {len(views)} views but {len(lifted)} lifter outputs")
+    refused: list[np.ndarray] = []
+    starts: list[np.ndarray] = []
+    for i, (view, output) in enumerate(zip(views, lifted, strict=True)):
+        out = np.asarray(output, dtype=np.float64)
+        if out.ndim != 3 or out.shape[:2] != (view.frames, view.joints_3d.shape[1]) or out.shape[2] < 3:
+            raise ValueError(f"lifted[{i}] must have shape ({view.frames}, 16, 3 or more), got {out.shape}")
+        true_limbs = limb_lengths(view.joints_3d_root_relative)
+        flags = np.empty(view.frames, dtype=bool)
+        for t in range(view.frames):
+            try:
+                s = scale_correction(out[t, :, :3], true_limbs[t]).scale
+            except ValueError:  # too few usable limbs, or a non-finite output: no pose
+                flags[t] = True
+                continue
+            flags[t] = not (scale_range[0] <= s <= scale_range[1])
+        refused.append(flags)
+        starts.append(flags[: max(1, round(TRACK_START_S * view.rate_hz))])
+    if not refused:
+        return ScaleChecks(math.nan, math.nan, 0)
+    start = np.concatenate(starts)
+    return ScaleChecks(float(np.concatenate(refused).mean()), float(start.mean()), int(start.size))

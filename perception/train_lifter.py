@@ -98,7 +98,7 @@ from diverfollow.perception.detector_error_bank import ReplayedDetectorNoise, ba
 from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.perception.lifter import TemporalLifter, pad_edges
 from diverfollow.perception.lifter_card import describe_device, model_card, trained_on
-from diverfollow.perception.lifter_validation import NO_POSE_SCORE, PoseScore, pose_score
+from diverfollow.perception.lifter_validation import NO_POSE_SCORE, PoseScore, pose_score, scale_checks
 from diverfollow.perception.lifter_weights import (
     TRAIN_COMMAND,
     WEIGHTS_FORMAT,
@@ -305,6 +305,9 @@ class ValidationResult(NamedTuple):
         up, and the solver places the diver too far, by the shortfall).
     pose: where the run-time pose solver places the diver from the lifted output
         (:func:`~diverfollow.perception.lifter_validation.pose_score`).
+    scale_refused, start_scale_refused: the share of frames, and of the frames of each sequence's first
+        :data:`~diverfollow.perception.lifter_validation.TRACK_START_S`, whose scale correction the run-time
+        pose checks refuse (:func:`~diverfollow.perception.lifter_validation.scale_checks`).
     """
 
     mpjpe_mm: float
@@ -313,6 +316,8 @@ class ValidationResult(NamedTuple):
     frames: int
     limb_ratio: float = math.nan
     pose: PoseScore = NO_POSE_SCORE
+    scale_refused: float = math.nan
+    start_scale_refused: float = math.nan
 
     def score(self, select_by: str) -> float:
         """The ``--select-by`` score (lower is better; NaN, no valid pose at all, counts as the worst)."""
@@ -488,6 +493,7 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
         int(sum(v.frames for v in views)),
         float(np.concatenate(ratios).mean()),
         pose_score(scored, outputs, points_2d="refined" if model.out_features == 5 else "detector"),
+        *scale_checks(scored, outputs)[:2],
     )
 
 
@@ -710,13 +716,16 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
             tqdm.write(
                 f"epoch {epoch}: loss {record.train_loss:.4f}, val MPJPE {val.mpjpe_mm:.1f} mm, "
                 f"refined 2D {val.refined_2d_px:.2f} px (detector {val.detector_2d_px:.2f} px), "
-                f"limb ratio {val.limb_ratio:.3f}, translation {val.pose.median_cm:.1f} cm median "
+                f"limb ratio {val.limb_ratio:.3f}, scale refused {100 * val.scale_refused:.1f} % "
+                f"({100 * val.start_scale_refused:.1f} % at track starts), "
+                f"translation {val.pose.median_cm:.1f} cm median "
                 f"(depth {val.pose.depth_error_cm:+.1f} cm), {record.seconds:.0f} s"
             )
         # The file's "training" record: this epoch's figures in checkpoints, the run's in the final file.
         summary: dict[str, Any] = {
             "epoch": epoch, "val_mpjpe_mm": val.mpjpe_mm, "val_refined_2d_px": val.refined_2d_px,
-            "val_limb_ratio": val.limb_ratio, "val_translation_cm": val.pose.median_cm,
+            "val_limb_ratio": val.limb_ratio, "val_start_scale_refused": val.start_scale_refused,
+            "val_translation_cm": val.pose.median_cm,
             "val_depth_error_cm": val.pose.depth_error_cm, "device": device_name,
         }  # fmt: skip
         if best is None or val.score(opts.select_by) < best.val.score(opts.select_by):
@@ -752,6 +761,8 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         "val_mpjpe_mm": best.val.mpjpe_mm,
         "val_refined_2d_px": best.val.refined_2d_px,
         "val_limb_ratio": best.val.limb_ratio,
+        "val_scale_refused": best.val.scale_refused,
+        "val_start_scale_refused": best.val.start_scale_refused,
         "val_translation_cm": best.val.pose.median_cm,
         "val_depth_error_cm": best.val.pose.depth_error_cm,
         "select_by": opts.select_by,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from diverfollow.camera import CameraIntrinsics, normalise_pixels, project_to_pixels
-from diverfollow.perception.lifter_validation import POSE_BANDS, pose_score
+from diverfollow.perception.lifter_validation import POSE_BANDS, TRACK_START_S, pose_score, scale_checks
 from diverfollow.perception.motion_data import generate_diver_sequences
 from diverfollow.perception.sequences import CameraSequence
 from diverfollow.perception.virtual_camera import make_camera_sequences
@@ -83,3 +83,29 @@ def test_a_shape_the_solver_cannot_use_counts_as_no_pose(views):
     collapsed[..., :3] = 0.0  # every limb of length 0: no scale correction
     score = pose_score(views[:1], [collapsed])
     assert score.frames == 12 and score.valid_share == 0.0 and np.isnan(score.median_cm)
+
+
+def test_scale_checks_count_the_frames_the_pose_checks_refuse_overall_and_at_track_starts(views):
+    """A lifter that draws the diver at 1/3 of his size over the first second of each sequence and right after:
+    the run-time checks (s within 0.8-1.25) refuse exactly those frames, all of them inside the track start."""
+    start = round(TRACK_START_S * 10.0)  # frames of a track start at the views' 10 Hz
+    shrunk = []
+    for v in views:
+        out = _lifted(v)
+        out[:10, :, :3] /= 3.0  # s = 3 for the first 10 frames
+        shrunk.append(out)
+    checks = scale_checks(views, shrunk)
+    assert checks.start_frames == 3 * start
+    assert checks.refused_share == pytest.approx(10 / 60) and checks.start_refused_share == pytest.approx(10 / start)
+    exact = scale_checks(views, [_lifted(v) for v in views])
+    assert exact.refused_share == 0.0 and exact.start_refused_share == 0.0
+    # Within the accepted range nothing is refused; just outside it, everything; an unusable shape is refused.
+    assert scale_checks(views, [_lifted(v, scale=1 / 1.2) for v in views]).refused_share == 0.0
+    assert scale_checks(views, [_lifted(v, scale=1 / 1.3) for v in views]).refused_share == 1.0
+    collapsed = _lifted(views[0])
+    collapsed[5, :, :3] = 0.0
+    assert scale_checks(views[:1], [collapsed]).refused_share == pytest.approx(1 / 60)
+    with pytest.raises(ValueError, match="got 2 views but 1 lifter outputs"):
+        scale_checks(views[:2], [_lifted(views[0])])
+    with pytest.raises(ValueError, match=r"lifted\[0\] must have shape \(60, 16, 3 or more\)"):
+        scale_checks(views[:1], [_lifted(views[0])[..., :2]])

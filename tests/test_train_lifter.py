@@ -522,6 +522,10 @@ def test_bone_length_term_is_trained_and_reported(tmp_path):
     assert "γ = 0.5" in card and "limb ratio" in card
     payload = read_weights(tmp_path / "videopose5ch_c16_w33_10hz.pt")
     assert 0.0 < payload["training"]["val_limb_ratio"] < 3.0
+    # The scale checks a track start would meet, in the card and the file (a share of frames).
+    assert "scale refused, all / track starts (%)" in card
+    training = payload["training"]
+    assert 0.0 <= training["val_start_scale_refused"] <= 1.0 and 0.0 <= training["val_scale_refused"] <= 1.0
 
 
 def test_a_chain_of_fine_tunings_keeps_every_earlier_command(tmp_path):
