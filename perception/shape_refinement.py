@@ -10,10 +10,9 @@ paper's limb lengths are), and the detector sees where the joints are, so the sh
 fitted to both.
 
 :func:`refine_shape` fits the diver's 16 joints X (OpenCV camera frame, metres) by
-non-linear least squares (MINPACK's Levenberg–Marquardt through SciPy's ``leastsq``, and
-an analytic Jacobian; the residuals and the Jacobian are numba-compiled kernels, which took
-a fit from 11.4–12.6 to 3.1 ms) to three kinds of residual, each
-divided by its standard deviation:
+non-linear least squares (Levenberg–Marquardt, :func:`_levenberg_marquardt`, on an analytic
+Jacobian; the residuals, the Jacobian and the solver are numba-compiled, see "The solver"
+below) to three kinds of residual, each divided by its standard deviation:
 
 1. **2D**: the projection of each joint the detector found minus the detection, over the
    detector's noise level σ_px = max(``pixel_sigma_floor_px``, ``pixel_sigma_limbs`` · L), L the
@@ -36,7 +35,7 @@ true 2D), and a detector misplaces a joint now and then; with squared residuals 
 then moved the whole skeleton to share the disagreement out — with the exact 2D, 0.7 m
 nearer at 5.3 m, where the paper's PnP, whose RANSAC drops such joints, placed it within
 2 cm. The loss is applied in residual form (each group's residual scaled by √(ρ(s)/s), its
-Jacobian by the chain rule), so MINPACK's Levenberg–Marquardt minimises Σρ directly.
+Jacobian by the chain rule), so a least-squares solver minimises Σρ directly.
 
 The fit starts from the lifted shape where the paper's PnP put it, so it refines that
 solution rather than searching; with the known lengths, the 2D fixes how far each bone
@@ -54,9 +53,22 @@ loss (trust-region reflective) gave the same errors at five times the cost (11 m
 against 2.2 ms a frame): the pose solver's RANSAC and the filter's gate already keep
 swaps and outliers out.
 
+**The solver.** Levenberg–Marquardt with Nielsen's damping update (Madsen, Nielsen and
+Tingleff, *Methods for non-linear least squares problems*, 2004, algorithm 3.16): the step
+solves (JᵀJ + μI) h = −Jᵀr, a 48 × 48 system, and μ follows the gain ratio of each step. It
+replaced MINPACK's ``lmder`` (SciPy's ``leastsq``), whose QR factorisation of the 92 × 48
+Jacobian at every iteration, with the Python callbacks between, was half of a `synthetic`
+frame's perception time (2.6 of 6.4 ms, profiled). On 2,222 fits recorded from `synthetic`
+episodes (close, medium, long; seed 300; ``docs/benchmarks.md``, 2026-12-24, seventh session),
+both capped at 30 residual evaluations: a median 1.2 ms a fit against 3.4 ms, and the fitted
+Spine joint against the true one (mean over the fits, close / medium / long) 24.3 / 30.6 /
+78.7 cm against MINPACK's 24.4 / 32.3 / 82.5 cm (MINPACK run to convergence: 21.5 / 32.9 / 75.9).
+The two stop in different local minima of the robust loss now and then (in 12 % of the fits
+the Spine ends over 5 cm apart even when both have converged), without a side that is better.
+
 Pixels are OpenCV's (:mod:`diverfollow.camera`); joints and bones those of
 :mod:`diverfollow.skeleton` (:func:`~diverfollow.skeleton.bone_lengths` order). numpy,
-numba and scipy: no torch, no envs.
+numba: no torch, no envs.
 """
 
 from __future__ import annotations
@@ -69,7 +81,6 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 from numpy.typing import ArrayLike
-from scipy.optimize import leastsq
 
 from diverfollow.camera import PinholeCamera, project_to_pixels
 from diverfollow.geometry import FloatArray
@@ -260,6 +271,55 @@ def _robust_jacobian(x: FloatArray, seen: IntArray, u: FloatArray, root_weight: 
     return J
 
 
+@njit(cache=True)
+def _levenberg_marquardt(x0: FloatArray, seen: IntArray, u: FloatArray, root_weight: FloatArray,
+                         lengths: FloatArray, prior: FloatArray, camera: FloatArray, sigmas: FloatArray, c2: float,
+                         max_evaluations: int) -> FloatArray:  # fmt: skip
+    """Minimise ½‖:func:`_robust_residuals`‖² from ``x0`` (module docstring, "The solver").
+
+    Stops after ``max_evaluations`` residual evaluations, or once the gradient's largest
+    component is below 1e-10, the step below 1e-8 of ‖x‖, or an accepted step lowers the
+    cost by less than 1e-8 of it. A non-finite cost or gradient stops it where it is.
+    """
+    x = x0.copy()
+    r = _robust_residuals(x, seen, u, root_weight, lengths, prior, camera, sigmas, c2)
+    J = _robust_jacobian(x, seen, u, root_weight, lengths, prior, camera, sigmas, c2)
+    A, g = J.T @ J, J.T @ r
+    cost = 0.5 * (r @ r)
+    n = x.shape[0]
+    mu = 1e-3 * max(np.max(np.diag(A)), 1e-12)
+    nu = 2.0
+    evaluations = 1
+    while evaluations < max_evaluations:
+        if not (np.isfinite(cost) and np.all(np.isfinite(g))) or np.max(np.abs(g)) <= 1e-10:
+            break
+        M = A.copy()
+        for i in range(n):
+            M[i, i] += mu
+        h = np.linalg.solve(M, -g)
+        if math.sqrt(h @ h) <= 1e-8 * (math.sqrt(x @ x) + 1e-8):
+            break
+        x_new = x + h
+        r_new = _robust_residuals(x_new, seen, u, root_weight, lengths, prior, camera, sigmas, c2)
+        evaluations += 1
+        cost_new = 0.5 * (r_new @ r_new)
+        predicted = 0.5 * (h @ (mu * h - g))  # the reduction the damped linear model promises (> 0)
+        gain = (cost - cost_new) / predicted if predicted > 0.0 and np.isfinite(cost_new) else -1.0
+        if gain > 0.0:
+            small = cost - cost_new <= 1e-8 * cost
+            x, r, cost = x_new, r_new, cost_new
+            J = _robust_jacobian(x, seen, u, root_weight, lengths, prior, camera, sigmas, c2)
+            A, g = J.T @ J, J.T @ r
+            mu *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
+            nu = 2.0
+            if small:
+                break
+        else:
+            mu *= nu
+            nu *= 2.0
+    return x
+
+
 def _check(name: str, value: ArrayLike, shape: tuple[int, ...], allow_nan: bool = False) -> FloatArray:
     array = np.asarray(value, dtype=np.float64)
     if array.shape != shape:
@@ -327,13 +387,7 @@ def refine_shape(
     arguments = (seen, u, np.sqrt(weight[seen]), np.ascontiguousarray(lengths), np.ascontiguousarray(direction_prior),
                  np.array([fx, fy, cx, cy]), np.array([pixel_sigma, config.bone_sigma_m,
                                                        config.direction_sigma]), config.robust_scale**2)  # fmt: skip
-    # MINPACK's lmder through SciPy's thin wrapper, with least_squares(method="lm")'s settings
-    # (tolerances 1e-8, step bound factor 100, x_scale 0.05 m: diag 20) without its per-call
-    # wrapping (4.4 -> 3.1 ms a fit, the same joints bit for bit). full_output: reaching
-    # max_evaluations is the budget, not a failure to warn about.
-    x = leastsq(_robust_residuals, start.ravel(), args=arguments, Dfun=_robust_jacobian, full_output=True,
-                ftol=1e-8, xtol=1e-8, gtol=1e-8, maxfev=config.max_evaluations, factor=100.0,
-                diag=np.full(3 * NUM_JOINTS, 20.0))[0]  # fmt: skip
+    x = _levenberg_marquardt(start.ravel(), *arguments, config.max_evaluations)
     X = x.reshape(NUM_JOINTS, 3)
     rms = float(np.sqrt(np.mean(np.sum((project_to_pixels(X[seen], camera) - u) ** 2, axis=1))))
     bone_error = float(np.max(np.abs(bone_lengths(X) - lengths)))

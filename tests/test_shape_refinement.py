@@ -186,6 +186,41 @@ def test_the_analytic_jacobian_is_the_residuals_derivative(robust_scale):
     np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-5 * np.abs(numeric).max())
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_the_solver_reaches_minpacks_minimum_of_the_robust_loss(seed):
+    """The compiled Levenberg–Marquardt against SciPy's MINPACK (``least_squares(method="lm")``) run to convergence on
+    the same residuals: a flattened, misplaced start, noisy 2D, a joint missing and a wrist far off (the Cauchy
+    loss's tail). Both must end at the same cost and the same joints; the pipeline's cap (30 evaluations) must get
+    within 1 % of that cost."""
+    from scipy.optimize import least_squares
+
+    from diverfollow.perception import shape_refinement as sr
+
+    rng = np.random.default_rng(seed)
+    truth, pixels = scene(seed, 4.0 + seed)
+    pixels += rng.normal(0.0, 1.0, pixels.shape)
+    pixels[7] = np.nan
+    pixels[15] += [30.0, 20.0]
+    seen = np.flatnonzero(np.all(np.isfinite(pixels), axis=1)).astype(np.int64)
+    lifted = flattened(truth, 0.8) - truth[0]
+    bones = lifted[1:] - lifted[list(PARENTS[1:])]
+    arguments = (seen, np.ascontiguousarray(pixels[seen]), np.ones(len(seen)), bone_lengths(truth),
+                 bones / np.linalg.norm(bones, axis=1)[:, None], np.array([CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy]),
+                 np.array([2.0, 0.01, 0.15]), 1.0)  # fmt: skip
+    start = (flattened(truth, 0.8) + [0.05, -0.03, 0.15]).ravel()
+
+    def cost(x: np.ndarray) -> float:
+        return float(0.5 * np.sum(sr._robust_residuals(x, *arguments) ** 2))
+
+    reference = least_squares(sr._robust_residuals, start, jac=sr._robust_jacobian, args=arguments, method="lm",
+                              ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=5000).x  # fmt: skip
+    converged = sr._levenberg_marquardt(start, *arguments, 1000)
+    capped = sr._levenberg_marquardt(start, *arguments, RefinementConfig().max_evaluations)
+    assert cost(converged) == pytest.approx(cost(reference), rel=1e-6)
+    np.testing.assert_allclose(converged, reference, atol=1e-3)  # within a millimetre
+    assert cost(capped) <= 1.01 * cost(reference) and cost(capped) < 0.5 * cost(start)
+
+
 def test_refinement_flags_a_fit_that_misses_the_bones():
     truth, pixels = scene(5, 5.0)
     strict = RefinementConfig(max_evaluations=1, max_bone_error_m=1e-6)
