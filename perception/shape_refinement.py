@@ -285,7 +285,7 @@ def _levenberg_marquardt(x0: FloatArray, seen: IntArray, u: FloatArray, root_wei
     r = _robust_residuals(x, seen, u, root_weight, lengths, prior, camera, sigmas, c2)
     J = _robust_jacobian(x, seen, u, root_weight, lengths, prior, camera, sigmas, c2)
     A, g = J.T @ J, J.T @ r
-    cost = 0.5 * (r @ r)
+    cost = float(0.5 * (r @ r))
     n = x.shape[0]
     mu = 1e-3 * max(np.max(np.diag(A)), 1e-12)
     nu = 2.0
@@ -302,8 +302,8 @@ def _levenberg_marquardt(x0: FloatArray, seen: IntArray, u: FloatArray, root_wei
         x_new = x + h
         r_new = _robust_residuals(x_new, seen, u, root_weight, lengths, prior, camera, sigmas, c2)
         evaluations += 1
-        cost_new = 0.5 * (r_new @ r_new)
-        predicted = 0.5 * (h @ (mu * h - g))  # the reduction the damped linear model promises (> 0)
+        cost_new = float(0.5 * (r_new @ r_new))
+        predicted = float(0.5 * (h @ (mu * h - g)))  # the reduction the damped linear model promises (> 0)
         gain = (cost - cost_new) / predicted if predicted > 0.0 and np.isfinite(cost_new) else -1.0
         if gain > 0.0:
             small = cost - cost_new <= 1e-8 * cost
