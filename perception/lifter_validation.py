@@ -24,7 +24,7 @@ share of frames whose limb-length scale correction s lies outside the pipeline's
 every frame and over each sequence's first :data:`TRACK_START_S`, when the streaming lifter's
 window is still mostly the track's first frame repeated. A lifter can be right on average and
 wrong there: a candidate fine-tuned on the detector's replayed errors (validation MPJPE 124 mm
-against the shipped 146, mean limb ratio 0.987) shrank the diver at a track's start (s 4.1 →
+against the lifter then shipped 146, mean limb ratio 0.987) shrank the diver at a track's start (s 4.1 →
 1.3 over its first 2 s), so the checks refused its first seconds of poses and lost a
 closed-loop episode (``docs/benchmarks.md``, 2026-12-24, sixth session).
 """

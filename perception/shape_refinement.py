@@ -113,6 +113,10 @@ class RefinementConfig:
     34.1 cm); with the exact 2D and a lifted shape whose shins are 50° off, 1 moves the
     diver half as far as the quadratic loss (``tests/test_shape_refinement.py``).
     ``pixel_sigma_floor_px`` only guards a diver a few pixels tall (at 14 m L is 9 px, 0.045 · L 0.4 px).
+    Re-checked closed loop under the detector's replayed errors (scripted follow on ``medium``, held-out seeds
+    200–205; docs/benchmarks.md, 2026-12-24, seventh session): direction_sigma 0.05 / 0.08 / 0.3 and
+    pixel_sigma_limbs 0.065 / 0.1 followed at 0.522 / 0.506 / 0.550 and 0.412 / 0.462 m against the defaults'
+    0.423 m, none with a lower range-estimate error.
     """
 
     pixel_sigma_limbs: float = 0.045
