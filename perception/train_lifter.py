@@ -454,7 +454,8 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
     through the full-sequence form, one output per frame; the pose solver then places the
     diver from those outputs (:func:`~diverfollow.perception.lifter_validation.pose_score`,
     every :data:`~diverfollow.perception.lifter_validation.POSE_FRAME_STRIDE`-th frame; a
-    3D-only model's with the detector's 2D, as the pipeline runs it).
+    3D-only model's with the detector's 2D, as the pipeline runs it), and the run-time pose checks
+    judge the outputs' scale (:func:`~diverfollow.perception.lifter_validation.scale_checks`).
     """
     was_training = model.training
     device = next(model.parameters()).device
@@ -486,6 +487,7 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
     finally:
         model.train(was_training)
     e3 = np.concatenate(errors_3d)
+    checks = scale_checks(scored, outputs)
     return ValidationResult(
         float(1e3 * e3.mean()),
         float(np.concatenate(errors_2d).mean()) if errors_2d else math.nan,
@@ -493,7 +495,8 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
         int(sum(v.frames for v in views)),
         float(np.concatenate(ratios).mean()),
         pose_score(scored, outputs, points_2d="refined" if model.out_features == 5 else "detector"),
-        *scale_checks(scored, outputs)[:2],
+        scale_refused=checks.refused_share,
+        start_scale_refused=checks.start_refused_share,
     )
 
 
