@@ -102,6 +102,13 @@ def _refused(val: ValidationResult) -> str:
     return f"{100 * val.scale_refused:.1f} / {100 * val.start_scale_refused:.1f}"
 
 
+def _size(val: ValidationResult) -> str:
+    """The image-size cell: the log extent ratio's mean ± standard deviation (%), – before it existed."""
+    if not (math.isfinite(val.size_bias) and math.isfinite(val.size_spread)):
+        return "–"
+    return f"{100 * val.size_bias:+.1f} ± {100 * val.size_spread:.1f}"
+
+
 def _range_table(bins: RangeBins, history: Sequence[EpochRecord], balanced: bool) -> str:
     """The training windows per range bin: in the data, and (``--range-balance``) in the run's draws."""
     edges = bins.edges_m
@@ -202,13 +209,13 @@ def model_card(
     rows = "\n".join(
         f"| {r.epoch} | {r.samples} | {r.lr:.3g} | {r.train_loss:.4f} | {r.val.mpjpe_mm:.1f} | "
         f"{r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | {r.val.limb_ratio:.3f} | {_refused(r.val)} | "
-        f"{_pose_columns(r.val)} | {r.seconds:.0f} | "
+        f"{_size(r.val)} | {_pose_columns(r.val)} | {r.seconds:.0f} | "
         f"{r.samples / r.train_seconds if r.train_seconds > 0 else float('nan'):.0f} |"
         for r in history
     )
     results = "\n".join(
         f"| {label} | {r.epoch} | {r.val.mpjpe_mm:.1f} | {r.val.refined_2d_px:.2f} | {r.val.detector_2d_px:.2f} | "
-        f"{r.val.limb_ratio:.3f} | {_refused(r.val)} |"
+        f"{r.val.limb_ratio:.3f} | {_refused(r.val)} | {_size(r.val)} |"
         for label, r in (("best (shipped)", best), ("final", final))
     )
     pose_results = "\n".join(
@@ -261,6 +268,12 @@ def model_card(
             f" + γ·mean|‖b̂‖ − ‖b‖| over the 15 bones (m), γ = {opts.bone_weight:g} (not the paper's: it keeps "
             "the limbs from shrinking, which the limb-length scale correction would turn into a depth bias)"
         )
+    if opts.size_weight > 0.0:
+        loss_text += (
+            f" + γ_s·mean|log(size(p̂′) / size(p))|, γ_s = {opts.size_weight:g}, p̂′ the lifted pose with the true "
+            "bone lengths along its bone directions and size its RMS extent across the image (not the paper's: "
+            "the log of the depth ratio the pose solver makes of the shape, `losses.image_size_loss`)"
+        )
     init_note = ""
     if lineage:
         listed = "\n".join(
@@ -309,8 +322,8 @@ the file holds only tensors and plain values and is read with `weights_only=True
 ## Results (validation divers, full-sequence form on whole sequences, eval mode)
 
 | | epoch | 3D MPJPE (mm) | refined 2D (px) | detector 2D (px, input) | limb ratio (est./true) | \
-scale refused, all / track starts (%) |
-| --- | --- | --- | --- | --- | --- | --- |
+scale refused, all / track starts (%) | image size error (%) |
+| --- | --- | --- | --- | --- | --- | --- | --- |
 {results}
 
 The shipped weights are those of the best epoch by {selected_by} (`--select-by {opts.select_by}`). \
@@ -321,7 +334,10 @@ of the scale correction: below 1, that correction scales the pose up and the div
 far by the shortfall. Scale refused: the share of frames whose scale correction lies outside the run-time pose
 checks' range ({SCALE_RANGE[0]:g}–{SCALE_RANGE[1]:g}: their poses give no measurement), over every frame and over each
 sequence's first {TRACK_START_S:g} s, a track's start, when the streaming lifter's window is mostly its first frame
-repeated. {best.val.frames} validation frames.
+repeated. Image size error: the lifted shape rebuilt with the true bone lengths along its own bone directions, its
+RMS extent across the image against the true pose's, log ratio's mean ± standard deviation over the frames — the
+depth error (positive: too far) a solver keeping the shape's orientation would make of it (PnP, free to turn the
+shape, takes up part of it). {best.val.frames} validation frames.
 
 Pose level: the run-time pose solver (limb-length scale correction from the true limb lengths, torso frame,
 RANSAC PnP on the {"refined" if opts.architecture == "videopose5ch" else "detector's"} 2D) places the diver from \
@@ -339,9 +355,9 @@ z error (cm) | z error close / medium / long (cm) |
 ### Per epoch
 
 | epoch | windows | lr | train loss | val MPJPE (mm) | val refined 2D (px) | val detector 2D (px) | \
-val limb ratio | val scale refused, all / starts (%) | val t median (cm) | val t mean (cm) | \
-val t close / medium / long (cm) | val z error (cm) | seconds | windows/s (training loop) |
-| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |
+val limb ratio | val scale refused, all / starts (%) | val image size error (%) | val t median (cm) | \
+val t mean (cm) | val t close / medium / long (cm) | val z error (cm) | seconds | windows/s (training loop) |
+| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |
 {rows}
 
 ## Command

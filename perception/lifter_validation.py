@@ -27,6 +27,15 @@ wrong there: a candidate fine-tuned on the detector's replayed errors (validatio
 against the lifter then shipped 146, mean limb ratio 0.987) shrank the diver at a track's start (s 4.1 →
 1.3 over its first 2 s), so the checks refused its first seconds of poses and lost a
 closed-loop episode (``docs/benchmarks.md``, 2026-12-24, sixth session).
+
+:func:`image_size_errors` judges the lifted shape by what sets the pose's depth: rebuilt with the
+diver's true bone lengths along its own bone directions (what the scale correction and the shape
+refinement make of it), its RMS extent across the image against the true pose's, whatever the pose's
+roll about the optical axis. A solver that kept the shape's orientation would place the diver at that
+ratio times his distance (weak perspective); PnP, free to turn the shape, takes up part of it (about
+half, for a shape flattened along the optical axis: ``tests/test_lifter_validation.py``), so the log
+ratio bounds the depth error the shape gives, with its sign
+(:func:`~diverfollow.perception.losses.image_size_loss` is its training term).
 """
 
 from __future__ import annotations
@@ -43,15 +52,17 @@ from diverfollow.perception.metrics import range_band
 from diverfollow.perception.pipeline import SCALE_RANGE
 from diverfollow.perception.pose_solver import PoseSolver, scale_correction, solve_diver_pose
 from diverfollow.perception.sequences import CameraSequence
-from diverfollow.skeleton import SPINE, limb_lengths
+from diverfollow.skeleton import PARENTS, SPINE, limb_lengths
 
 __all__ = [
     "NO_POSE_SCORE",
     "POSE_BANDS",
     "POSE_FRAME_STRIDE",
     "TRACK_START_S",
+    "ImageSizeErrors",
     "PoseScore",
     "ScaleChecks",
+    "image_size_errors",
     "pose_score",
     "scale_checks",
 ]
@@ -235,3 +246,62 @@ def scale_checks(
         return ScaleChecks(math.nan, math.nan, 0)
     start = np.concatenate(starts)
     return ScaleChecks(float(np.concatenate(refused).mean()), float(start.mean()), int(start.size))
+
+
+class ImageSizeErrors(NamedTuple):
+    """The lifted shape's extent across the image against the truth (:func:`image_size_errors`).
+
+    bias: mean of log(size(p̂′) / size(p)) over the frames (positive: too wide, placed too far);
+    spread: its standard deviation; frames: the frames measured (NaN figures for none).
+    """
+
+    bias: float
+    spread: float
+    frames: int
+
+
+def _image_size(joints: np.ndarray) -> np.ndarray:
+    xy = joints[..., :2] - joints[..., :2].mean(axis=-2, keepdims=True)
+    return np.sqrt(np.square(xy).sum(axis=-1).mean(axis=-1))
+
+
+def image_size_errors(views: Sequence[CameraSequence], lifted: Sequence[ArrayLike]) -> ImageSizeErrors:
+    """The log ratio of the lifted shape's image-plane extent, with the true bone lengths, to the truth's.
+
+    Per frame, the lifted root-relative 3D is rebuilt from its root along its own bone
+    directions with the view's true bone lengths (as
+    :func:`~diverfollow.perception.pose_solver.with_bone_lengths`), and its RMS (x, y) extent
+    about its joints' mean is set against the true pose's; frames with a non-finite output or a
+    bone of zero lifted length are left out.
+
+    Args:
+        views: the validation sequences.
+        lifted: per view, the lifter's (T, 16, ≥3) output on it; the first three channels are
+            root-relative 3D (m, camera axes).
+
+    Raises:
+        ValueError: views and outputs that do not match.
+    """
+    if len(views) != len(lifted):
+        raise ValueError(f"got {len(views)} views but {len(lifted)} lifter outputs")
+    ratios: list[np.ndarray] = []
+    for i, (view, output) in enumerate(zip(views, lifted, strict=True)):
+        out = np.asarray(output, dtype=np.float64)
+        if out.ndim != 3 or out.shape[:2] != (view.frames, view.joints_3d.shape[1]) or out.shape[2] < 3:
+            raise ValueError(f"lifted[{i}] must have shape ({view.frames}, 16, 3 or more), got {out.shape}")
+        pred, true = out[..., :3], view.joints_3d_root_relative
+        sized = pred.copy()
+        usable = np.all(np.isfinite(pred), axis=(1, 2))
+        for child, parent in enumerate(PARENTS):
+            if parent < 0:
+                continue
+            bone = pred[:, child] - pred[:, parent]
+            norm = np.linalg.norm(bone, axis=-1, keepdims=True)
+            usable &= norm[:, 0] > 0.0
+            length = np.linalg.norm(true[:, child] - true[:, parent], axis=-1, keepdims=True)
+            sized[:, child] = sized[:, parent] + bone * (length / np.where(norm > 0.0, norm, 1.0))
+        ratios.append(np.log(_image_size(sized[usable]) / _image_size(true[usable])))
+    values = np.concatenate(ratios) if ratios else np.empty(0)
+    if not values.size:
+        return ImageSizeErrors(math.nan, math.nan, 0)
+    return ImageSizeErrors(float(values.mean()), float(values.std()), int(values.size))

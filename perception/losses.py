@@ -2,7 +2,9 @@
 
 * :func:`mpjpe` — mean per-joint position error (m) of root-relative 3D joints;
 * :func:`lifter_loss` — VideoPose5CH's L = λ·MPJPE(3D) + (1 − λ)·SmoothL1_β(2D) (Wang et al. 2026);
-* :func:`bone_length_loss` — mean absolute bone-length error (m), an optional term this project adds.
+* :func:`bone_length_loss` — mean absolute bone-length error (m), an optional term this project adds;
+* :func:`image_size_loss` — the error of the pose's size across the image once its bones have the
+  true lengths: the depth error it brings to the pose solver, another optional term of this project.
 
 The numpy metrics reported by the evaluation live in :mod:`diverfollow.perception.metrics`.
 """
@@ -14,7 +16,7 @@ import torch.nn.functional as F
 
 from diverfollow.skeleton import PARENTS
 
-__all__ = ["PAPER_BETA", "PAPER_LAMBDA", "bone_length_loss", "lifter_loss", "mpjpe"]
+__all__ = ["PAPER_BETA", "PAPER_LAMBDA", "bone_length_loss", "image_size", "image_size_loss", "lifter_loss", "mpjpe"]
 
 #: Paper's loss weights (Wang et al. 2026): L = λ·MPJPE + (1 − λ)·SmoothL1_β.
 PAPER_LAMBDA = 0.46
@@ -101,3 +103,58 @@ def bone_length_loss(pred_3d: torch.Tensor, target_3d: torch.Tensor) -> torch.Te
     pred_len = torch.linalg.vector_norm(pred_3d[..., child, :] - pred_3d[..., parent, :], dim=-1)
     true_len = torch.linalg.vector_norm(target_3d[..., child, :] - target_3d[..., parent, :], dim=-1)
     return (pred_len - true_len).abs().mean()
+
+
+def image_size(joints_3d: torch.Tensor) -> torch.Tensor:
+    """The pose's size across the image plane: RMS distance (m) of its joints' (x, y) from their mean.
+
+    Args:
+        joints_3d: (..., 16, 3) joints (m, camera axes: z along the optical axis).
+
+    Returns:
+        (...) sizes.
+    """
+    xy = joints_3d[..., :2] - joints_3d[..., :2].mean(dim=-2, keepdim=True)
+    return xy.square().sum(dim=-1).mean(dim=-1).sqrt()
+
+
+def with_true_bone_lengths(pred_3d: torch.Tensor, target_3d: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """``pred_3d`` rebuilt from its root along its own bone directions with ``target_3d``'s bone lengths.
+
+    The torch twin of :func:`~diverfollow.perception.pose_solver.with_bone_lengths`
+    (differentiable; a bone shorter than ``eps`` m keeps its direction's value at ``eps``).
+    """
+    joints = [pred_3d[..., 0, :]]
+    for child, parent in enumerate(PARENTS):
+        if parent < 0:
+            continue
+        bone = pred_3d[..., child, :] - pred_3d[..., parent, :]
+        norm = torch.linalg.vector_norm(bone, dim=-1, keepdim=True).clamp_min(eps)
+        length = torch.linalg.vector_norm(target_3d[..., child, :] - target_3d[..., parent, :], dim=-1, keepdim=True)
+        joints.append(joints[parent] + bone * (length / norm))
+    return torch.stack(joints, dim=-2)
+
+
+def image_size_loss(pred_3d: torch.Tensor, target_3d: torch.Tensor) -> torch.Tensor:
+    """Mean |log(size(p̂′) / size(p))|: the depth error the lifted shape brings to the pose solver.
+
+    p̂′ is the lifted pose with the true bone lengths along its bone directions (what the
+    limb-length scale correction and the shape refinement make of it), and size is
+    :func:`image_size`, its extent across the image. A fit of a shape of that extent to
+    the diver's image that kept its orientation would put him at size(p̂′) / size(p) times
+    his distance (weak perspective; PnP, free to turn the shape, takes up part of it), so
+    this is the log depth-ratio error the shape brings, whatever the error in the pose's
+    rotation about the optical axis. MPJPE weighs it with every other joint error: a
+    lifter unsure how far a bone points into the image draws it flatter, and a flattened
+    shape with the true bone lengths is too wide, which places the diver too far.
+
+    Args:
+        pred_3d, target_3d: (..., 16, 3) root-relative joints (m, camera axes).
+    """
+    if pred_3d.shape != target_3d.shape or pred_3d.shape[-2:] != (len(PARENTS), 3):
+        raise ValueError(
+            f"image_size_loss takes two (..., {len(PARENTS)}, 3) tensors of one shape, "
+            f"got {tuple(pred_3d.shape)} and {tuple(target_3d.shape)}"
+        )
+    sized = with_true_bone_lengths(pred_3d, target_3d)
+    return (image_size(sized).log() - image_size(target_3d).log()).abs().mean()

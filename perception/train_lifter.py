@@ -98,7 +98,13 @@ from diverfollow.perception.detector_error_bank import ReplayedDetectorNoise, ba
 from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.perception.lifter import TemporalLifter, pad_edges
 from diverfollow.perception.lifter_card import describe_device, model_card, trained_on
-from diverfollow.perception.lifter_validation import NO_POSE_SCORE, PoseScore, pose_score, scale_checks
+from diverfollow.perception.lifter_validation import (
+    NO_POSE_SCORE,
+    PoseScore,
+    image_size_errors,
+    pose_score,
+    scale_checks,
+)
 from diverfollow.perception.lifter_weights import (
     TRAIN_COMMAND,
     WEIGHTS_FORMAT,
@@ -113,7 +119,7 @@ from diverfollow.perception.lifter_weights import (
     weights_payload,
 )
 from diverfollow.perception.lifter_windows import LifterWindows, fill_missing_keypoints, range_balanced_draw, range_bins
-from diverfollow.perception.losses import bone_length_loss, lifter_loss, mpjpe
+from diverfollow.perception.losses import bone_length_loss, image_size_loss, lifter_loss, mpjpe
 from diverfollow.perception.motion_data import generate_diver_sequences, generate_terrestrial_sequences
 from diverfollow.perception.sequences import CameraSequence
 from diverfollow.perception.virtual_camera import VirtualCamera, make_camera_sequences
@@ -152,7 +158,7 @@ CHECKPOINT_FIELDS = (
 #: ``device`` and ``threads`` may change the float rounding, and the card names each invocation's device).
 RESUMABLE_CHANGES = ("resume", "max_minutes", "threads", "quiet", "device", "epochs", "out", "checkpoint_dir")
 #: The values of options newer than a checkpoint's run: that run had them so (they did not exist).
-OPTIONS_BEFORE_RECORDED = {"range_balance": False, "select_by": "mpjpe", "detector_noise": ""}
+OPTIONS_BEFORE_RECORDED = {"range_balance": False, "select_by": "mpjpe", "detector_noise": "", "size_weight": 0.0}
 #: ``--select-by``: the validation score that picks the best epoch (lower is better).
 SELECTION_SCORES = ("mpjpe", "translation")
 DEVICE_FORMS = "cpu, cuda, cuda:N or auto"
@@ -182,6 +188,11 @@ class TrainLifterOptions:
     )
     bone_weight: float = option(
         0.0, "γ of a bone-length term γ·mean|‖b̂‖ − ‖b‖| (m) added to the loss (0: the paper's loss alone)"
+    )
+    size_weight: float = option(
+        0.0, "γ_s of an image-size term γ_s·mean|log(size(p̂′)/size(p))| added to the loss: p̂′ the lifted pose "
+        "with the true bone lengths, size its RMS extent across the image, so the term is the log depth-ratio "
+        "error it brings to the pose solver (0: off)",
     )
     train_sequences: int = option(400, "generated training motions (each seen by 4 cameras, before augmentation)")
     frames: int = option(200, "frames per generated sequence (at --camera-rate-hz)")
@@ -246,6 +257,8 @@ class TrainLifterOptions:
             raise ValueError(f"--beta must be > 0, got {self.beta!r}")
         if not (math.isfinite(self.bone_weight) and self.bone_weight >= 0.0):
             raise ValueError(f"--bone-weight must be >= 0, got {self.bone_weight!r}")
+        if not (math.isfinite(self.size_weight) and self.size_weight >= 0.0):
+            raise ValueError(f"--size-weight must be >= 0, got {self.size_weight!r}")
         if not (0.0 <= self.terrestrial_fraction <= 1.0):
             raise ValueError(f"--terrestrial-fraction must be in [0, 1], got {self.terrestrial_fraction!r}")
         if self.architecture not in ARCHITECTURES:
@@ -308,6 +321,9 @@ class ValidationResult(NamedTuple):
     scale_refused, start_scale_refused: the share of frames, and of the frames of each sequence's first
         :data:`~diverfollow.perception.lifter_validation.TRACK_START_S`, whose scale correction the run-time
         pose checks refuse (:func:`~diverfollow.perception.lifter_validation.scale_checks`).
+    size_bias, size_spread: mean and standard deviation over the frames of the log ratio of the lifted
+        shape's image-plane extent, with the true bone lengths, to the truth's: the depth error the shape
+        brings to the pose solver (:func:`~diverfollow.perception.lifter_validation.image_size_errors`).
     """
 
     mpjpe_mm: float
@@ -318,6 +334,8 @@ class ValidationResult(NamedTuple):
     pose: PoseScore = NO_POSE_SCORE
     scale_refused: float = math.nan
     start_scale_refused: float = math.nan
+    size_bias: float = math.nan
+    size_spread: float = math.nan
 
     def score(self, select_by: str) -> float:
         """The ``--select-by`` score (lower is better; NaN, no valid pose at all, counts as the worst)."""
@@ -488,6 +506,7 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
         model.train(was_training)
     e3 = np.concatenate(errors_3d)
     checks = scale_checks(scored, outputs)
+    size = image_size_errors(scored, outputs)
     return ValidationResult(
         float(1e3 * e3.mean()),
         float(np.concatenate(errors_2d).mean()) if errors_2d else math.nan,
@@ -497,6 +516,8 @@ def validate(model: TemporalLifter, views: Sequence[CameraSequence], batch_size:
         pose_score(scored, outputs, points_2d="refined" if model.out_features == 5 else "detector"),
         scale_refused=checks.refused_share,
         start_scale_refused=checks.start_refused_share,
+        size_bias=size.bias,
+        size_spread=size.spread,
     )
 
 
@@ -701,6 +722,8 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
                 loss = mpjpe(pred, target_3d)
             if opts.bone_weight > 0.0:
                 loss = loss + opts.bone_weight * bone_length_loss(pred[..., :3], target_3d)
+            if opts.size_weight > 0.0:
+                loss = loss + opts.size_weight * image_size_loss(pred[..., :3], target_3d)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -721,6 +744,7 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
                 f"refined 2D {val.refined_2d_px:.2f} px (detector {val.detector_2d_px:.2f} px), "
                 f"limb ratio {val.limb_ratio:.3f}, scale refused {100 * val.scale_refused:.1f} % "
                 f"({100 * val.start_scale_refused:.1f} % at track starts), "
+                f"image size {100 * val.size_bias:+.1f} ± {100 * val.size_spread:.1f} %, "
                 f"translation {val.pose.median_cm:.1f} cm median "
                 f"(depth {val.pose.depth_error_cm:+.1f} cm), {record.seconds:.0f} s"
             )
@@ -728,6 +752,7 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         summary: dict[str, Any] = {
             "epoch": epoch, "val_mpjpe_mm": val.mpjpe_mm, "val_refined_2d_px": val.refined_2d_px,
             "val_limb_ratio": val.limb_ratio, "val_start_scale_refused": val.start_scale_refused,
+            "val_size_bias": val.size_bias, "val_size_spread": val.size_spread,
             "val_translation_cm": val.pose.median_cm,
             "val_depth_error_cm": val.pose.depth_error_cm, "device": device_name,
         }  # fmt: skip
@@ -766,6 +791,8 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
         "val_limb_ratio": best.val.limb_ratio,
         "val_scale_refused": best.val.scale_refused,
         "val_start_scale_refused": best.val.start_scale_refused,
+        "val_size_bias": best.val.size_bias,
+        "val_size_spread": best.val.size_spread,
         "val_translation_cm": best.val.pose.median_cm,
         "val_depth_error_cm": best.val.pose.depth_error_cm,
         "select_by": opts.select_by,

@@ -11,7 +11,8 @@ import torch
 
 from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised
 from diverfollow.perception.lifter import TemporalLifter, lift_sequence, pad_edges
-from diverfollow.perception.losses import bone_length_loss, lifter_loss, mpjpe
+from diverfollow.perception.losses import bone_length_loss, image_size_loss, lifter_loss, mpjpe, with_true_bone_lengths
+from diverfollow.perception.pose_solver import with_bone_lengths
 from diverfollow.perception.streaming import StreamingLifter
 
 SMALL: dict[str, object] = {"channels": 64, "filter_widths": (3, 3, 3)}  # receptive field 27
@@ -305,6 +306,33 @@ def test_bone_length_loss_sees_lengths_not_positions() -> None:
     assert shrunk.grad is not None and shrunk.grad[:, 12].abs().sum() > 0
     with pytest.raises(ValueError, match="16, 3"):
         bone_length_loss(torch.zeros(1, 15, 3), torch.zeros(1, 15, 3))
+
+
+def test_image_size_loss_is_the_log_extent_error_of_the_shape_with_the_true_bones() -> None:
+    rng = np.random.default_rng(4)
+    target = torch.as_tensor(rng.normal(scale=0.3, size=(3, 16, 3)))
+    target = target - target[:, :1]
+    # The torch rebuild along the lifted bones is the pose solver's numpy one.
+    pred = target + torch.as_tensor(rng.normal(scale=0.05, size=(3, 16, 3)))
+    pred = pred - pred[:, :1]
+    rebuilt = with_true_bone_lengths(pred, target).numpy()
+    for i in range(3):
+        np.testing.assert_allclose(rebuilt[i], with_bone_lengths(pred[i].numpy(), target[i].numpy()), atol=1e-12)
+    # The scale is the bones' business (the scale correction's), and a roll about the optical axis keeps the extent.
+    angle = 0.9
+    roll = torch.tensor([[math.cos(angle), -math.sin(angle), 0.0], [math.sin(angle), math.cos(angle), 0.0],
+                         [0.0, 0.0, 1.0]], dtype=target.dtype)  # fmt: skip
+    assert image_size_loss(1.6 * target, target).item() < 1e-12
+    assert image_size_loss(target @ roll.T, target).item() < 1e-12
+    # Flattened along the optical axis: the true bones laid out flatter are wider, by more the flatter.
+    flat = [image_size_loss(target * torch.tensor([1.0, 1.0, f], dtype=target.dtype), target).item()
+            for f in (0.8, 0.4)]  # fmt: skip
+    assert 0.01 < flat[0] < flat[1]
+    one = target.clone().requires_grad_(True)
+    image_size_loss(one * torch.tensor([1.0, 1.0, 0.5], dtype=target.dtype), target).backward()
+    assert one.grad is not None and torch.isfinite(one.grad).all() and one.grad[..., 2].abs().sum() > 0
+    with pytest.raises(ValueError, match="16, 3"):
+        image_size_loss(torch.zeros(1, 15, 3), torch.zeros(1, 15, 3))
 
 
 @pytest.mark.parametrize("causal", [True, False])

@@ -4,8 +4,15 @@ import numpy as np
 import pytest
 
 from diverfollow.camera import CameraIntrinsics, normalise_pixels, project_to_pixels
-from diverfollow.perception.lifter_validation import POSE_BANDS, TRACK_START_S, pose_score, scale_checks
+from diverfollow.perception.lifter_validation import (
+    POSE_BANDS,
+    TRACK_START_S,
+    image_size_errors,
+    pose_score,
+    scale_checks,
+)
 from diverfollow.perception.motion_data import generate_diver_sequences
+from diverfollow.perception.pose_solver import with_bone_lengths
 from diverfollow.perception.sequences import CameraSequence
 from diverfollow.perception.virtual_camera import make_camera_sequences
 from diverfollow.skeleton import SPINE
@@ -109,3 +116,29 @@ def test_scale_checks_count_the_frames_the_pose_checks_refuse_overall_and_at_tra
         scale_checks(views[:2], [_lifted(views[0])])
     with pytest.raises(ValueError, match=r"lifted\[0\] must have shape \(60, 16, 3 or more\)"):
         scale_checks(views[:1], [_lifted(views[0])[..., :2]])
+
+
+def test_the_image_size_error_predicts_the_depth_error_a_flattened_shape_gives_the_solver(views):
+    """The true shape (at any size) has no image-size error; a shape flattened along the optical axis is
+    too wide once its bones have the true lengths. A solver that kept the shape's orientation would place it
+    that much too far (weak perspective); PnP, free to turn it, takes up part of the error, so the log of
+    the ratio bounds the solver's depth ratio from above, with its sign (about half of it, on the medium view)."""
+    for scale in (1.0, 1.3):
+        exact = image_size_errors(views, [_lifted(v, scale=scale) for v in views])
+        assert exact.frames == 3 * 60 and abs(exact.bias) < 1e-12 and exact.spread < 1e-12
+    biases = []
+    for flattening in (0.8, 0.6):
+        lifted = [_lifted(v, depth_factor=flattening) for v in views]
+        size = image_size_errors(views, lifted)
+        biases.append(size.bias)
+        medium, flat = views[1], lifted[1]
+        rebuilt = np.stack([with_bone_lengths(flat[t, :, :3], medium.joints_3d_root_relative[t])
+                            for t in range(medium.frames)])  # fmt: skip
+        placed = pose_score([medium], [np.concatenate([rebuilt, flat[..., 3:]], axis=-1)], frame_stride=1)
+        log_ratio = np.log(1.0 + placed.depth_error_cm / (100 * BAND_RANGES_M["medium"]))
+        predicted = image_size_errors([medium], [flat]).bias
+        assert 0.3 * predicted < log_ratio < predicted, (predicted, log_ratio)
+    assert 0.01 < biases[0] < biases[1]
+    assert image_size_errors([], []).frames == 0
+    with pytest.raises(ValueError, match="lifted\\[0\\]"):
+        image_size_errors(views[:1], [np.zeros((3, 16, 3))])

@@ -202,6 +202,8 @@ def test_saving_refuses_a_payload_the_loader_would_refuse(tmp_path):
         (["--max-minutes", "-1"], "--max-minutes"),
         (["--bone-weight", "-1"], "--bone-weight must be >= 0"),
         (["--bone-weight", "nan"], "--bone-weight must be >= 0"),
+        (["--size-weight", "-0.5"], "--size-weight must be >= 0"),
+        (["--size-weight", "inf"], "--size-weight must be >= 0"),
         (["--range-balance"], "--range-balance needs --samples-per-epoch >= 1"),
     ],
 )
@@ -516,16 +518,20 @@ def test_videopose3d_baseline_trains_and_loads(tmp_path):
     assert "VideoPose3D (3D-only baseline)" in (tmp_path / "README.md").read_text()
 
 
-def test_bone_length_term_is_trained_and_reported(tmp_path):
-    assert train_lifter.main([*TINY, "--epochs", "1", "--bone-weight", "0.5", "--out", str(tmp_path)]) == 0
+def test_bone_length_and_image_size_terms_are_trained_and_reported(tmp_path):
+    assert train_lifter.main([*TINY, "--epochs", "1", "--bone-weight", "0.5", "--size-weight", "0.25",
+                              "--out", str(tmp_path)]) == 0  # fmt: skip
     card = (tmp_path / "README.md").read_text()
     assert "γ = 0.5" in card and "limb ratio" in card
+    assert "γ_s = 0.25" in card and "image size error (%)" in card
     payload = read_weights(tmp_path / "videopose5ch_c16_w33_10hz.pt")
     assert 0.0 < payload["training"]["val_limb_ratio"] < 3.0
     # The scale checks a track start would meet, in the card and the file (a share of frames).
     assert "scale refused, all / track starts (%)" in card
     training = payload["training"]
     assert 0.0 <= training["val_start_scale_refused"] <= 1.0 and 0.0 <= training["val_scale_refused"] <= 1.0
+    # The lifted shape's extent across the image: a log ratio's mean and spread over the validation frames.
+    assert abs(training["val_size_bias"]) < 3.0 and 0.0 < training["val_size_spread"] < 3.0
 
 
 def test_a_chain_of_fine_tunings_keeps_every_earlier_command(tmp_path):
