@@ -200,6 +200,11 @@ def model_card(
     noise_line = _noise_line(recipe["noise"], opts.detector_noise)
     camera = recipe["camera"]
     K = camera.intrinsics
+    follow_note = (
+        f"; {100 * camera.follow_share:g} % of the views from behind the diver's direction of travel, as the follow "
+        f"task sees him (elevation {camera.follow_elevation_deg}°, `--follow-views`)"
+        if camera.follow_share > 0.0 else ""
+    )  # fmt: skip
     augment = {
         "none": "none",
         "depth": "depth only: every view copied at Δz ∈ {2, 3, 4, 5} m and merged with the original (5×)",
@@ -376,8 +381,8 @@ Seed {opts.seed}; epoch e's batch order and dropout from `SeedSequence([{opts.se
 * Cameras: {recipe["views_per_action"]} `VirtualCamera` placements per motion ({recipe["views"]} views):
   {K.width}×{K.height} px, vertical FOV {K.fovy_deg:g}°, range {camera.range_m} m, elevation
   {camera.elevation_deg}°, roll ±{camera.roll_deg:g}°, image margin {camera.image_margin:g}, follow time
-  constant {camera.follow_time_constant_s:g} s. {recipe["views_dropped_too_close"]} views whose diver came within
-  {recipe["min_joint_depth_m"]} m of the camera plane (the lagging rig was overtaken) were dropped.
+  constant {camera.follow_time_constant_s:g} s{follow_note}. {recipe["views_dropped_too_close"]} views whose diver came
+  within {recipe["min_joint_depth_m"]} m of the camera plane (the lagging rig was overtaken) were dropped.
 * Detector noise: {noise_line}.
 * Augmentation (training split only): {augment}; {recipe["sequences_after_augmentation"]} sequences after it.
 * Windows: {train_windows} receptive-field windows (frame stride {opts.frame_stride}); per epoch

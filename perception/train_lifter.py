@@ -158,7 +158,9 @@ CHECKPOINT_FIELDS = (
 #: ``device`` and ``threads`` may change the float rounding, and the card names each invocation's device).
 RESUMABLE_CHANGES = ("resume", "max_minutes", "threads", "quiet", "device", "epochs", "out", "checkpoint_dir")
 #: The values of options newer than a checkpoint's run: that run had them so (they did not exist).
-OPTIONS_BEFORE_RECORDED = {"range_balance": False, "select_by": "mpjpe", "detector_noise": "", "size_weight": 0.0}
+OPTIONS_BEFORE_RECORDED = {
+    "range_balance": False, "select_by": "mpjpe", "detector_noise": "", "size_weight": 0.0, "follow_views": 0.0,
+}
 #: ``--select-by``: the validation score that picks the best epoch (lower is better).
 SELECTION_SCORES = ("mpjpe", "translation")
 DEVICE_FORMS = "cpu, cuda, cuda:N or auto"
@@ -203,6 +205,10 @@ class TrainLifterOptions:
         choices=("none", "depth", "depth_angle"),
     )
     terrestrial_fraction: float = option(0.5, "share of the training motions that are terrestrial (upright land)")
+    follow_views: float = option(
+        0.0, "share of the training views taken from behind the diver's direction of travel, as the follow task "
+        "sees him (VirtualCamera.follow_share); the validation views stay the fixed-azimuth ones",
+    )
     frame_stride: int = option(1, "keep every n-th frame of a training sequence as a window target")
     samples_per_epoch: int = option(0, "windows drawn (without replacement) per epoch; 0: all of them")
     range_balance: bool = option(
@@ -259,6 +265,8 @@ class TrainLifterOptions:
             raise ValueError(f"--bone-weight must be >= 0, got {self.bone_weight!r}")
         if not (math.isfinite(self.size_weight) and self.size_weight >= 0.0):
             raise ValueError(f"--size-weight must be >= 0, got {self.size_weight!r}")
+        if not (0.0 <= self.follow_views <= 1.0):
+            raise ValueError(f"--follow-views must be in [0, 1], got {self.follow_views!r}")
         if not (0.0 <= self.terrestrial_fraction <= 1.0):
             raise ValueError(f"--terrestrial-fraction must be in [0, 1], got {self.terrestrial_fraction!r}")
         if self.architecture not in ARCHITECTURES:
@@ -424,7 +432,7 @@ def build_training_views(opts: TrainLifterOptions) -> tuple[list[CameraSequence]
         motions += generate_diver_sequences(n_diver, opts.frames, rng, opts.camera_rate_hz)
     if n_land:
         motions += generate_terrestrial_sequences(n_land, opts.frames, rng, opts.camera_rate_hz)
-    camera, noise = VirtualCamera(), training_noise(opts)
+    camera, noise = VirtualCamera(follow_share=opts.follow_views), training_noise(opts)
     views = make_camera_sequences(motions, rng, VIEWS_PER_ACTION, camera, noise)
     kept = _in_front(views)
     if opts.augment == "none":

@@ -28,6 +28,30 @@ from diverfollow.skeleton import HIP, SPINE
 __all__ = ["VirtualCamera", "make_camera_sequences"]
 
 
+#: Below this horizontal speed (m/s) of the rig's anchor a follow view keeps its last heading.
+FOLLOW_MIN_SPEED_M_S = 0.05
+
+
+def _travel_heading(anchor: FloatArray, rate_hz: float, gain: float, fallback_rad: float) -> FloatArray:
+    """(T, 2) unit horizontal heading of the anchor's travel, held while it is slower than
+    :data:`FOLLOW_MIN_SPEED_M_S` and lagged by ``gain`` per frame (the rig's own lag); before its
+    first such motion, its first heading; one that never moves faces ``fallback_rad``."""
+    velocity = np.diff(anchor[:, :2], axis=0, prepend=anchor[:1, :2]) * rate_hz
+    speed = np.linalg.norm(velocity, axis=1)
+    moving = np.flatnonzero(speed >= FOLLOW_MIN_SPEED_M_S)
+    current = (velocity[moving[0]] / speed[moving[0]] if moving.size
+               else np.array([math.cos(fallback_rad), math.sin(fallback_rad)]))  # fmt: skip
+    out = np.empty((anchor.shape[0], 2))
+    for t in range(anchor.shape[0]):
+        if speed[t] >= FOLLOW_MIN_SPEED_M_S:
+            target = velocity[t] / speed[t]
+            blended = current + gain * (target - current)
+            norm = float(np.linalg.norm(blended))
+            current = blended / norm if norm > 1e-9 else target
+        out[t] = current
+    return out
+
+
 def _look_at(forward_world: FloatArray) -> FloatArray:
     """R_world_cam of an OpenCV camera looking along ``forward_world`` with no roll (x level)."""
     z = forward_world / np.linalg.norm(forward_world)
@@ -60,6 +84,16 @@ class VirtualCamera:
     drifts about that pixel as it outruns or turns away from the lagging rig, like a
     target held by a real follower.
 
+    A share ``follow_share`` of the views are instead taken as the env's follower takes them:
+    from behind the diver's direction of travel. The rig's offset then turns with the anchor's
+    heading h_t (its horizontal velocity's direction, held while it moves slower than
+    :data:`FOLLOW_MIN_SPEED_M_S`, and lagged by the same time constant): the camera sits at
+    a_t + d·(−cos e·h_t, sin e), e ~ U(``follow_elevation_deg``), and turns with it to keep
+    the anchor on (u0, v0). A swimmer seen so has his body along the optical axis, the
+    most foreshortened view there is, and the one the follow task lives in; among the
+    fixed-azimuth views it is rare (the lifter trained on them alone placed a swimming
+    diver 7 % too far in the follow loop, ``docs/benchmarks.md``, 2026-12-24, eighth session).
+
     The default intrinsics are the project's ROV camera, CameraIntrinsics(640, 480, 64).
     """
 
@@ -69,6 +103,8 @@ class VirtualCamera:
     image_margin: float = 0.2
     roll_deg: float = 10.0
     follow_time_constant_s: float = 2.0
+    follow_share: float = 0.0
+    follow_elevation_deg: tuple[float, float] = (-10.0, 30.0)
 
     def __post_init__(self) -> None:
         lo, hi = self.range_m
@@ -79,6 +115,13 @@ class VirtualCamera:
             raise ValueError(f"VirtualCamera.elevation_deg must lie in [-80, 80] degrees, got {self.elevation_deg!r}")
         if not (0.0 <= self.image_margin < 0.5):
             raise ValueError(f"VirtualCamera.image_margin must be in [0, 0.5), got {self.image_margin!r}")
+        if not (0.0 <= self.follow_share <= 1.0):
+            raise ValueError(f"VirtualCamera.follow_share must be in [0, 1], got {self.follow_share!r}")
+        lo, hi = self.follow_elevation_deg
+        if not (-80.0 <= lo <= hi <= 80.0):
+            raise ValueError(
+                f"VirtualCamera.follow_elevation_deg must lie in [-80, 80] degrees, got {self.follow_elevation_deg!r}"
+            )
         if not (self.follow_time_constant_s >= 0.0):
             raise ValueError(
                 f"VirtualCamera.follow_time_constant_s must be >= 0 s, got {self.follow_time_constant_s!r}"
@@ -90,6 +133,10 @@ class VirtualCamera:
         distance = float(rng.uniform(*self.range_m))
         azimuth = float(rng.uniform(0.0, 2.0 * math.pi))
         elevation = math.radians(float(rng.uniform(*self.elevation_deg)))
+        # Drawn only when follow views are asked for: the fixed-azimuth views' draws stay as they were.
+        behind = self.follow_share > 0.0 and bool(rng.uniform() < self.follow_share)
+        if behind:
+            elevation = math.radians(float(rng.uniform(*self.follow_elevation_deg)))
         m = self.image_margin
         u0 = float(rng.uniform(m * K.width, (1.0 - m) * K.width)) - 0.5
         v0 = float(rng.uniform(m * K.height, (1.0 - m) * K.height)) - 0.5
@@ -104,17 +151,23 @@ class VirtualCamera:
         )
         # a_t = a_{t−1} + g·(root_t − a_{t−1}), a_0 = root_0, as a linear filter of root − root_0.
         anchor = root[0] + lfilter([gain], [1.0, gain - 1.0], root - root[0], axis=0)
-        offset = distance * np.array(
-            [math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)]
-        )
-        position = anchor + offset
         # The ray through (u0, v0) must point at the anchor: R = R_lookat · Rz(roll) · Q, Q ray → e_z.
         ray = np.append(normalise_pixels((u0, v0), K), 1.0)
         ray /= np.linalg.norm(ray)
         aim = rot_z(roll) @ _rotation_taking(ray, np.array([0.0, 0.0, 1.0]))
+        if behind:
+            heading = _travel_heading(anchor, sequence.rate_hz, gain, azimuth)
+            offset = distance * np.concatenate(
+                [-math.cos(elevation) * heading, np.full((T, 1), math.sin(elevation))], axis=1
+            )
+            R = np.stack([_look_at(-o) @ aim for o in offset])
+            return R, anchor + offset
+        offset = distance * np.array(
+            [math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)]
+        )
         R0 = _look_at(-offset)  # the offset is constant, so is the rotation
         R = np.broadcast_to(R0 @ aim, (T, 3, 3)).copy()
-        return R, position
+        return R, anchor + offset
 
     def observe(
         self,

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from diverfollow.camera import CameraIntrinsics, project_to_pixels
+from diverfollow.perception.detector_noise import DetectorNoiseModel
 from diverfollow.perception.h36m import (
     H36M_17_JOINT_NAMES,
     H36M_17_TO_16,
@@ -125,6 +126,34 @@ def test_virtual_cameras_put_the_diver_in_view(divers: list[DiverSequence], land
     r = np.concatenate(ranges)
     assert r.min() > 1.5 and r.max() < 13.0 and r.max() - r.min() > 5.0
     assert {s.view for s in views} == {0, 1, 2, 3}
+
+
+def test_follow_views_are_taken_from_behind_the_divers_travel() -> None:
+    """A diver swimming a straight line, seen by follow views: once the rig has caught his heading the camera sits
+    behind him, its line of sight to him along his travel, and he stays in view; the fixed-azimuth views see him
+    from any side, and asking for follow views leaves their draws as they were."""
+    t = np.arange(120) / 10.0
+    joints = np.zeros((120, 16, 3))
+    joints[:] = np.linspace(-0.4, 0.4, 16)[None, :, None] * np.array([0.0, 0.3, 1.0])  # a body 0.8 m tall
+    joints += np.stack([0.8 * t, 0.3 * t, np.zeros_like(t)], axis=1)[:, None, :]  # 0.85 m/s, heading 20.6°
+    diver = DiverSequence(joints, 10.0, "line", "test", 1.8, limb_lengths(joints[0]), ("swim",) * 120)
+    follow = VirtualCamera(follow_share=1.0)
+    rng = np.random.default_rng(3)
+    heading = np.array([0.8, 0.3]) / np.hypot(0.8, 0.3)
+    for _ in range(5):
+        R, position = follow.view(diver, rng)
+        sight = (joints[:, HIP] - position)[60:, :2]
+        assert np.all(sight @ heading / np.linalg.norm(sight, axis=1) > 0.99)
+        view = follow.observe(diver, rng, DetectorNoiseModel())
+        u, v = view.keypoints_2d_true[:, HIP].T
+        assert np.all((u > 0) & (u < K.width) & (v > 0) & (v < K.height)) and np.all(view.joints_3d[..., 2] > 1.0)
+    fixed = [VirtualCamera().view(diver, np.random.default_rng(s)) for s in range(8)]
+    assert len({round(float(R[0, 0, 2]), 3) for R, _ in fixed}) == 8  # eight optical axes
+    a, b = VirtualCamera().view(diver, np.random.default_rng(11)), VirtualCamera(follow_share=0.0).view(
+        diver, np.random.default_rng(11))  # fmt: skip
+    np.testing.assert_array_equal(a[1], b[1])
+    with pytest.raises(ValueError, match="follow_share"):
+        VirtualCamera(follow_share=1.5)
 
 
 # --------------------------------------------------------------------------- windows
