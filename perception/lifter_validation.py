@@ -50,9 +50,9 @@ from numpy.typing import ArrayLike
 from diverfollow.camera import CameraIntrinsics, pixels_from_normalised
 from diverfollow.perception.metrics import range_band
 from diverfollow.perception.pipeline import SCALE_RANGE
-from diverfollow.perception.pose_solver import PoseSolver, scale_correction, solve_diver_pose
+from diverfollow.perception.pose_solver import PoseSolver, scale_correction, solve_diver_pose, with_bone_lengths
 from diverfollow.perception.sequences import CameraSequence
-from diverfollow.skeleton import PARENTS, SPINE, limb_lengths
+from diverfollow.skeleton import SPINE, bone_lengths, limb_lengths
 
 __all__ = [
     "NO_POSE_SCORE",
@@ -269,8 +269,8 @@ def image_size_errors(views: Sequence[CameraSequence], lifted: Sequence[ArrayLik
     """The log ratio of the lifted shape's image-plane extent, with the true bone lengths, to the truth's.
 
     Per frame, the lifted root-relative 3D is rebuilt from its root along its own bone
-    directions with the view's true bone lengths (as
-    :func:`~diverfollow.perception.pose_solver.with_bone_lengths`), and its RMS (x, y) extent
+    directions with the view's true bone lengths
+    (:func:`~diverfollow.perception.pose_solver.with_bone_lengths`), and its RMS (x, y) extent
     about its joints' mean is set against the true pose's; frames with a non-finite output or a
     bone of zero lifted length are left out.
 
@@ -290,17 +290,10 @@ def image_size_errors(views: Sequence[CameraSequence], lifted: Sequence[ArrayLik
         if out.ndim != 3 or out.shape[:2] != (view.frames, view.joints_3d.shape[1]) or out.shape[2] < 3:
             raise ValueError(f"lifted[{i}] must have shape ({view.frames}, 16, 3 or more), got {out.shape}")
         pred, true = out[..., :3], view.joints_3d_root_relative
-        sized = pred.copy()
         usable = np.all(np.isfinite(pred), axis=(1, 2))
-        for child, parent in enumerate(PARENTS):
-            if parent < 0:
-                continue
-            bone = pred[:, child] - pred[:, parent]
-            norm = np.linalg.norm(bone, axis=-1, keepdims=True)
-            usable &= norm[:, 0] > 0.0
-            length = np.linalg.norm(true[:, child] - true[:, parent], axis=-1, keepdims=True)
-            sized[:, child] = sized[:, parent] + bone * (length / np.where(norm > 0.0, norm, 1.0))
-        ratios.append(np.log(_image_size(sized[usable]) / _image_size(true[usable])))
+        usable[usable] = np.all(bone_lengths(pred[usable]) > 0.0, axis=-1)
+        sized = with_bone_lengths(pred[usable], true[usable])
+        ratios.append(np.log(_image_size(sized) / _image_size(true[usable])))
     values = np.concatenate(ratios) if ratios else np.empty(0)
     if not values.size:
         return ImageSizeErrors(math.nan, math.nan, 0)

@@ -16,7 +16,10 @@ import torch.nn.functional as F
 
 from diverfollow.skeleton import PARENTS
 
-__all__ = ["PAPER_BETA", "PAPER_LAMBDA", "bone_length_loss", "image_size", "image_size_loss", "lifter_loss", "mpjpe"]
+__all__ = [
+    "PAPER_BETA", "PAPER_LAMBDA", "bone_length_loss", "image_size", "image_size_loss", "lifter_loss", "mpjpe",
+    "with_true_bone_lengths",
+]
 
 #: Paper's loss weights (Wang et al. 2026): L = λ·MPJPE + (1 − λ)·SmoothL1_β.
 PAPER_LAMBDA = 0.46

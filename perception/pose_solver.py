@@ -215,23 +215,31 @@ def with_bone_lengths(joints_root: ArrayLike, reference_joints: ArrayLike) -> Fl
     reference, the result has the true skeleton's size and proportions (all 15 bones, the
     8 limbs of eqs 4–5 among them) and the estimate's joint angles: what the lifted shape is
     worth once its size is exactly right (the error budget's ``true_scale`` variant). A
-    bone of zero length in ``joints_root`` (no direction) stays at zero length.
+    bone of zero length in ``joints_root`` (no direction) stays at zero length. Both poses
+    may carry leading axes alike, (..., 16, 3): every frame of a sequence at once.
 
     Raises:
-        ValueError: on a wrong shape or non-finite values in either pose.
+        ValueError: on a wrong or unequal shape or non-finite values in either pose.
     """
-    joints = _as_joint_array(joints_root, "joints_root", 3)
-    reference = _as_joint_array(reference_joints, "reference_joints", 3)
+    joints = np.asarray(joints_root, dtype=np.float64)
+    reference = np.asarray(reference_joints, dtype=np.float64)
+    for name, array in (("joints_root", joints), ("reference_joints", reference)):
+        if array.shape[-2:] != (NUM_JOINTS, 3):
+            raise ValueError(f"{name} must have shape (..., {NUM_JOINTS}, 3), got {array.shape}")
+    if joints.shape != reference.shape:
+        raise ValueError(f"joints_root and reference_joints must have one shape, got {joints.shape} and "
+                         f"{reference.shape}")  # fmt: skip
     if not (np.all(np.isfinite(joints)) and np.all(np.isfinite(reference))):
         raise ValueError("joints_root and reference_joints must be finite (no NaN or inf)")
     out = joints.copy()
     for child, parent in enumerate(PARENTS):
         if parent < 0:
             continue
-        bone = joints[child] - joints[parent]
-        norm = float(np.linalg.norm(bone))
-        length = float(np.linalg.norm(reference[child] - reference[parent]))
-        out[child] = out[parent] + (bone * (length / norm) if norm > 0.0 else 0.0)
+        bone = joints[..., child, :] - joints[..., parent, :]
+        norm = np.linalg.norm(bone, axis=-1, keepdims=True)
+        length = np.linalg.norm(reference[..., child, :] - reference[..., parent, :], axis=-1, keepdims=True)
+        out[..., child, :] = out[..., parent, :] + bone * np.divide(length, norm, out=np.zeros_like(norm),
+                                                                    where=norm > 0.0)  # fmt: skip
     return out
 
 
