@@ -204,7 +204,15 @@ def model_card(
         f"; {100 * camera.follow_share:g} % of the views from behind the diver's direction of travel, as the follow "
         f"task sees him (elevation {camera.follow_elevation_deg}°, `--follow-views`)"
         if camera.follow_share > 0.0 else ""
+    ) + (
+        f"; {100 * camera.station_share:g} % from in front of the diver's heading at {camera.station_range_m} m, "
+        f"as station keeping holds him (elevation {camera.station_elevation_deg}°, `--station-views`)"
+        if camera.station_share > 0.0 else ""
     )  # fmt: skip
+    n_station = recipe.get("station_sequences", 0)
+    station_note = (
+        f"; {n_station} of them with StationKeep-v0's behaviours, `--station-motions`" if n_station else ""
+    )
     augment = {
         "none": "none",
         "depth": "depth only: every view copied at Δz ∈ {2, 3, 4, 5} m and merged with the original (5×)",
@@ -375,7 +383,7 @@ Seed {opts.seed}; epoch e's batch order and dropout from `SeedSequence([{opts.se
 
 ## Data recipe
 
-* Training motions: {recipe["diver_sequences"]} swimming divers (`generate_diver_sequences`) and
+* Training motions: {recipe["diver_sequences"]} swimming divers (`generate_diver_sequences`{station_note}) and
   {recipe["terrestrial_sequences"]} terrestrial land motions (`generate_terrestrial_sequences`),
   {opts.frames} frames each at {opts.camera_rate_hz:g} Hz; seed stream SeedSequence([{opts.seed}, 0]).
 * Cameras: {recipe["views_per_action"]} `VirtualCamera` placements per motion ({recipe["views"]} views):

@@ -29,7 +29,7 @@ from diverfollow.world.diver import (
     DiverBody,
     DiverKinematics,
 )
-from diverfollow.world.motion import BEHAVIOURS, DiverMotion, MotionConfig
+from diverfollow.world.motion import ALL_BEHAVIOURS, BEHAVIOURS, DiverMotion, MotionConfig
 
 __all__ = ["TERRESTRIAL_ACTIONS", "generate_diver_sequences", "generate_terrestrial_sequences"]
 
@@ -57,6 +57,7 @@ def generate_diver_sequences(
     body_variation: float = 0.03,
     behaviours: tuple[str, ...] = BEHAVIOURS,
     speed_range_mps: tuple[float, float] = (0.2, 0.5),
+    action_prefix: str = "diver",
 ) -> list[DiverSequence]:
     """World-frame joint sequences of swimming divers from the motion library, at the camera rate.
 
@@ -68,14 +69,23 @@ def generate_diver_sequences(
     dt = 1/camera_rate_hz — the lifter's training rate must equal its camera rate — and
     the 16 keypoints are read from :class:`DiverKinematics` (so limb lengths are exact).
 
+    ``behaviours`` may name any of the library's (:data:`ALL_BEHAVIOURS`): StationKeep-v0's
+    diver is :data:`STATION_BEHAVIOURS`; give such a split its own ``action_prefix`` so that
+    its actions do not share names with another split's.
+
     Returns:
         ``n_sequences`` :class:`DiverSequence` of ``frames`` frames, actions
-        ``"diver00000"``, ``"diver00001"``, ….
+        ``"diver00000"``, ``"diver00001"``, … (``action_prefix`` then the index), with the
+        motion's heading at every frame.
     """
     _check_generation(n_sequences, frames, camera_rate_hz, height_range_m)
+    if not behaviours:
+        raise ValueError(f"behaviours: name at least one of {ALL_BEHAVIOURS}, got ()")
     for name in behaviours:
-        if name not in BEHAVIOURS:
-            raise ValueError(f"behaviours: unknown behaviour {name!r}; choose from {BEHAVIOURS}")
+        if name not in ALL_BEHAVIOURS:
+            raise ValueError(f"behaviours: unknown behaviour {name!r}; choose from {ALL_BEHAVIOURS}")
+    if not action_prefix.isidentifier():
+        raise ValueError(f"action_prefix must be a name of letters, digits and _, got {action_prefix!r}")
     dt = 1.0 / camera_rate_hz
     out: list[DiverSequence] = []
     for index in range(n_sequences):
@@ -96,16 +106,19 @@ def generate_diver_sequences(
         depth = float(seq_rng.uniform(6.0, 18.0))
         qpos = motion.reset(np.array([0.0, 0.0, -depth]), float(seq_rng.uniform(-math.pi, math.pi)))
         joints = np.empty((frames, NUM_JOINTS, 3))
+        heading = np.empty(frames)
         labels: list[str] = []
         for t in range(frames):
             if t:
                 qpos = motion.step(dt)
             kin.set_qpos(qpos)
             joints[t] = kin.joints_world()
+            heading[t] = motion.heading_rad
             labels.append(motion.behaviour)
         out.append(
             DiverSequence(
-                joints, camera_rate_hz, f"diver{index:05d}", "diver", body.height_m, body.limb_lengths(), tuple(labels)
+                joints, camera_rate_hz, f"{action_prefix}{index:05d}", "diver", body.height_m, body.limb_lengths(),
+                tuple(labels), heading,
             )
         )
     return out

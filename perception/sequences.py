@@ -72,6 +72,8 @@ class DiverSequence:
     height_m: the body height (m) of the skeleton.
     limb_lengths_m: (8,) true limb lengths (m) in :data:`diverfollow.skeleton.LIMBS` order.
     behaviours: (T,) name of the behaviour running at each frame.
+    heading_rad: (T,) the diver's heading (rad, about world z; the motion library's, which the
+        station-keeping goal is placed around), or None where the generator has none.
     """
 
     joints_world: FloatArray
@@ -81,6 +83,7 @@ class DiverSequence:
     height_m: float
     limb_lengths_m: FloatArray
     behaviours: tuple[str, ...]
+    heading_rad: FloatArray | None = None
 
     @property
     def frames(self) -> int:

@@ -124,6 +124,7 @@ from diverfollow.perception.motion_data import generate_diver_sequences, generat
 from diverfollow.perception.sequences import CameraSequence
 from diverfollow.perception.virtual_camera import VirtualCamera, make_camera_sequences
 from diverfollow.skeleton import limb_lengths
+from diverfollow.world.motion import STATION_BEHAVIOURS
 
 __all__ = [
     "RESUMABLE_CHANGES",
@@ -160,6 +161,7 @@ RESUMABLE_CHANGES = ("resume", "max_minutes", "threads", "quiet", "device", "epo
 #: The values of options newer than a checkpoint's run: that run had them so (they did not exist).
 OPTIONS_BEFORE_RECORDED = {
     "range_balance": False, "select_by": "mpjpe", "detector_noise": "", "size_weight": 0.0, "follow_views": 0.0,
+    "station_views": 0.0, "station_motions": 0.0,
 }
 #: ``--select-by``: the validation score that picks the best epoch (lower is better).
 SELECTION_SCORES = ("mpjpe", "translation")
@@ -208,6 +210,14 @@ class TrainLifterOptions:
     follow_views: float = option(
         0.0, "share of the training views taken from behind the diver's direction of travel, as the follow task "
         "sees him (VirtualCamera.follow_share); the validation views stay the fixed-azimuth ones",
+    )
+    station_views: float = option(
+        0.0, "share of the training views taken from in front of the diver's heading at 2–5 m, as station "
+        "keeping holds them (VirtualCamera.station_share); with --follow-views at most 1 in all",
+    )
+    station_motions: float = option(
+        0.0, "share of the diver (not terrestrial) training motions drawn from StationKeep-v0's behaviours "
+        "(hover, upright, gesture, drift, turn_in_place, swim_away, swim_back) instead of Follow-v0's",
     )
     frame_stride: int = option(1, "keep every n-th frame of a training sequence as a window target")
     samples_per_epoch: int = option(0, "windows drawn (without replacement) per epoch; 0: all of them")
@@ -267,6 +277,13 @@ class TrainLifterOptions:
             raise ValueError(f"--size-weight must be >= 0, got {self.size_weight!r}")
         if not (0.0 <= self.follow_views <= 1.0):
             raise ValueError(f"--follow-views must be in [0, 1], got {self.follow_views!r}")
+        if not (0.0 <= self.station_views <= 1.0 - self.follow_views):
+            raise ValueError(
+                f"--station-views must be in [0, 1 - --follow-views = {1.0 - self.follow_views:g}], "
+                f"got {self.station_views!r}"
+            )
+        if not (0.0 <= self.station_motions <= 1.0):
+            raise ValueError(f"--station-motions must be in [0, 1], got {self.station_motions!r}")
         if not (0.0 <= self.terrestrial_fraction <= 1.0):
             raise ValueError(f"--terrestrial-fraction must be in [0, 1], got {self.terrestrial_fraction!r}")
         if self.architecture not in ARCHITECTURES:
@@ -427,12 +444,18 @@ def build_training_views(opts: TrainLifterOptions) -> tuple[list[CameraSequence]
     rng = _split_rng(opts.seed, 0)
     n_land = round(opts.terrestrial_fraction * opts.train_sequences)
     n_diver = opts.train_sequences - n_land
+    n_station = round(opts.station_motions * n_diver)
     motions = []
-    if n_diver:
-        motions += generate_diver_sequences(n_diver, opts.frames, rng, opts.camera_rate_hz)
+    if n_diver - n_station:
+        motions += generate_diver_sequences(n_diver - n_station, opts.frames, rng, opts.camera_rate_hz)
     if n_land:
         motions += generate_terrestrial_sequences(n_land, opts.frames, rng, opts.camera_rate_hz)
-    camera, noise = VirtualCamera(follow_share=opts.follow_views), training_noise(opts)
+    if n_station:  # drawn last, so that a run without them draws the same data as before they existed
+        motions += generate_diver_sequences(
+            n_station, opts.frames, rng, opts.camera_rate_hz, behaviours=STATION_BEHAVIOURS, action_prefix="station"
+        )
+    camera = VirtualCamera(follow_share=opts.follow_views, station_share=opts.station_views)
+    noise = training_noise(opts)
     views = make_camera_sequences(motions, rng, VIEWS_PER_ACTION, camera, noise)
     kept = _in_front(views)
     if opts.augment == "none":
@@ -441,6 +464,7 @@ def build_training_views(opts: TrainLifterOptions) -> tuple[list[CameraSequence]
         train = augment_dataset(kept, rng, angle_views_per_action=2 if opts.augment == "depth_angle" else 0)
     recipe = {
         "diver_sequences": n_diver,
+        "station_sequences": n_station,
         "terrestrial_sequences": n_land,
         "views_per_action": VIEWS_PER_ACTION,
         "views": len(views),

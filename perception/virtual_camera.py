@@ -52,6 +52,15 @@ def _travel_heading(anchor: FloatArray, rate_hz: float, gain: float, fallback_ra
     return out
 
 
+def _lagged_heading(heading_rad: FloatArray, gain: float) -> FloatArray:
+    """(T, 2) unit vectors of ``heading_rad`` (T,) lagged by ``gain`` per frame (the rig's lag), from the first."""
+    unit = np.stack([np.cos(heading_rad), np.sin(heading_rad)], axis=1)
+    lagged = unit[0] + lfilter([gain], [1.0, gain - 1.0], unit - unit[0], axis=0)
+    norm = np.linalg.norm(lagged, axis=1, keepdims=True)
+    # A lag through an exact reversal can pass through zero: keep the heading itself there.
+    return np.where(norm > 1e-9, lagged / np.maximum(norm, 1e-9), unit)
+
+
 def _look_at(forward_world: FloatArray) -> FloatArray:
     """R_world_cam of an OpenCV camera looking along ``forward_world`` with no roll (x level)."""
     z = forward_world / np.linalg.norm(forward_world)
@@ -94,6 +103,13 @@ class VirtualCamera:
     fixed-azimuth views it is rare (the lifter trained on them alone placed a swimming
     diver 7 % too far in the follow loop, ``docs/benchmarks.md``, 2026-12-24, eighth session).
 
+    A share ``station_share`` are taken as StationKeep-v0's vehicle holds its station: in front of
+    the diver's heading ψ_t (the motion's own, :attr:`DiverSequence.heading_rad`; the travel
+    heading where a sequence has none), lagged as the rig is, at a range ~ U(``station_range_m``)
+    and an elevation ~ U(``station_elevation_deg``): the camera sits at a_t + d·(cos e·f_t, sin e),
+    f_t the lagged (cos ψ, sin ψ), and faces the diver's front — the chest of an upright diver,
+    the head of a horizontal one — whose heading is what the station goal hangs on.
+
     The default intrinsics are the project's ROV camera, CameraIntrinsics(640, 480, 64).
     """
 
@@ -105,6 +121,9 @@ class VirtualCamera:
     follow_time_constant_s: float = 2.0
     follow_share: float = 0.0
     follow_elevation_deg: tuple[float, float] = (-10.0, 30.0)
+    station_share: float = 0.0
+    station_range_m: tuple[float, float] = (2.0, 5.0)
+    station_elevation_deg: tuple[float, float] = (-15.0, 15.0)
 
     def __post_init__(self) -> None:
         lo, hi = self.range_m
@@ -122,6 +141,22 @@ class VirtualCamera:
             raise ValueError(
                 f"VirtualCamera.follow_elevation_deg must lie in [-80, 80] degrees, got {self.follow_elevation_deg!r}"
             )
+        if not (0.0 <= self.station_share <= 1.0 - self.follow_share):
+            raise ValueError(
+                f"VirtualCamera.station_share must be in [0, 1 - follow_share = {1.0 - self.follow_share:g}], "
+                f"got {self.station_share!r}"
+            )
+        lo, hi = self.station_range_m
+        if not (0.5 <= lo <= hi):
+            raise ValueError(
+                "VirtualCamera.station_range_m must be (min, max) m with 0.5 <= min <= max, "
+                f"got {self.station_range_m!r}"
+            )
+        lo, hi = self.station_elevation_deg
+        if not (-80.0 <= lo <= hi <= 80.0):
+            raise ValueError(
+                f"VirtualCamera.station_elevation_deg must lie in [-80, 80] degrees, got {self.station_elevation_deg!r}"
+            )
         if not (self.follow_time_constant_s >= 0.0):
             raise ValueError(
                 f"VirtualCamera.follow_time_constant_s must be >= 0 s, got {self.follow_time_constant_s!r}"
@@ -133,10 +168,15 @@ class VirtualCamera:
         distance = float(rng.uniform(*self.range_m))
         azimuth = float(rng.uniform(0.0, 2.0 * math.pi))
         elevation = math.radians(float(rng.uniform(*self.elevation_deg)))
-        # Drawn only when follow views are asked for: the fixed-azimuth views' draws stay as they were.
-        behind = self.follow_share > 0.0 and bool(rng.uniform() < self.follow_share)
+        # Drawn only when follow or station views are asked for: the fixed-azimuth views' draws stay as they were.
+        kind = float(rng.uniform()) if self.follow_share > 0.0 or self.station_share > 0.0 else 1.0
+        behind = kind < self.follow_share
+        in_front = not behind and kind < self.follow_share + self.station_share
         if behind:
             elevation = math.radians(float(rng.uniform(*self.follow_elevation_deg)))
+        elif in_front:
+            distance = float(rng.uniform(*self.station_range_m))
+            elevation = math.radians(float(rng.uniform(*self.station_elevation_deg)))
         m = self.image_margin
         u0 = float(rng.uniform(m * K.width, (1.0 - m) * K.width)) - 0.5
         v0 = float(rng.uniform(m * K.height, (1.0 - m) * K.height)) - 0.5
@@ -155,10 +195,15 @@ class VirtualCamera:
         ray = np.append(normalise_pixels((u0, v0), K), 1.0)
         ray /= np.linalg.norm(ray)
         aim = rot_z(roll) @ _rotation_taking(ray, np.array([0.0, 0.0, 1.0]))
-        if behind:
-            heading = _travel_heading(anchor, sequence.rate_hz, gain, azimuth)
+        if behind or in_front:
+            if behind:
+                heading = -_travel_heading(anchor, sequence.rate_hz, gain, azimuth)
+            elif sequence.heading_rad is None:
+                heading = _travel_heading(anchor, sequence.rate_hz, gain, azimuth)
+            else:
+                heading = _lagged_heading(sequence.heading_rad, gain)
             offset = distance * np.concatenate(
-                [-math.cos(elevation) * heading, np.full((T, 1), math.sin(elevation))], axis=1
+                [math.cos(elevation) * heading, np.full((T, 1), math.sin(elevation))], axis=1
             )
             R = np.stack([_look_at(-o) @ aim for o in offset])
             return R, anchor + offset

@@ -4,9 +4,12 @@ with the right joint mapping. The detector-noise model has its own tests (test_d
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
+from scipy.signal import lfilter
 
 from diverfollow.camera import CameraIntrinsics, project_to_pixels
 from diverfollow.perception.detector_noise import DetectorNoiseModel
@@ -24,6 +27,7 @@ from diverfollow.perception.motion_data import generate_diver_sequences, generat
 from diverfollow.perception.sequences import CameraSequence, DiverSequence
 from diverfollow.perception.virtual_camera import VirtualCamera, make_camera_sequences
 from diverfollow.skeleton import HEAD, HIP, JOINT_NAMES, LANKLE, limb_lengths
+from diverfollow.world.motion import STATION_BEHAVIOURS
 
 K = CameraIntrinsics(640, 480, 64.0)
 
@@ -154,6 +158,55 @@ def test_follow_views_are_taken_from_behind_the_divers_travel() -> None:
     np.testing.assert_array_equal(a[1], b[1])
     with pytest.raises(ValueError, match="follow_share"):
         VirtualCamera(follow_share=1.5)
+
+
+def test_station_views_face_the_divers_heading_as_station_keeping_holds_him() -> None:
+    """A diver turning on the spot, seen by station views: the camera sits in front of his heading (the
+    motion's, lagged as the rig is) at 2–5 m and looks at him; with a share of follow views, both kinds are
+    drawn and a view is one or the other."""
+    turns = np.linspace(0.0, 1.5, 200)  # 86° over 20 s
+    joints = np.zeros((200, 16, 3))
+    joints[:] = np.linspace(-0.4, 0.4, 16)[None, :, None] * np.array([0.0, 0.0, 1.0])  # upright, in place
+    diver = DiverSequence(joints, 10.0, "spin", "test", 1.8, limb_lengths(joints[0]), ("turn_in_place",) * 200, turns)
+    station = VirtualCamera(station_share=1.0)
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        R, position = station.view(diver, rng)
+        offset = position - joints[:, HIP]
+        distance = np.linalg.norm(offset, axis=1)
+        assert np.all((distance >= 2.0 - 1e-9) & (distance <= 5.0 + 1e-9)) and np.ptp(distance) < 1e-9
+        lag = 1.0 - math.exp(-1.0 / (10.0 * station.follow_time_constant_s))
+        expected = turns[0] + lfilter([lag], [1.0, lag - 1.0], turns - turns[0])
+        bearing = np.arctan2(offset[:, 1], offset[:, 0])
+        np.testing.assert_allclose(bearing, expected, atol=2e-3)  # in front of the lagged heading
+        elevation = np.degrees(np.arcsin(offset[:, 2] / distance))
+        assert np.all(np.abs(elevation) <= 15.0 + 1e-9)
+        ray = -offset / distance[:, None]  # the diver lies ahead of the camera
+        assert np.all(np.einsum("ti,ti->t", R[:, :, 2], ray) > 0.8)
+    both = VirtualCamera(follow_share=0.5, station_share=0.5)
+    travel = np.stack([0.3 * np.arange(200) / 10.0, np.zeros(200), np.zeros(200)], 1)[:, None]
+    swimmer = DiverSequence(joints + travel, 10.0, "swim", "test", 1.8, limb_lengths(joints[0]), ("swim",) * 200,
+                            np.zeros(200))  # fmt: skip
+    sides = {int(np.sign(both.view(swimmer, np.random.default_rng(s))[1][-1, 0] - swimmer.joints_world[-1, HIP, 0]))
+             for s in range(12)}  # fmt: skip
+    assert sides == {-1, 1}  # behind him (follow) and in front of him (station)
+    with pytest.raises(ValueError, match="station_share"):
+        VirtualCamera(follow_share=0.7, station_share=0.5)
+
+
+def test_station_motions_draw_station_keepings_behaviours_with_their_heading() -> None:
+    """The lifter's station motions are StationKeep-v0's diver (its behaviours, its heading per frame, names of
+    their own), and an unknown behaviour is refused by name."""
+    motions = generate_diver_sequences(4, 120, np.random.default_rng(2), behaviours=STATION_BEHAVIOURS,
+                                       action_prefix="station")  # fmt: skip
+    assert [m.action for m in motions] == [f"station{i:05d}" for i in range(4)]
+    assert set().union(*(m.behaviours for m in motions)) <= set(STATION_BEHAVIOURS)
+    for m in motions:
+        assert m.heading_rad is not None and m.heading_rad.shape == (120,) and np.all(np.isfinite(m.heading_rad))
+    with pytest.raises(ValueError, match="moonwalk"):
+        generate_diver_sequences(1, 10, np.random.default_rng(0), behaviours=("moonwalk",))
+    with pytest.raises(ValueError, match="action_prefix"):
+        generate_diver_sequences(1, 10, np.random.default_rng(0), action_prefix="a b")
 
 
 # --------------------------------------------------------------------------- windows

@@ -205,6 +205,8 @@ def test_saving_refuses_a_payload_the_loader_would_refuse(tmp_path):
         (["--size-weight", "-0.5"], "--size-weight must be >= 0"),
         (["--size-weight", "inf"], "--size-weight must be >= 0"),
         (["--follow-views", "1.5"], "--follow-views must be in"),
+        (["--follow-views", "0.6", "--station-views", "0.5"], r"--station-views must be in \[0, 1 - --follow-views"),
+        (["--station-motions", "-0.1"], "--station-motions must be in"),
         (["--range-balance"], "--range-balance needs --samples-per-epoch >= 1"),
     ],
 )
@@ -521,11 +523,13 @@ def test_videopose3d_baseline_trains_and_loads(tmp_path):
 
 def test_bone_length_and_image_size_terms_are_trained_and_reported(tmp_path):
     assert train_lifter.main([*TINY, "--epochs", "1", "--bone-weight", "0.5", "--size-weight", "0.25",
-                              "--follow-views", "0.5", "--out", str(tmp_path)]) == 0  # fmt: skip
+                              "--follow-views", "0.5", "--station-views", "0.25", "--station-motions", "0.5",
+                              "--out", str(tmp_path)]) == 0  # fmt: skip
     card = (tmp_path / "README.md").read_text()
     assert "γ = 0.5" in card and "limb ratio" in card
     assert "γ_s = 0.25" in card and "image size error (%)" in card
     assert "50 % of the views from behind the diver's direction of travel" in card
+    assert "25 % from in front of the diver's heading" in card and "with StationKeep-v0's behaviours" in card
     payload = read_weights(tmp_path / "videopose5ch_c16_w33_10hz.pt")
     assert 0.0 < payload["training"]["val_limb_ratio"] < 3.0
     # The scale checks a track start would meet, in the card and the file (a share of frames).
