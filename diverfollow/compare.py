@@ -92,7 +92,8 @@ def format_comparison(comparison: dict[str, Any]) -> str:
     lines = []
     for scenario in comparison["scenarios"]:
         lines.append(f"\nscenario {scenario}: {comparison['episodes']} episodes, seeds {comparison['seeds'][0]}–"
-                     f"{comparison['seeds'][-1]} (mean ± std over episodes)")  # fmt: skip
+                     f"{comparison['seeds'][-1]} (each episode's own figure, mean ± std over the episodes; a lone "
+                     "eval pools the steps of every episode, so its RMS differs)")  # fmt: skip
         keys = list(cells[0]["scenarios"][scenario])
         name_width = max(len(k) for k in keys)
         lines.append(f"{'':<{name_width}} | " + " | ".join(f"{h:>{width}}" for h in headers))
