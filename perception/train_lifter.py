@@ -5,8 +5,10 @@ Run as ``python -m diverfollow.perception.train_lifter``. The recipe:
 1. **Data** (all seeded from ``--seed``): a training split of generated sequences — a
    ``--terrestrial-fraction`` of upright land motions (the paper's land-to-water transfer,
    :func:`motion_data.generate_terrestrial_sequences`) and the rest swimming divers
-   (:func:`motion_data.generate_diver_sequences`) — each seen by 4 random following-camera
-   placements with detector noise (:func:`virtual_camera.make_camera_sequences`,
+   (:func:`motion_data.generate_diver_sequences`; a ``--station-motions`` share of them with
+   StationKeep-v0's behaviours) — each seen by 4 random following-camera placements (a
+   ``--follow-views`` share from behind the diver's travel, a ``--station-views`` share from in
+   front of his heading at 2–5 m) with detector noise (:func:`virtual_camera.make_camera_sequences`,
    :class:`detector_noise.DetectorNoiseModel` defaults), then the paper's augmentation recipe
    (:func:`augmentation.augment_dataset`, ``--augment``), cut into receptive-field windows
    (:class:`lifter_windows.LifterWindows`). A validation split of divers only (the target
