@@ -209,7 +209,7 @@ def model_card(
         f"as station keeping holds him (elevation {camera.station_elevation_deg}°, `--station-views`)"
         if camera.station_share > 0.0 else ""
     )  # fmt: skip
-    n_station = recipe.get("station_sequences", 0)
+    n_station = recipe["station_sequences"]
     station_note = (
         f"; {n_station} of them with StationKeep-v0's behaviours, `--station-motions`" if n_station else ""
     )

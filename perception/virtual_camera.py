@@ -52,10 +52,15 @@ def _travel_heading(anchor: FloatArray, rate_hz: float, gain: float, fallback_ra
     return out
 
 
+def _lag(x: FloatArray, gain: float) -> FloatArray:
+    """The first-order lag of the rig along axis 0: y_t = y_{t−1} + gain·(x_t − y_{t−1}), y_0 = x_0."""
+    return x[0] + lfilter([gain], [1.0, gain - 1.0], x - x[0], axis=0)
+
+
 def _lagged_heading(heading_rad: FloatArray, gain: float) -> FloatArray:
     """(T, 2) unit vectors of ``heading_rad`` (T,) lagged by ``gain`` per frame (the rig's lag), from the first."""
     unit = np.stack([np.cos(heading_rad), np.sin(heading_rad)], axis=1)
-    lagged = unit[0] + lfilter([gain], [1.0, gain - 1.0], unit - unit[0], axis=0)
+    lagged = _lag(unit, gain)
     norm = np.linalg.norm(lagged, axis=1, keepdims=True)
     # A lag through an exact reversal can pass through zero: keep the heading itself there.
     return np.where(norm > 1e-9, lagged / np.maximum(norm, 1e-9), unit)
@@ -126,36 +131,24 @@ class VirtualCamera:
     station_elevation_deg: tuple[float, float] = (-15.0, 15.0)
 
     def __post_init__(self) -> None:
-        lo, hi = self.range_m
-        if not (0.5 <= lo <= hi):
-            raise ValueError(f"VirtualCamera.range_m must be (min, max) m with 0.5 <= min <= max, got {self.range_m!r}")
-        lo, hi = self.elevation_deg
-        if not (-80.0 <= lo <= hi <= 80.0):
-            raise ValueError(f"VirtualCamera.elevation_deg must lie in [-80, 80] degrees, got {self.elevation_deg!r}")
+        for name in ("range_m", "station_range_m"):
+            lo, hi = getattr(self, name)
+            if not (0.5 <= lo <= hi):
+                raise ValueError(
+                    f"VirtualCamera.{name} must be (min, max) m with 0.5 <= min <= max, got {getattr(self, name)!r}"
+                )
+        for name in ("elevation_deg", "follow_elevation_deg", "station_elevation_deg"):
+            lo, hi = getattr(self, name)
+            if not (-80.0 <= lo <= hi <= 80.0):
+                raise ValueError(f"VirtualCamera.{name} must lie in [-80, 80] degrees, got {getattr(self, name)!r}")
         if not (0.0 <= self.image_margin < 0.5):
             raise ValueError(f"VirtualCamera.image_margin must be in [0, 0.5), got {self.image_margin!r}")
         if not (0.0 <= self.follow_share <= 1.0):
             raise ValueError(f"VirtualCamera.follow_share must be in [0, 1], got {self.follow_share!r}")
-        lo, hi = self.follow_elevation_deg
-        if not (-80.0 <= lo <= hi <= 80.0):
-            raise ValueError(
-                f"VirtualCamera.follow_elevation_deg must lie in [-80, 80] degrees, got {self.follow_elevation_deg!r}"
-            )
         if not (0.0 <= self.station_share <= 1.0 - self.follow_share):
             raise ValueError(
                 f"VirtualCamera.station_share must be in [0, 1 - follow_share = {1.0 - self.follow_share:g}], "
                 f"got {self.station_share!r}"
-            )
-        lo, hi = self.station_range_m
-        if not (0.5 <= lo <= hi):
-            raise ValueError(
-                "VirtualCamera.station_range_m must be (min, max) m with 0.5 <= min <= max, "
-                f"got {self.station_range_m!r}"
-            )
-        lo, hi = self.station_elevation_deg
-        if not (-80.0 <= lo <= hi <= 80.0):
-            raise ValueError(
-                f"VirtualCamera.station_elevation_deg must lie in [-80, 80] degrees, got {self.station_elevation_deg!r}"
             )
         if not (self.follow_time_constant_s >= 0.0):
             raise ValueError(
@@ -189,29 +182,27 @@ class VirtualCamera:
             if self.follow_time_constant_s == 0.0
             else 1.0 - math.exp(-1.0 / (sequence.rate_hz * self.follow_time_constant_s))
         )
-        # a_t = a_{t−1} + g·(root_t − a_{t−1}), a_0 = root_0, as a linear filter of root − root_0.
-        anchor = root[0] + lfilter([gain], [1.0, gain - 1.0], root - root[0], axis=0)
+        anchor = _lag(root, gain)
         # The ray through (u0, v0) must point at the anchor: R = R_lookat · Rz(roll) · Q, Q ray → e_z.
         ray = np.append(normalise_pixels((u0, v0), K), 1.0)
         ray /= np.linalg.norm(ray)
         aim = rot_z(roll) @ _rotation_taking(ray, np.array([0.0, 0.0, 1.0]))
-        if behind or in_front:
-            if behind:
-                heading = -_travel_heading(anchor, sequence.rate_hz, gain, azimuth)
-            elif sequence.heading_rad is None:
-                heading = _travel_heading(anchor, sequence.rate_hz, gain, azimuth)
-            else:
-                heading = _lagged_heading(sequence.heading_rad, gain)
-            offset = distance * np.concatenate(
-                [math.cos(elevation) * heading, np.full((T, 1), math.sin(elevation))], axis=1
+        if not (behind or in_front):
+            offset = distance * np.array(
+                [math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)]
             )
-            R = np.stack([_look_at(-o) @ aim for o in offset])
-            return R, anchor + offset
-        offset = distance * np.array(
-            [math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)]
-        )
-        R0 = _look_at(-offset)  # the offset is constant, so is the rotation
-        R = np.broadcast_to(R0 @ aim, (T, 3, 3)).copy()
+            R0 = _look_at(-offset)  # the offset is constant, so is the rotation
+            return np.broadcast_to(R0 @ aim, (T, 3, 3)).copy(), anchor + offset
+        # The offset turns with a heading: back along the travel (follow), or along the diver's own (station).
+        if behind:
+            heading = -_travel_heading(anchor, sequence.rate_hz, gain, azimuth)
+        elif sequence.heading_rad is None:
+            heading = _travel_heading(anchor, sequence.rate_hz, gain, azimuth)
+        else:
+            heading = _lagged_heading(sequence.heading_rad, gain)
+        level = np.full((T, 1), math.sin(elevation))
+        offset = distance * np.concatenate([math.cos(elevation) * heading, level], axis=1)
+        R = np.stack([_look_at(-o) @ aim for o in offset])
         return R, anchor + offset
 
     def observe(
