@@ -4,9 +4,12 @@ Runs the scripted follower in ``full``-mode episodes (rendered video through the
 tracker / localiser and the keypoint detector: the errors' temporal correlation needs
 sequences, not stills) on each scenario of ``--scenario``, ``--episodes`` each from
 ``--seed`` (held out: the detector's training and validation data are stills drawn from
-their own seeds). Per camera frame it records the true 2D joints with their in-image and
-occlusion flags (``World.diver_keypoints_2d``), the detector's joints, confidences and
-missing flags, the apparent size, the range and the water; then fits every parameter of
+their own seeds), and the scripted station keeper on StationKeep-v0 on each of
+``--station-scenario`` (none by default): a follower sees the diver from behind, mostly,
+a station keeper from in front at 2–5 m, and the error bank replays each view's own errors.
+Per camera frame it records the true 2D joints with their in-image and occlusion flags
+(``World.diver_keypoints_2d``), the detector's joints, confidences and missing flags, the
+apparent size, the range and the water; then fits every parameter of
 :class:`~diverfollow.perception.detector_noise.DetectorNoiseModel`
 (:func:`~diverfollow.perception.detector_noise_fit.fit_detector_noise`) and writes
 
@@ -42,7 +45,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-import diverfollow  # noqa: F401  (registers the environments)
+from diverfollow import TASK_ENV_IDS  # (importing diverfollow registers the environments)
 from diverfollow.cli import error_exit, option, parse_options
 from diverfollow.config import RANGE_BANDS_M, Scenario, make_scenario, parse_scenario_names, parse_set_args
 from diverfollow.envs.perception_modes import FullPerception
@@ -61,7 +64,7 @@ from diverfollow.perception.detector_noise_fit import (
 from diverfollow.perception.full_pipeline import shipped_weights
 from diverfollow.perception.metrics import range_band
 from diverfollow.perception.pipeline import DEFAULT_LIFTER_WEIGHTS
-from diverfollow.policies.scripted import ScriptedFollower
+from diverfollow.policies import scripted_policy
 from diverfollow.rollout import run_episode
 from diverfollow.skeleton import JOINT_NAMES, NUM_JOINTS
 
@@ -72,7 +75,10 @@ __all__ = ["CalibrateDetectorOptions", "FrameRecorder", "calibrate", "main"]
 class CalibrateDetectorOptions:
     """Options of ``python -m diverfollow.calibrate_detector``."""
 
-    scenario: str = option("close,medium,long,turbid", "scenario presets, comma-separated")
+    scenario: str = option("close,medium,long,turbid", "scenario presets of the follow episodes, comma-separated")
+    station_scenario: str = option("", "scenario presets of station-keeping episodes (StationKeep-v0, the scripted "
+                                       "station keeper: the diver seen from in front, near), comma-separated; "
+                                       "none by default")
     episodes: int = option(3, "full-mode episodes per scenario")
     seed: int = option(100, "seed of each scenario's first episode; episode i uses seed + i")
     out: str = option("perception/weights/detector_noise.json", "the fitted model (.json); its card goes beside (.md)")
@@ -85,7 +91,8 @@ class CalibrateDetectorOptions:
     check_seed: int = option(0, "seed of the fitted model's simulation in the card's check")
     records: str = option("", "also write the per-frame records to this .npz")
     from_records: str = option("", "fit to the records of an earlier run (.npz written by --records) instead of "
-                                   "running episodes; give that run's --scenario, --episodes, --seed and --set")
+                                   "running episodes; give that run's --scenario, --station-scenario, --episodes, "
+                                   "--seed and --set")
     bank: str = option("", "also write the detector's recorded errors, replayed by view by "
                            "perception.detector_noise=replay, to this .npz (its card beside, .md)")
     quiet: bool = option(False, "no progress bar")
@@ -105,6 +112,9 @@ class CalibrateDetectorOptions:
             raise ValueError(f"--bank must name an .npz file, got {self.bank!r}")
         if self.from_records and self.records:
             raise ValueError("--from-records and --records exclude each other (the records are already written)")
+        for flag, names in (("--scenario", self.scenario), ("--station-scenario", self.station_scenario)):
+            if names:  # refused here, before any episode runs
+                parse_scenario_names(names, flag)
         if self.detector_weights and self.detector_onnx:
             raise ValueError(
                 "--detector-weights and --detector-onnx exclude each other (the ONNX model is the detector)"
@@ -113,6 +123,14 @@ class CalibrateDetectorOptions:
     @property
     def scenarios(self) -> list[str]:
         return parse_scenario_names(self.scenario)
+
+    @property
+    def station_scenarios(self) -> list[str]:
+        return parse_scenario_names(self.station_scenario, "--station-scenario") if self.station_scenario else []
+
+    def episode_sets(self) -> list[tuple[str, str]]:
+        """(task, scenario name) of each scenario's episodes, the follow ones first."""
+        return [("follow", name) for name in self.scenarios] + [("station", name) for name in self.station_scenarios]
 
 
 def water_label(scenario: Scenario) -> str:
@@ -197,6 +215,15 @@ _EDGES = (0.0, *ROLL_BIN_EDGES_DEG, 180.0)
 #: How the card names the view bins of the roll factors.
 _VIEW_BINS = "view bins: the diver's roll in the image " + ", ".join(
     f"{low:g}–{high:g}°" for low, high in zip(_EDGES[:-1], _EDGES[1:], strict=True))
+
+
+def _episodes_line(options: CalibrateDetectorOptions) -> str:
+    """What the card says of the recorded episodes."""
+    station = options.station_scenarios
+    return (f"`full` perception, {options.episodes} episodes each from seed {options.seed}: the scripted follower "
+            f"on scenarios {', '.join(options.scenarios)}"
+            + (f", the scripted station keeper (StationKeep-v0) on {', '.join(station)}" if station else "")
+            + f" (scenario overrides: {', '.join(options.set) or 'none'})")  # fmt: skip
 
 
 def _provenance(options: CalibrateDetectorOptions, recorded: str, wall_s: float) -> str:
@@ -290,8 +317,7 @@ default `replay`, gives the joints the replayed detector error bank did not reco
 ## What it was fitted to
 
 * detector: {weights["detector"]}; localiser: {weights["localiser"]}; lifter: {weights["lifter"]}
-* scripted follower, `full` perception, scenarios {", ".join(options.scenarios)}, {options.episodes} episodes each
-  from seed {options.seed} (scenario overrides: {", ".join(options.set) or "none"})
+* {_episodes_line(options)}
 * {counts["frames"]} camera frames, {counts["detected_frames"]} with a detection; {counts["visible_detections"]}
   visible and {counts["occluded_detections"]} occluded joints found; {counts["decidable_pairs"]} frame-and-pair
   cases where a left/right swap is decidable, {counts["swapped_pairs"]} of them swapped;
@@ -346,21 +372,23 @@ frames where the detector ran.
 
 
 #: The options that say how records were made: written with them, checked against ``--from-records``'s.
-_RECORDING_OPTIONS = ("scenario", "episodes", "seed", "set")
-#: Recording facts that records written before them do not hold (not checked against those).
-_RECORDED_LATER = ("detector_flip_test",)
+_RECORDING_OPTIONS = ("scenario", "station-scenario", "episodes", "seed", "set")
+#: Recording facts that records written before them do not hold, and what such records stand for (None:
+#: not known, not checked).
+_RECORDED_LATER: dict[str, Any] = {"detector_flip_test": None, "station_scenarios": []}
 
 
 def _flip_test(options: CalibrateDetectorOptions) -> str:
     """The detector's flip test in the episodes (``perception.detector_flip_test`` of the scenarios and ``--set``)."""
     overrides = parse_set_args(options.set)
     return ",".join(sorted({make_scenario(name, overrides).perception.detector_flip_test
-                            for name in options.scenarios}))  # fmt: skip
+                            for _, name in options.episode_sets()}))  # fmt: skip
 
 
 def _recording(options: CalibrateDetectorOptions) -> dict[str, Any]:
-    return {"scenarios": options.scenarios, "episodes": options.episodes, "seed": options.seed,
-            "set": list(options.set), "detector_flip_test": _flip_test(options)}  # fmt: skip
+    return {"scenarios": options.scenarios, "station_scenarios": options.station_scenarios,
+            "episodes": options.episodes, "seed": options.seed, "set": list(options.set),
+            "detector_flip_test": _flip_test(options)}  # fmt: skip
 
 
 def _save_records(path: Path, frames: DetectorErrorFrames, options: CalibrateDetectorOptions, command: str) -> None:
@@ -401,8 +429,9 @@ def load_records(path: str | Path, options: CalibrateDetectorOptions) -> tuple[D
         return frames, ("a command the records do not store (written before they kept it; this command without "
                         "--from-records runs the same episodes)"), unkept
     recording = json.loads(str(arrays["recording"]))
-    differ = [f"{key}: records {recording.get(key)!r}, options {value!r}" for key, value in _recording(options).items()
-              if recording.get(key) != value and (key in recording or key not in _RECORDED_LATER)]  # fmt: skip
+    kept = {key: recording.get(key, _RECORDED_LATER.get(key)) for key in _recording(options)}
+    differ = [f"{key}: records {kept[key]!r}, options {value!r}" for key, value in _recording(options).items()
+              if kept[key] != value and (key in recording or _RECORDED_LATER.get(key) is not None)]  # fmt: skip
     if differ:
         raise ValueError(f"--from-records {where!r} were recorded with other options ({'; '.join(differ)}): give "
                          f"those of the recording ({', '.join('--' + o for o in _RECORDING_OPTIONS)})")  # fmt: skip
@@ -423,7 +452,7 @@ def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseF
         check_output_file(options.bank, "--bank")
         check_output_file(Path(options.bank).with_suffix(".md"), "--bank")
     overrides = parse_set_args(options.set)
-    scenarios = {name: make_scenario(name, overrides) for name in options.scenarios}
+    scenarios = {(task, name): make_scenario(name, overrides) for task, name in options.episode_sets()}
     paths: dict[str, Path] = {
         "detector": Path(options.detector_onnx or options.detector_weights or shipped_weights("detector")),
         "localiser": Path(options.localiser_weights or shipped_weights("localiser")),
@@ -443,7 +472,8 @@ def calibrate(options: CalibrateDetectorOptions, command: str) -> DetectorNoiseF
     source = {
         "command": command, "detector_weights": paths["detector"].name,
         "localiser_weights": paths["localiser"].name, "lifter_weights": paths["lifter"].name,
-        "scenarios": options.scenarios, "episodes_per_scenario": options.episodes, "seed": options.seed,
+        "scenarios": options.scenarios, "station_scenarios": options.station_scenarios,
+        "episodes_per_scenario": options.episodes, "seed": options.seed,
         "set": list(options.set), "detector_flip_test": flip_test, "counts": fit.counts,
         "proportional": fit.proportional, "wall_time_s": wall,
         **({"records": Path(options.from_records).name, "recorded_by": recorded} if options.from_records else {}),
@@ -544,9 +574,10 @@ def bank_card(
     ])
 
 
-def _record(options: CalibrateDetectorOptions, scenarios: dict[str, Scenario], paths: dict[str, Path]
+def _record(options: CalibrateDetectorOptions, scenarios: dict[tuple[str, str], Scenario], paths: dict[str, Path]
             ) -> DetectorErrorFrames:  # fmt: skip
-    """Run the ``full``-mode episodes and return their frames; ``paths`` gains the lifter's weights."""
+    """Run the ``full``-mode episodes of each (task, scenario name) and return their frames; ``paths`` gains the
+    lifter's weights."""
     perception = FullPerception(
         detector_weights=None if options.detector_onnx else paths["detector"], localiser_weights=paths["localiser"],
         detector_backend="onnx" if options.detector_onnx else "torch", detector_onnx=options.detector_onnx or None,
@@ -554,12 +585,13 @@ def _record(options: CalibrateDetectorOptions, scenarios: dict[str, Scenario], p
     )  # fmt: skip
     paths["lifter"] = perception.lifter_weights
     recorder = FrameRecorder()
-    for name, scenario in scenarios.items():
-        env = gym.make("diverfollow/Follow-v0", perception=perception, scenario=scenario,
+    for (task, name), scenario in scenarios.items():
+        env = gym.make(TASK_ENV_IDS[task], perception=perception, scenario=scenario,
                        max_episode_steps=scenario.max_episode_steps)  # fmt: skip
         try:
-            policy = ScriptedFollower.from_scenario(scenario)
-            for index in tqdm(range(options.episodes), desc=f"calibrate/{name}", disable=options.quiet, unit="ep"):
+            policy = scripted_policy(task, scenario)
+            for index in tqdm(range(options.episodes), desc=f"calibrate/{task}/{name}", disable=options.quiet,
+                              unit="ep"):  # fmt: skip
                 recorder.start_track()
                 run_episode(env, policy, options.seed + index, recorder)
         finally:

@@ -29,7 +29,7 @@ from typing import Any
 import gymnasium as gym
 from tqdm import tqdm
 
-import diverfollow  # noqa: F401  (registers the environments)
+from diverfollow import TASK_ENV_IDS, TASKS  # (importing diverfollow registers the environments)
 from diverfollow.cli import error_exit, option, parse_options
 from diverfollow.config import (
     PRESET_NAMES,
@@ -50,13 +50,11 @@ from diverfollow.io import check_output_dir, check_output_file, write_atomic, wr
 from diverfollow.perception.error_model import fit_error_model
 from diverfollow.perception.metrics import BANDS, format_table
 from diverfollow.perception.pipeline import POINTS_2D, SHAPES_3D
+from diverfollow.policies import scripted_policy
 from diverfollow.policies.trained import SHIPPED_POLICIES
 from diverfollow.rollout import Episode, run_episode
 from diverfollow.scoring import PRIMARY_METRIC, episode_row, summarise
 
-TASKS = ("follow", "station")
-#: The env each task scores.
-TASK_ENV_IDS = {"follow": "diverfollow/Follow-v0", "station": "diverfollow/StationKeep-v0"}
 POLICIES = ("scripted",)
 
 
@@ -142,14 +140,8 @@ def make_perception_mode(options: EvalOptions) -> PerceptionMode:
 
 
 def make_policy(options: EvalOptions, scenario: Any) -> Any:
-    if options.policy == "scripted" and options.task == "station":
-        from diverfollow.policies.station import ScriptedStationKeeper
-
-        return ScriptedStationKeeper.from_scenario(scenario)
     if options.policy == "scripted":
-        from diverfollow.policies.scripted import ScriptedFollower
-
-        return ScriptedFollower.from_scenario(scenario)
+        return scripted_policy(options.task, scenario)
     from diverfollow.policies.trained import load_policy
 
     return load_policy(options.policy, options.task, scenario)

@@ -113,7 +113,8 @@ def check_task_and_policy(spec: Mapping[str, Any], policy: str) -> None:
 
     A sweep checks each of its policies so once, before its cells' retries could repeat the error.
     """
-    from diverfollow.eval import TASKS, make_policy
+    from diverfollow import TASKS
+    from diverfollow.eval import make_policy
 
     cell = dataclasses.replace(Cell.from_spec(spec), policy=policy)
     if cell.task not in TASKS:
@@ -131,7 +132,8 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
     Raises whatever building or running it raises, and ValueError for a non-finite figure
     (a sweep retries and then reports a failed cell; it never stores NaN as a result).
     """
-    from diverfollow.eval import TASK_ENV_IDS, make_perception_mode, make_policy
+    from diverfollow import TASK_ENV_IDS
+    from diverfollow.eval import make_perception_mode, make_policy
     from diverfollow.rollout import run_episode
     from diverfollow.scoring import episode_row
 

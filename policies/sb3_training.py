@@ -34,6 +34,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from diverfollow import TASK_ENV_IDS, TASKS
 from diverfollow.cli import option
 from diverfollow.config import PRESET_NAMES, make_scenario, parse_scenario_names, parse_set_args
 from diverfollow.envs.perception_modes import NoisePerception, PerceptionMode, make_perception
@@ -42,8 +43,6 @@ from diverfollow.policies.hyperparams import ALGORITHMS, Hyperparams, hyperparam
 from diverfollow.policies.trained import GOAL_KEYS, GoalObservation, Normalisation, ResidualAction, write_policy
 
 #: Task → registered env id (a task whose env is not registered is refused with a message).
-TASK_ENV_IDS: dict[str, str] = {"follow": "diverfollow/Follow-v0", "station": "diverfollow/StationKeep-v0"}
-TASKS = tuple(TASK_ENV_IDS)
 TRAIN_PERCEPTION_MODES = ("noise", "synthetic", "oracle")
 #: Options that may change between a run and its ``--resume`` (the rest must match).
 RESUMABLE_CHANGES = ("timesteps", "resume", "quiet", "minutes", "workers", "vec_env", "out")

@@ -45,6 +45,7 @@ from gymnasium import spaces
 
 from diverfollow.config import Scenario
 from diverfollow.io import write_atomic
+from diverfollow.policies import scripted_policy
 
 POLICY_FORMAT = "diverfollow.policy/1"
 METADATA_MEMBER = "diverfollow_policy.json"
@@ -62,15 +63,10 @@ _GOAL_BOUND = 100.0
 
 def base_controller(task: str, scenario: Scenario) -> Any:
     """The scripted controller of ``task`` for ``scenario``: the base a residual policy corrects."""
-    if task == "follow":
-        from diverfollow.policies.scripted import ScriptedFollower
-
-        return ScriptedFollower.from_scenario(scenario)
-    if task == "station":
-        from diverfollow.policies.station import ScriptedStationKeeper
-
-        return ScriptedStationKeeper.from_scenario(scenario)
-    raise ValueError(f"task {task!r} has no scripted base controller for a residual policy")
+    try:
+        return scripted_policy(task, scenario)
+    except ValueError:
+        raise ValueError(f"task {task!r} has no scripted base controller for a residual policy") from None
 
 
 def task_goal(task: str, scenario: Scenario) -> np.ndarray:

@@ -210,26 +210,29 @@ def test_calibrate_command_on_a_tiny_budget(tmp_path: Path, capsys: pytest.Captu
     detector, localiser = _tiny_weights(tmp_path)
     out = tmp_path / "model" / "detector_noise.json"
     records = tmp_path / "records.npz"
-    argv = ["--scenario", "medium", "--episodes", "1", "--set", "episode.duration_s=3", "--out", str(out),
-            "--detector-weights", str(detector), "--localiser-weights", str(localiser), "--records", str(records),
-            "--threads", "1", "--quiet"]  # fmt: skip
+    argv = ["--scenario", "medium", "--station-scenario", "station", "--episodes", "1", "--set",
+            "episode.duration_s=3", "--out", str(out), "--detector-weights", str(detector), "--localiser-weights",
+            str(localiser), "--records", str(records), "--threads", "1", "--quiet"]  # fmt: skip
     assert calibrate_detector.main(argv) == 0
     model = DetectorNoiseModel.load(out)  # an untrained detector: large errors, but a valid model
     source = json.loads(out.read_text())["source"]
-    assert source["detector_weights"] == "detector_tiny.pt" and source["counts"]["frames"] == 31
+    # 31 camera frames of 3 s at 10 Hz, of a follow episode and of a station-keeping one, two tracks
+    assert source["detector_weights"] == "detector_tiny.pt" and source["counts"]["frames"] == 62
+    assert source["scenarios"] == ["medium"] and source["station_scenarios"] == ["station"]
     text = out.with_suffix(".md").read_text()
     assert "detector_tiny.pt" in text and "## Check: measured / simulated" in text and "range medium" in text
+    assert "the scripted follower on scenarios medium, the scripted station keeper (StationKeep-v0) on station" in text
     assert f"{model.ar_coefficient:.4g}" in text
     with np.load(records) as saved:
-        assert saved["true_px"].shape == (31, 16, 2)
+        assert saved["true_px"].shape == (62, 16, 2) and np.array_equal(np.unique(saved["track"]), [0, 1])
     assert "detector-noise model:" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="--out must name a .json file"):
         calibrate_detector.main(["--out", str(tmp_path / "x.txt")])
     # A refit from the records: the same model; the recording's options are checked, a damaged file refused.
     again = tmp_path / "again.json"
-    refit = ["--scenario", "medium", "--episodes", "1", "--set", "episode.duration_s=3", "--out", str(again),
-             "--detector-weights", str(detector), "--localiser-weights", str(localiser), "--from-records", str(records),
-             "--quiet"]  # fmt: skip
+    refit = ["--scenario", "medium", "--episodes", "1", "--set", "episode.duration_s=3", "--station-scenario",
+             "station", "--out", str(again), "--detector-weights", str(detector), "--localiser-weights",
+             str(localiser), "--from-records", str(records), "--quiet"]  # fmt: skip
     bank = tmp_path / "bank" / "detector_error_bank.npz"
     assert calibrate_detector.main([*refit, "--bank", str(bank)]) == 0
     assert json.loads(again.read_text())["model"] == json.loads(out.read_text())["model"]
@@ -247,6 +250,10 @@ def test_calibrate_command_on_a_tiny_budget(tmp_path: Path, capsys: pytest.Captu
         calibrate_detector.main([*refit[:3], "2", *refit[4:]])
     with pytest.raises(SystemExit, match=r"detector_flip_test: records 'off', options 'on'"):
         calibrate_detector.main([*refit, "--set", "perception.detector_flip_test=on"])
+    with pytest.raises(SystemExit, match=r"station_scenarios: records \['station'\], options \[\]"):
+        calibrate_detector.main([*refit[:6], *refit[8:]])
+    with pytest.raises(SystemExit, match="--station-scenario must be presets from .*got 'atlantis'"):
+        calibrate_detector.main([*refit[:7], "atlantis", *refit[8:]])
     damaged = tmp_path / "damaged.npz"
     damaged.write_bytes(records.read_bytes()[:500])
     with pytest.raises(SystemExit, match="--from-records .*damaged.npz.*: not a readable .npz file"):

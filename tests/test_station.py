@@ -174,3 +174,16 @@ def test_eval_task_station_smoke(tmp_path):
         assert key in summary, key
     assert report["episodes"][0]["steps"] == 30
     assert (out / "errors.png").exists()
+
+
+def test_each_task_has_its_scripted_controller_and_its_registered_env() -> None:
+    from diverfollow import TASK_ENV_IDS, TASKS
+    from diverfollow.policies import scripted_policy
+    from diverfollow.policies.scripted import ScriptedFollower
+
+    scenario = make_scenario("station")
+    assert TASKS == ("follow", "station") and all(TASK_ENV_IDS[task] in gym.registry for task in TASKS)
+    assert isinstance(scripted_policy("follow", scenario), ScriptedFollower)
+    assert isinstance(scripted_policy("station", scenario), ScriptedStationKeeper)
+    with pytest.raises(ValueError, match="task must be 'follow' or 'station', got 'hover'"):
+        scripted_policy("hover", scenario)
