@@ -108,6 +108,11 @@ class EvalOptions:
         "default: the scenario's perception.detector_noise: the shipped detector's replayed errors, the model "
         "fitted to them or the keys)",
     )
+    detector_bank: str = option(
+        "",
+        "synthetic: replay this detector error bank (.npz, python -m diverfollow.calibrate_detector --bank) over "
+        "--detector-noise's model (default: the shipped fitted one) for the joints it did not record",
+    )
     error_model: str = option("", "noise: error model JSON (default: the shipped one)")
     fit_error_model: str = option(
         "", "synthetic: fit the noise mode's error model to this run and write it here (.json)"
@@ -119,6 +124,17 @@ class EvalOptions:
         return parse_scenario_names(self.scenario)
 
 
+def _detector_noise(options: EvalOptions) -> Any:
+    """``synthetic``'s detector noise of ``--detector-noise`` and ``--detector-bank`` (None: the scenario's)."""
+    if not options.detector_bank:
+        return options.detector_noise or None
+    from diverfollow.perception.detector_error_bank import DetectorErrorBank, ReplayedDetectorNoise
+    from diverfollow.perception.detector_noise import DetectorNoiseModel, calibrated_detector_noise
+
+    model = DetectorNoiseModel.load(options.detector_noise) if options.detector_noise else calibrated_detector_noise()
+    return ReplayedDetectorNoise(model, DetectorErrorBank.load(options.detector_bank))
+
+
 def make_perception_mode(options: EvalOptions) -> PerceptionMode:
     """The perception module of ``options`` (weights, PnP points and error model applied)."""
     if options.perception == "synthetic":
@@ -126,7 +142,7 @@ def make_perception_mode(options: EvalOptions) -> PerceptionMode:
             weights=options.lifter_weights or None,
             points_2d=options.pnp_2d,
             shape_3d=options.shape_3d,
-            detector_noise=options.detector_noise or None,
+            detector_noise=_detector_noise(options),
         )
     if options.perception == "noise":
         return NoisePerception(options.error_model or None)
@@ -183,7 +199,7 @@ def _check_options(options: EvalOptions) -> tuple[list[str], dict[str, Any]]:
     if options.fit_error_model and not options.fit_error_model.endswith(".json"):
         raise SystemExit(f"error: --fit-error-model must name a .json file, got {options.fit_error_model!r}")
     for name, modes in (("lifter_weights", ("synthetic", "full")), ("error_model", ("noise",)),
-                        ("detector_noise", ("synthetic",)),
+                        ("detector_noise", ("synthetic",)), ("detector_bank", ("synthetic",)),
                         ("detector_weights", ("full",)), ("localiser_weights", ("full",)),
                         ("detector_onnx", ("full",))):  # fmt: skip
         if getattr(options, name) and options.perception not in modes:
@@ -312,6 +328,7 @@ def evaluate(options: EvalOptions, command: str) -> dict[str, Any]:
             source={"command": report["command"], "lifter_weights": perception.weights.name,
                     "detector_noise": options.detector_noise or "the scenario's perception.detector_noise "
                                       f"({scenarios[names[0]].perception.detector_noise})",
+                    **({"detector_bank": options.detector_bank} if options.detector_bank else {}),
                     "scenarios": names, "episodes_per_scenario": options.episodes, "seed": options.seed,
                     "wall_time_s": summary["wall_time_s"]},
         )  # fmt: skip

@@ -242,6 +242,23 @@ def test_calibrate_command_on_a_tiny_budget(tmp_path: Path, capsys: pytest.Captu
     assert "detector_tiny.pt" in replayed.source and "## View cells" in bank.with_suffix(".md").read_text()
     with pytest.raises(SystemExit, match="--bank must name an .npz file"):
         calibrate_detector.main([*refit, "--bank", str(tmp_path / "bank.json")])
+    # The eval replays a recorded bank over a fitted model (synthetic only; an unusable bank named).
+    from diverfollow import eval as evaluate
+
+    run = tmp_path / "run"
+    assert evaluate.main(["--perception", "synthetic", "--detector-bank", str(bank), "--detector-noise", str(again),
+                          "--episodes", "1", "--set", "episode.duration_s=10", "--out", str(run), "--quiet"]) == 0
+    report = json.loads((run / "report.json").read_text())
+    assert report["options"]["detector_bank"] == str(bank) and report["summary"]["perception"]["frames"] > 0
+    assert evaluate.main(["--perception", "synthetic", "--episodes", "1", "--set", "episode.duration_s=10",
+                          "--out", str(tmp_path / "run_shipped"), "--quiet"]) == 0  # fmt: skip
+    shipped = json.loads((tmp_path / "run_shipped" / "report.json").read_text())
+    # the untrained detector's errors, replayed, leave the pose solver fewer frames than the shipped detector's
+    assert report["summary"]["perception"]["coverage"] < shipped["summary"]["perception"]["coverage"]
+    with pytest.raises(SystemExit, match="--detector-bank applies to --perception synthetic only"):
+        evaluate.main(["--perception", "noise", "--detector-bank", str(bank), "--out", str(tmp_path / "r2")])
+    with pytest.raises(SystemExit, match="detector error bank .*records.npz' is unusable"):
+        evaluate.main(["--perception", "synthetic", "--detector-bank", str(records), "--out", str(tmp_path / "r3")])
     assert "frames read from the records `records.npz`" in again.with_suffix(".md").read_text()
     # The detector's flip test (the scenario's perception.detector_flip_test) is recorded, carded and checked.
     assert "flip test off (`perception.detector_flip_test`)" in text and source["detector_flip_test"] == "off"
