@@ -14,7 +14,14 @@ frame (its body frame with roll and pitch taken out, from the observation's roll
   ``distance_m`` from the Spine joint, ``vertical_offset_m`` above it, at ``bearing_deg``
   around the heading; the wanted velocity over ground is the diver's, plus the goal's
   swing as the diver turns, plus a proportional pull of the camera's offset from the goal;
-* heading: a PD loop on the diver's bearing keeps the AUV facing it.
+* heading: a PD loop on the diver's bearing keeps the AUV facing it;
+* a keep-out barrier on that velocity: the camera closes on the estimated diver at most
+  ``keep_out_gain`` · (distance − ``keep_out_m``) faster than he moves, and inside ``keep_out_m``
+  is pushed out at that rate, so a goal on his far side is reached around him, not through him.
+  The goal hangs on the estimated heading, and a heading estimated 180° wrong — the diver's
+  front taken for his back, as the learned detector does now and then at a track's start — puts
+  it behind him (measured: `full` perception in `current`, seed 5, a collision with the diver
+  3.5 s in, orientation error 173°, before the barrier).
 
 When the estimate is stale the last one is propagated with its relative velocity for
 ``coast_s`` seconds, after which the AUV holds still and turns to the last bearing.
@@ -46,6 +53,8 @@ class StationGains:
     velocity_time_constant_s: float = 0.6
     velocity_integral_gain: float = 1.5   # 1/s² (the follower's 0.8 leaves a current's push for longer)
     velocity_integral_limit: float = 0.6  # m/s·s (anti-windup)
+    keep_out_m: float = 1.5          # camera to the diver's Spine; at most 0.6 · distance_m
+    keep_out_gain: float = 1.0       # 1/s: the closing speed allowed per metre outside keep_out_m
 
 
 #: Below this horizontal size of the heading direction (an edge-on diver) the heading is held.
@@ -85,6 +94,11 @@ class ScriptedStationKeeper:
             gains.velocity_integral_limit, auv_params,
         )  # fmt: skip
         self._horizontal_leg = math.sqrt(max(distance_m**2 - vertical_offset_m**2, 0.25))
+        if not (math.isfinite(gains.keep_out_m) and gains.keep_out_m >= 0):
+            raise ValueError(f"gains.keep_out_m must be a number of metres >= 0, got {gains.keep_out_m!r}")
+        if not (math.isfinite(gains.keep_out_gain) and gains.keep_out_gain > 0):
+            raise ValueError(f"gains.keep_out_gain must be a positive rate (1/s), got {gains.keep_out_gain!r}")
+        self._keep_out_m = min(gains.keep_out_m, 0.6 * distance_m)  # the goal itself stays outside it
         self._heading: FloatArray | None = None  # filtered unit heading (level frame)
         self._turn_rate = 0.0  # filtered rate of turn of the diver's heading over ground (rad/s)
 
@@ -131,10 +145,25 @@ class ScriptedStationKeeper:
         diver_velocity = R_level_body @ (relative_velocity + v_auv)
         swing = self._turn_rate * np.array([-radial[1], radial[0], 0.0])  # the goal circles with the heading
         wanted = diver_velocity + swing + g.position_gain * (goal - camera)
+        wanted = self._keep_out(wanted, spine - camera, diver_velocity)
         speed = float(np.linalg.norm(wanted))
         if speed > g.max_speed_mps:
             wanted *= g.max_speed_mps / speed
         return self._loop.command(self._loop.force(R_level_body.T @ wanted, v_auv), yaw)
+
+    def _keep_out(self, wanted: FloatArray, to_diver: FloatArray, diver_velocity: FloatArray) -> FloatArray:
+        """``wanted`` (level frame, m/s) with its closing speed on the diver (relative to his velocity) limited
+        to ``keep_out_gain`` · (distance − keep_out): a barrier that keeps the camera outside the keep-out
+        distance of a diver who holds his course, and pushes it back out from inside."""
+        distance = float(np.linalg.norm(to_diver))
+        if distance < 1e-6:
+            return wanted
+        towards = to_diver / distance
+        closing = float((wanted - diver_velocity) @ towards)
+        allowed = self.gains.keep_out_gain * (distance - self._keep_out_m)
+        if closing <= allowed:
+            return wanted
+        return wanted - (closing - allowed) * towards
 
     def _turn_with_auv(self, yaw_rate: float) -> None:
         """Keep the filtered heading fixed over ground while the AUV's level frame yaws under it."""

@@ -10,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 
 import diverfollow  # noqa: F401
 from diverfollow.config import make_scenario
-from diverfollow.policies.station import ScriptedStationKeeper
+from diverfollow.policies.station import ScriptedStationKeeper, StationGains
 from diverfollow.rollout import run_episode
 from diverfollow.scoring import summarise
 from diverfollow.skeleton import SPINE
@@ -187,3 +187,41 @@ def test_each_task_has_its_scripted_controller_and_its_registered_env() -> None:
     assert isinstance(scripted_policy("station", scenario), ScriptedStationKeeper)
     with pytest.raises(ValueError, match="task must be 'follow' or 'station', got 'hover'"):
         scripted_policy("hover", scenario)
+
+
+class _HeadingFlipped:
+    """The station keeper fed the diver's orientation turned 180° about the vertical: his front taken for his back."""
+
+    def __init__(self, keeper: ScriptedStationKeeper) -> None:
+        self.keeper = keeper
+
+    def reset(self) -> None:
+        self.keeper.reset()
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        flipped = np.array(observation, dtype=np.float32)
+        flipped[3:9] *= np.array([-1.0, -1.0, 1.0, -1.0, -1.0, 1.0], dtype=np.float32)  # R_z(π) @ the two columns
+        return self.keeper(flipped)
+
+
+class _NearestApproach:
+    def __init__(self) -> None:
+        self.metres = math.inf
+
+    def add(self, env, info) -> None:  # a rollout FrameSink
+        self.metres = min(self.metres, float(np.linalg.norm(info["true_diver_position_camera"])))
+
+
+def test_a_heading_taken_180_degrees_wrong_leads_around_the_diver_not_into_him():
+    """The goal hangs on the estimated heading: flipped, it lies behind the diver. The keep-out barrier must
+    keep the camera off him while the keeper goes for it; without it (a closing speed allowed that no vehicle
+    reaches) the AUV hits him."""
+    env = make(episode__duration_s=20.0)
+    scenario = env.unwrapped.scenario
+    nearest = _NearestApproach()
+    episode = run_episode(env, _HeadingFlipped(ScriptedStationKeeper.from_scenario(scenario)), 0, nearest)
+    assert episode.ending == "time_limit" and nearest.metres > 1.0, (episode.ending, nearest.metres)
+    unguarded = ScriptedStationKeeper.from_scenario(scenario, StationGains(keep_out_m=0.0, keep_out_gain=1e9))
+    assert run_episode(env, _HeadingFlipped(unguarded), 0).ending == "collision:diver"
+    with pytest.raises(ValueError, match="gains.keep_out_gain must be a positive rate"):
+        ScriptedStationKeeper.from_scenario(scenario, StationGains(keep_out_gain=0.0))
