@@ -431,7 +431,8 @@ def load_records(path: str | Path, options: CalibrateDetectorOptions) -> tuple[D
     recording = json.loads(str(arrays["recording"]))
     kept = {key: recording.get(key, _RECORDED_LATER.get(key)) for key in _recording(options)}
     differ = [f"{key}: records {kept[key]!r}, options {value!r}" for key, value in _recording(options).items()
-              if kept[key] != value and (key in recording or _RECORDED_LATER.get(key) is not None)]  # fmt: skip
+              if kept[key] != value
+              and (key in recording or key not in _RECORDED_LATER or _RECORDED_LATER[key] is not None)]  # fmt: skip
     if differ:
         raise ValueError(f"--from-records {where!r} were recorded with other options ({'; '.join(differ)}): give "
                          f"those of the recording ({', '.join('--' + o for o in _RECORDING_OPTIONS)})")  # fmt: skip
