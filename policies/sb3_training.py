@@ -42,7 +42,7 @@ from diverfollow.io import check_output_dir, write_atomic, write_json
 from diverfollow.policies.hyperparams import ALGORITHMS, Hyperparams, hyperparams_for, net_arch
 from diverfollow.policies.trained import GOAL_KEYS, GoalObservation, Normalisation, ResidualAction, write_policy
 
-#: Task → registered env id (a task whose env is not registered is refused with a message).
+#: Perception modes a policy trains in.
 TRAIN_PERCEPTION_MODES = ("noise", "synthetic", "oracle")
 #: Options that may change between a run and its ``--resume`` (the rest must match).
 RESUMABLE_CHANGES = ("timesteps", "resume", "quiet", "minutes", "workers", "vec_env", "out")
