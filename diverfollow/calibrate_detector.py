@@ -376,6 +376,8 @@ _RECORDING_OPTIONS = ("scenario", "station-scenario", "episodes", "seed", "set")
 #: Recording facts that records written before them do not hold, and what such records stand for (None:
 #: not known, not checked).
 _RECORDED_LATER: dict[str, Any] = {"detector_flip_test": None, "station_scenarios": []}
+#: What the check reads for an ordinary recording fact that records lack (always a difference).
+_NOT_RECORDED = "(not recorded)"
 
 
 def _flip_test(options: CalibrateDetectorOptions) -> str:
@@ -429,10 +431,10 @@ def load_records(path: str | Path, options: CalibrateDetectorOptions) -> tuple[D
         return frames, ("a command the records do not store (written before they kept it; this command without "
                         "--from-records runs the same episodes)"), unkept
     recording = json.loads(str(arrays["recording"]))
-    kept = {key: recording.get(key, _RECORDED_LATER.get(key)) for key in _recording(options)}
+    kept = {key: recording[key] if key in recording else _RECORDED_LATER.get(key, _NOT_RECORDED)
+            for key in _recording(options)}  # fmt: skip
     differ = [f"{key}: records {kept[key]!r}, options {value!r}" for key, value in _recording(options).items()
-              if kept[key] != value
-              and (key in recording or key not in _RECORDED_LATER or _RECORDED_LATER[key] is not None)]  # fmt: skip
+              if kept[key] is not None and kept[key] != value]  # fmt: skip
     if differ:
         raise ValueError(f"--from-records {where!r} were recorded with other options ({'; '.join(differ)}): give "
                          f"those of the recording ({', '.join('--' + o for o in _RECORDING_OPTIONS)})")  # fmt: skip

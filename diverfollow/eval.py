@@ -128,11 +128,11 @@ def _detector_noise(options: EvalOptions) -> Any:
     """``synthetic``'s detector noise of ``--detector-noise`` and ``--detector-bank`` (None: the scenario's)."""
     if not options.detector_bank:
         return options.detector_noise or None
-    from diverfollow.perception.detector_error_bank import DetectorErrorBank, ReplayedDetectorNoise
-    from diverfollow.perception.detector_noise import DetectorNoiseModel, calibrated_detector_noise
+    from diverfollow.perception.detector_error_bank import bank_replay
+    from diverfollow.perception.detector_noise import DetectorNoiseModel
 
-    model = DetectorNoiseModel.load(options.detector_noise) if options.detector_noise else calibrated_detector_noise()
-    return ReplayedDetectorNoise(model, DetectorErrorBank.load(options.detector_bank))
+    return bank_replay(options.detector_bank,
+                       DetectorNoiseModel.load(options.detector_noise) if options.detector_noise else None)
 
 
 def make_perception_mode(options: EvalOptions) -> PerceptionMode:

@@ -449,14 +449,14 @@ def _posture_distance(postures: NDArray[np.float32], posture: FloatArray) -> Flo
     return np.where(count >= MIN_SHARED_JOINTS, mean, np.inf)
 
 
-def bank_replay(path: str | Path) -> ReplayedDetectorNoise:
-    """The bank at ``path`` replayed over the shipped detector's fitted model
-    (:data:`~diverfollow.perception.detector_noise.CALIBRATED_DETECTOR_NOISE`, for the joints the bank did not record).
+def bank_replay(path: str | Path, model: DetectorNoiseModel | None = None) -> ReplayedDetectorNoise:
+    """The bank at ``path`` replayed over ``model`` (for the joints the bank did not record; default: the shipped
+    detector's fitted model, :data:`~diverfollow.perception.detector_noise.CALIBRATED_DETECTOR_NOISE`).
 
     Raises:
         ValueError: the bank file is unusable (naming it).
     """
-    return ReplayedDetectorNoise(calibrated_detector_noise(), DetectorErrorBank.load(path))
+    return ReplayedDetectorNoise(model or calibrated_detector_noise(), DetectorErrorBank.load(path))
 
 
 @lru_cache(maxsize=1)

@@ -61,14 +61,6 @@ GOAL_KEYS: dict[str, tuple[str, ...]] = {
 _GOAL_BOUND = 100.0
 
 
-def base_controller(task: str, scenario: Scenario) -> Any:
-    """The scripted controller of ``task`` for ``scenario``: the base a residual policy corrects."""
-    try:
-        return scripted_policy(task, scenario)
-    except ValueError:
-        raise ValueError(f"task {task!r} has no scripted base controller for a residual policy") from None
-
-
 def task_goal(task: str, scenario: Scenario) -> np.ndarray:
     """The goal entries of ``task`` for ``scenario`` (float32), as appended to the observation."""
     if task not in GOAL_KEYS:
@@ -104,7 +96,7 @@ class ResidualAction(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
         super().__init__(env)
         if not (np.isfinite(scale) and scale > 0):
             raise ValueError(f"residual scale must be a positive number, got {scale!r}")
-        self.base = base_controller(task, env.unwrapped.scenario)  # type: ignore[attr-defined]
+        self.base = scripted_policy(task, env.unwrapped.scenario)  # type: ignore[attr-defined]
         self.scale = scale
         self._observation: np.ndarray | None = None
 
@@ -302,5 +294,5 @@ def load_policy(name_or_path: str, task: str, scenario: Scenario) -> TrainedPoli
     if residual is not None and not (isinstance(residual, dict) and residual.get("base") == "scripted"
                                      and isinstance(residual.get("scale"), (int, float))):  # fmt: skip
         raise ValueError(f"policy '{path}': residual must be {{'base': 'scripted', 'scale': s}}, got {residual!r}")
-    base = base_controller(task, scenario) if residual else None
+    base = scripted_policy(task, scenario) if residual else None
     return TrainedPolicy(path, record, _build_network(record, path), goal, base)
