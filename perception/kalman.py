@@ -66,7 +66,10 @@ Without an accepted measurement the filter keeps predicting (its covariance grow
 ``age_s`` counts the time since the last accepted one; the estimate is ``valid`` while
 ``age_s ≤ max_coast_s``. The first measurement after the estimate went invalid
 re-initialises the filter instead of being gated against a stale prediction, and so
-does the ``reacquire_after_rejections``-th gated-out measurement in a row.
+does the ``reacquire_after_rejections``-th gated-out measurement in a row when the run
+agrees with itself: the first rejected measurement starts a candidate track, each later
+one must pass that candidate's gate (or starts it afresh), so scattered outliers — a
+pose flipped front to back, then another a metre deeper — never take the track over.
 """
 
 from __future__ import annotations
@@ -175,10 +178,11 @@ class FilterConfig:
 
     reacquire_after_rejections: int = 3
     """Consecutive measurements rejected by the gate after which the filter re-initialises
-    from the latest one: a run of mutually consistent measurements that all disagree with
-    the prediction means the track, not the measurements, is wrong (e.g. acquired on a
-    bad first solution). 3 frames at 10 Hz: one or two outliers in a row are still
-    rejected."""
+    from the latest one, if they agree with each other (each inside the gate of a candidate
+    track started on the first): a run of mutually consistent measurements that all
+    disagree with the prediction means the track, not the measurements, is wrong (e.g.
+    acquired on a bad first solution). 3 frames at 10 Hz: one or two outliers in a row are
+    still rejected, and so is any run of outliers that disagree with one another."""
 
     def __post_init__(self) -> None:
         positive = {
@@ -323,9 +327,10 @@ class DiverPoseFilter:
         self._orientation.H = np.hstack([np.eye(3), np.zeros((3, 3))])
         self._R_nominal = np.eye(3)
         self._initialised = False
-        self._rejections = 0
         self._age_s = math.inf
         self._segment = -1
+        self._candidate: DiverPoseFilter | None = None
+        self._candidate_run = 0
 
     @property
     def initialised(self) -> bool:
@@ -357,12 +362,14 @@ class DiverPoseFilter:
                 accepted = initialised_here = True
             else:
                 accepted = self._correct(m)
-                self._rejections = 0 if accepted else self._rejections + 1
-                if self._rejections >= self.config.reacquire_after_rejections:
+                if not accepted and self._confirmed_by_candidate(m, dt):
                     self._initialise(m)
                     accepted = initialised_here = True
             if accepted:
                 self._age_s = 0.0
+                self._candidate = None
+        elif self._candidate is not None:
+            self._candidate.update(None, dt)
 
         pose = self._pose(accepted)
         if self._history is not None:
@@ -415,7 +422,6 @@ class DiverPoseFilter:
         self._orientation.x = np.zeros((6, 1))
         self._orientation.P = np.diag([cfg.rotation_noise_rad**2] * 3 + [cfg.initial_angular_rate_std**2] * 3)
         self._initialised = True
-        self._rejections = 0
         self._segment += 1
 
     def _predict(self, dt: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -443,6 +449,26 @@ class DiverPoseFilter:
         delta = self._orientation.x[0:3, 0]
         self._R_nominal = _orthonormalise(self._R_nominal @ mat_from_rotvec(delta))
         self._orientation.x[0:3, 0] = 0.0
+
+    def _confirmed_by_candidate(self, m: PoseMeasurement, dt: float) -> bool:
+        """Whether gated-out ``m`` ends a run of ``reacquire_after_rejections`` rejected measurements that agree.
+
+        The run's first measurement starts a candidate track (a filter of the same
+        configuration); each later rejected one must pass the candidate's gate, or it starts
+        the candidate afresh. Outliers that disagree with the track and with each other (a
+        pose flipped front to back, then one a metre deeper) therefore never take it over.
+        """
+        candidate, agrees = self._candidate, False
+        if candidate is not None:
+            segment = candidate._segment  # a candidate that re-initialises on m has not confirmed it
+            agrees = candidate.update(m, dt).accepted and candidate._segment == segment
+        if agrees:
+            self._candidate_run += 1
+        else:
+            self._candidate = DiverPoseFilter(self.config)
+            self._candidate.update(m, dt)
+            self._candidate_run = 1
+        return self._candidate_run >= self.config.reacquire_after_rejections
 
     def _correct(self, m: PoseMeasurement) -> bool:
         R_pos = self._translation_noise(self._position.x[0:3, 0], m)

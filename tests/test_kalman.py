@@ -218,3 +218,20 @@ def test_a_track_acquired_on_a_bad_solution_is_reacquired():
     assert good[-1].translation[2] == pytest.approx(5.0, abs=0.05)
     with pytest.raises(ValueError, match="reacquire_after_rejections"):
         FilterConfig(reacquire_after_rejections=0)
+
+
+def test_outliers_that_disagree_with_each_other_do_not_take_the_track_over():
+    """Gated-out solutions re-initialise the track only when they agree (a flipped pose, then one a metre deeper)."""
+    kf = DiverPoseFilter(FilterConfig(reacquire_after_rejections=3))
+    for _ in range(20):
+        kf.update(PoseMeasurement(np.eye(3), np.array([0.0, 0.0, 3.0])), DT)
+    flipped = mat_from_euler(0.0, math.pi, 0.0)
+    outliers = [np.array([0.0, 0.0, 3.1]), np.array([0.0, 0.0, 4.6]), np.array([1.2, 0.0, 3.2])]
+    steps = [kf.update(PoseMeasurement(flipped, t), DT) for t in outliers]
+    assert not any(s.accepted for s in steps)
+    assert steps[-1].translation[2] == pytest.approx(3.0, abs=0.05)
+    assert rotation_angle(steps[-1].rotation, np.eye(3)) < 1e-6
+    # the same flipped pose three times in a row is a track the filter lost: it takes it
+    again = [kf.update(PoseMeasurement(flipped, np.array([0.0, 0.0, 4.6])), DT) for _ in range(3)]
+    assert [s.accepted for s in again] == [False, False, True]
+    assert again[-1].translation[2] == pytest.approx(4.6, abs=1e-9)
