@@ -226,6 +226,10 @@ class PerceptionConfig:
     )
     filter_max_coast_s: float = _field(2.0, "Kalman filter: prediction without measurements before invalid (s)",
                                        (0.1, 30.0))  # fmt: skip
+    filter_coast_decay_s: float = _field(
+        0.5, "Kalman filter: time constant of the velocity's and angular rate's decay while coasting (s; 0: none)",
+        (0.0, 30.0),
+    )
     filter_depth_noise_per_m: float = _field(
         0.06, "Kalman filter: depth (z) measurement noise std per metre of depth (m/m)", (0.005, 0.5)
     )

@@ -203,6 +203,7 @@ def _episode_pipeline(
     defaults = FilterConfig()
     config = filter_config or FilterConfig(
         position_accel_psd=keys.filter_accel_psd, max_coast_s=keys.filter_max_coast_s,
+        coast_decay_s=keys.filter_coast_decay_s,
         translation_noise_per_m=(*defaults.translation_noise_per_m[:2], keys.filter_depth_noise_per_m),
         gate_probability=keys.filter_gate_probability,
     )  # fmt: skip

@@ -62,7 +62,8 @@ counted as missed.
 
 Coasting, validity and re-acquisition
 -------------------------------------
-Without an accepted measurement the filter keeps predicting (its covariance grows) and
+Without an accepted measurement the filter keeps predicting (its covariance grows), its
+velocity and angular rate decaying with the time constant ``coast_decay_s``, and
 ``age_s`` counts the time since the last accepted one; the estimate is ``valid`` while
 ``age_s ≤ max_coast_s``. The first measurement after the estimate went invalid
 re-initialises the filter instead of being gated against a stale prediction, and so
@@ -176,6 +177,16 @@ class FilterConfig:
     max_coast_s: float = 2.0
     """Seconds without an accepted measurement after which the estimate is invalid, s."""
 
+    coast_decay_s: float = 0.5
+    """Time constant (s) with which the velocity and the angular rate decay while the filter
+    coasts (after a step without an accepted measurement); 0: they hold (constant rates).
+    A rate estimated from the first frames of a track can be wild (a 0.8 m step in 0.1 s
+    after a re-initialisation gave 2 m/s towards the camera, and the prediction carried the
+    diver 2 m in 1 s, out of reach of every later measurement's gate); decaying, a coast
+    moves the estimate at most rate · τ. Held-out closed loop (docs/benchmarks.md,
+    2026-12-25, eleventh session): no change in follow or station keeping on average, and
+    the station episode that the constant-rate coast lost was kept."""
+
     reacquire_after_rejections: int = 3
     """Consecutive measurements rejected by the gate after which the filter re-initialises
     from the latest one, if they agree with each other (each inside the gate of a candidate
@@ -198,6 +209,9 @@ class FilterConfig:
         for name, value in positive.items():
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"FilterConfig.{name} must be a finite number > 0, got {value!r}")
+        decay = self.coast_decay_s
+        if not (isinstance(decay, (int, float)) and math.isfinite(decay) and decay >= 0):
+            raise ValueError(f"FilterConfig.coast_decay_s must be a finite number >= 0 (0: no decay), got {decay!r}")
         c = tuple(self.translation_noise_per_m)
         if len(c) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in c):
             raise ValueError(
@@ -297,9 +311,11 @@ class _History:
     records: list[_StepRecord] = field(default_factory=list)
 
 
-def _cv_transition(dt: float) -> FloatArray:
+def _cv_transition(reach: float, decay: float = 1.0) -> FloatArray:
+    """Transition of (position, rate): position += reach · rate, rate *= decay (constant rate: reach = dt, decay 1)."""
     F = np.eye(6)
-    F[0:3, 3:6] = dt * np.eye(3)
+    F[0:3, 3:6] = reach * np.eye(3)
+    F[3:6, 3:6] = decay * np.eye(3)
     return F
 
 
@@ -426,7 +442,13 @@ class DiverPoseFilter:
 
     def _predict(self, dt: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         cfg = self.config
-        F_pos = _cv_transition(dt)
+        # Coasting (no measurement accepted at the last step): the rates decay, e^(−dt/τ), and the pose moves by
+        # their integral τ·(1 − e^(−dt/τ)) instead of dt (FilterConfig.coast_decay_s).
+        decay, reach = 1.0, dt
+        if self._age_s > 0.0 and cfg.coast_decay_s > 0.0:
+            decay = math.exp(-dt / cfg.coast_decay_s)
+            reach = cfg.coast_decay_s * (1.0 - decay)
+        F_pos = _cv_transition(reach, decay)
         Q_pos = Q_continuous_white_noise(
             2, dt=dt, spectral_density=cfg.position_accel_psd, block_size=3, order_by_dim=False
         )
@@ -436,8 +458,8 @@ class DiverPoseFilter:
         # a first-order approximation that is exact as ω·dt → 0). Acting on the state mean
         # (δθ = 0, ω) it yields δθ' = ω·dt, which is then folded into the nominal rotation.
         omega = self._orientation.x[3:, 0]
-        F_rot = _cv_transition(dt)
-        F_rot[0:3, 0:3] = mat_from_rotvec(omega * dt).T
+        F_rot = _cv_transition(reach, decay)
+        F_rot[0:3, 0:3] = mat_from_rotvec(omega * reach).T
         Q_rot = Q_continuous_white_noise(
             2, dt=dt, spectral_density=cfg.angular_accel_psd, block_size=3, order_by_dim=False
         )

@@ -90,7 +90,7 @@ def test_outlier_is_gated_and_counts_as_missed():
 def test_missed_frames_grow_covariance_and_follow_constant_velocity():
     rng = np.random.default_rng(3)
     truth, meas, v = noisy_constant_velocity(rng, n=100, sigma=(0.01, 0.01, 0.02))
-    cfg = FilterConfig(max_coast_s=1.0)
+    cfg = FilterConfig(max_coast_s=1.0, coast_decay_s=0.0)  # constant rates while coasting
     kf = DiverPoseFilter(cfg)
     for m in meas[:80]:
         last = kf.update(m, DT)
@@ -235,3 +235,23 @@ def test_outliers_that_disagree_with_each_other_do_not_take_the_track_over():
     again = [kf.update(PoseMeasurement(flipped, np.array([0.0, 0.0, 4.6])), DT) for _ in range(3)]
     assert [s.accepted for s in again] == [False, False, True]
     assert again[-1].translation[2] == pytest.approx(4.6, abs=1e-9)
+
+
+def test_coasting_rates_decay_with_their_time_constant():
+    """While coasting, the velocity decays e^(−t/τ) and the estimate moves by its integral: at most v·(dt + τ)."""
+    rng = np.random.default_rng(3)
+    _, meas, _ = noisy_constant_velocity(rng, n=100, sigma=(0.01, 0.01, 0.02))
+    tau = 0.5
+    kf = DiverPoseFilter(FilterConfig(coast_decay_s=tau))
+    for m in meas[:80]:
+        last = kf.update(m, DT)
+    for k in range(1, 21):
+        out = kf.update(None, DT)
+        decayed = math.exp(-(k - 1) * DT / tau)  # the first step after a measurement still moves at the full rate
+        np.testing.assert_allclose(out.velocity, decayed * last.velocity, atol=1e-9)
+        np.testing.assert_allclose(out.translation, last.translation + (DT + tau * (1 - decayed)) * last.velocity,
+                                   atol=1e-9)  # fmt: skip
+    assert np.linalg.norm(out.translation - last.translation) < (DT + tau) * np.linalg.norm(last.velocity)
+    assert kf.update(meas[99], DT).accepted  # 2 s later the track is picked up again
+    with pytest.raises(ValueError, match="coast_decay_s"):
+        FilterConfig(coast_decay_s=-1.0)
