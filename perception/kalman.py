@@ -67,9 +67,9 @@ velocity and angular rate decaying with the time constant ``coast_decay_s``, and
 ``age_s`` counts the time since the last accepted one; the estimate is ``valid`` while
 ``age_s ≤ max_coast_s``. The first measurement after the estimate went invalid
 re-initialises the filter instead of being gated against a stale prediction, and so
-does the ``reacquire_after_rejections``-th gated-out measurement in a row when the run
-agrees with itself: the first rejected measurement starts a candidate track, each later
-one must pass that candidate's gate (or starts it afresh), so scattered outliers — a
+does the ``reacquire_after_rejections``-th gated-out measurement in a row when the run's
+positions agree: the first rejected measurement starts a candidate track, each later one
+must pass that candidate's position gate (or starts it afresh), so scattered outliers — a
 pose flipped front to back, then another a metre deeper — never take the track over.
 """
 
@@ -189,8 +189,8 @@ class FilterConfig:
 
     reacquire_after_rejections: int = 3
     """Consecutive measurements rejected by the gate after which the filter re-initialises
-    from the latest one, if they agree with each other (each inside the gate of a candidate
-    track started on the first): a run of mutually consistent measurements that all
+    from the latest one, if their positions agree with each other (each inside the position
+    gate of a candidate track started on the first): a run of mutually consistent measurements that all
     disagree with the prediction means the track, not the measurements, is wrong (e.g.
     acquired on a bad first solution). 3 frames at 10 Hz: one or two outliers in a row are
     still rejected, and so is any run of outliers that disagree with one another."""
@@ -332,6 +332,7 @@ class DiverPoseFilter:
             # ValueError, not TypeError: one error type for every bad argument.
             raise ValueError(f"config must be a FilterConfig, got {type(self.config).__name__}")
         self._gate = self.config.gate_threshold
+        self._position_gate_only = False  # a re-acquisition candidate's gate (see _confirmed_by_candidate)
         self._history: _History | None = None
         self.reset()
 
@@ -476,9 +477,13 @@ class DiverPoseFilter:
         """Whether gated-out ``m`` ends a run of ``reacquire_after_rejections`` rejected measurements that agree.
 
         The run's first measurement starts a candidate track (a filter of the same
-        configuration); each later rejected one must pass the candidate's gate, or it starts
-        the candidate afresh. Outliers that disagree with the track and with each other (a
-        pose flipped front to back, then one a metre deeper) therefore never take it over.
+        configuration); each later rejected one must pass the candidate's position gate, or it
+        starts the candidate afresh. Outliers that disagree with the track and with each other
+        (a pose flipped front to back, then one a metre deeper) therefore never take it over.
+        The orientation is not asked to agree: near the diver the solutions' positions can be
+        right while their orientations scatter (flipped, 50–130° off), and a track coasting at
+        the wrong range must still give way to them (station keeping in `full`, `current`
+        seed 3: the estimate held 2.9 m while the diver came from 2 m to 0.5 m).
         """
         candidate, agrees = self._candidate, False
         if candidate is not None:
@@ -488,6 +493,7 @@ class DiverPoseFilter:
             self._candidate_run += 1
         else:
             self._candidate = DiverPoseFilter(self.config)
+            self._candidate._position_gate_only = True
             self._candidate.update(m, dt)
             self._candidate_run = 1
         return self._candidate_run >= self.config.reacquire_after_rejections
@@ -501,7 +507,7 @@ class DiverPoseFilter:
         S_rot = self._orientation.P[0:3, 0:3] + R_rot
         d2_pos = float(y_pos @ np.linalg.solve(S_pos, y_pos))
         d2_rot = float(y_rot @ np.linalg.solve(S_rot, y_rot))
-        if d2_pos > self._gate or d2_rot > self._gate:
+        if d2_pos > self._gate or (d2_rot > self._gate and not self._position_gate_only):
             return False
         self._position.update(m.translation.reshape(3, 1), R=R_pos)
         self._orientation.update(y_rot.reshape(3, 1), R=R_rot)  # δθ is 0 before, so the innovation is y_rot

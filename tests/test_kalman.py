@@ -255,3 +255,14 @@ def test_coasting_rates_decay_with_their_time_constant():
     assert kf.update(meas[99], DT).accepted  # 2 s later the track is picked up again
     with pytest.raises(ValueError, match="coast_decay_s"):
         FilterConfig(coast_decay_s=-1.0)
+
+
+def test_a_run_whose_positions_agree_takes_over_though_its_orientations_scatter():
+    """Near the diver, right positions can come with scattered orientations: the track must still give way to them."""
+    kf = DiverPoseFilter(FilterConfig(reacquire_after_rejections=3))
+    for _ in range(20):
+        kf.update(PoseMeasurement(np.eye(3), np.array([0.0, 0.0, 2.9])), DT)
+    turns = [mat_from_euler(0.0, math.pi, 0.0), mat_from_euler(0.0, 2.3, 0.0), mat_from_euler(0.9, 0.0, 0.0)]
+    steps = [kf.update(PoseMeasurement(R, np.array([0.0, 0.0, 2.0])), DT) for R in turns]
+    assert [s.accepted for s in steps] == [False, False, True]
+    assert steps[-1].translation[2] == pytest.approx(2.0, abs=1e-9)
