@@ -183,16 +183,16 @@ class FilterConfig:
     A rate estimated from the first frames of a track can be wild (a 0.8 m step in 0.1 s
     after a re-initialisation gave 2 m/s towards the camera, and the prediction carried the
     diver 2 m in 1 s, out of reach of every later measurement's gate); decaying, a coast
-    moves the estimate at most rate · τ. Held-out closed loop (docs/benchmarks.md,
+    moves the estimate at most rate · (dt + τ). Held-out closed loop (docs/benchmarks.md,
     2026-12-25, eleventh session): no change in follow or station keeping on average, and
     the station episode that the constant-rate coast lost was kept."""
 
     reacquire_after_rejections: int = 3
     """Consecutive measurements rejected by the gate after which the filter re-initialises
     from the latest one, if their positions agree with each other (each inside the position
-    gate of a candidate track started on the first): a run of mutually consistent measurements that all
-    disagree with the prediction means the track, not the measurements, is wrong (e.g.
-    acquired on a bad first solution). 3 frames at 10 Hz: one or two outliers in a row are
+    gate of a candidate track started on the first): a run of mutually consistent
+    measurements that all disagree with the prediction means the track, not the
+    measurements, is wrong (e.g. acquired on a bad first solution). 3 frames at 10 Hz: one or two outliers in a row are
     still rejected, and so is any run of outliers that disagree with one another."""
 
     def __post_init__(self) -> None:
@@ -332,7 +332,7 @@ class DiverPoseFilter:
             # ValueError, not TypeError: one error type for every bad argument.
             raise ValueError(f"config must be a FilterConfig, got {type(self.config).__name__}")
         self._gate = self.config.gate_threshold
-        self._position_gate_only = False  # a re-acquisition candidate's gate (see _confirmed_by_candidate)
+        self._is_candidate = False  # a re-acquisition candidate: position gate only, no candidate of its own
         self._history: _History | None = None
         self.reset()
 
@@ -379,7 +379,7 @@ class DiverPoseFilter:
                 accepted = initialised_here = True
             else:
                 accepted = self._correct(m)
-                if not accepted and self._confirmed_by_candidate(m, dt):
+                if not accepted and not self._is_candidate and self._confirmed_by_candidate(m, dt):
                     self._initialise(m)
                     accepted = initialised_here = True
             if accepted:
@@ -493,7 +493,7 @@ class DiverPoseFilter:
             self._candidate_run += 1
         else:
             self._candidate = DiverPoseFilter(self.config)
-            self._candidate._position_gate_only = True
+            self._candidate._is_candidate = True
             self._candidate.update(m, dt)
             self._candidate_run = 1
         return self._candidate_run >= self.config.reacquire_after_rejections
@@ -507,7 +507,7 @@ class DiverPoseFilter:
         S_rot = self._orientation.P[0:3, 0:3] + R_rot
         d2_pos = float(y_pos @ np.linalg.solve(S_pos, y_pos))
         d2_rot = float(y_rot @ np.linalg.solve(S_rot, y_rot))
-        if d2_pos > self._gate or (d2_rot > self._gate and not self._position_gate_only):
+        if d2_pos > self._gate or (d2_rot > self._gate and not self._is_candidate):
             return False
         self._position.update(m.translation.reshape(3, 1), R=R_pos)
         self._orientation.update(y_rot.reshape(3, 1), R=R_rot)  # δθ is 0 before, so the innovation is y_rot
