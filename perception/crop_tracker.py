@@ -43,7 +43,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from diverfollow.geometry import FloatArray
 from diverfollow.perception.heatmap_decoding import DEFAULT_MIN_CONFIDENCE
@@ -66,6 +66,7 @@ class BoxSource(enum.Enum):
 
     TRACK = "track"
     LOCALISER = "localiser"
+    PREDICTION = "prediction"
     NONE = "none"
 
 
@@ -182,10 +183,12 @@ class CropTracker:
         high = np.array([width - 0.5, height - 0.5]) - size / 2
         return _box(np.clip(centre, low, high), size)
 
-    def box_for(self, frame_rgb: NDArray[np.uint8]) -> FloatArray | None:
+    def box_for(self, frame_rgb: NDArray[np.uint8], predicted_box: ArrayLike | None = None) -> FloatArray | None:
         """The box (x0, y0, x1, y1, frame px, inside the image) to crop in this frame, or None (no diver seen).
 
-        From the track when there is one; otherwise from the localiser (acquisition).
+        From the track when there is one; otherwise from the localiser (acquisition); when the
+        localiser finds no diver, ``predicted_box`` (where the caller's pose estimate puts him,
+        frame px) if given and inside the image.
         """
         frame = np.asarray(frame_rgb)
         if frame.ndim != 3:
@@ -202,6 +205,9 @@ class CropTracker:
             located = self.localiser.locate(frame)
             box = None if located is None else self._fit(np.asarray(located.box_px, dtype=np.float64))
             self.source = BoxSource.NONE if box is None else BoxSource.LOCALISER
+            if box is None and predicted_box is not None:
+                box = self._fit(np.asarray(predicted_box, dtype=np.float64))
+                self.source = BoxSource.NONE if box is None else BoxSource.PREDICTION
         self._last_box = box
         return box
 

@@ -29,7 +29,9 @@ the localiser when too few joints were confident, or after
 the pipeline starts a new track with the next one, so that the lifter does not mix the
 diver before and after the gap; so does a box from the localiser that does not overlap the
 previous frame's crop (the track had followed something else, or the view swung: the
-lifter's window and the filter hold what was seen there, not this diver).
+lifter's window and the filter hold what was seen there, not this diver). When there is no
+track and the localiser finds no diver, the box is where the still-valid estimate puts the
+last accepted pose's joints (``prediction``): the localiser misses some close side views.
 
 Everything here is deterministic: the networks run in eval mode, and the same frames give
 the same estimates. ``stage_ms`` times each stage of the frame (ms) for reports and
@@ -49,11 +51,11 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from diverfollow.camera import CameraIntrinsics
+from diverfollow.camera import CameraIntrinsics, project_to_pixels
 from diverfollow.geometry import FloatArray
 from diverfollow.perception.crop_orientation import CropOrientation, CropOrientationConfig
 from diverfollow.perception.crop_tracker import BoxSource, CropTracker, CropTrackerConfig, FrameLocaliser
-from diverfollow.perception.kalman import FilterConfig
+from diverfollow.perception.kalman import FilterConfig, FilteredPose
 from diverfollow.perception.keypoint_detector import (
     HeatmapKeypointDetector,
     KeypointDetection,
@@ -196,6 +198,10 @@ class FullPipeline:
         self.tracker = CropTracker(self._localiser, tracker_config)
         self.orientation = CropOrientation(orientation_config)
         self._last_box: FloatArray | None = None  # the previous frame's crop
+        # The pose estimate after the last frame and the body-frame joints of the last accepted pose: where the
+        # diver should be when neither the track nor the localiser has a box.
+        self._estimate: FilteredPose | None = None
+        self._joints_body: FloatArray | None = None
 
     @property
     def localiser(self) -> FrameLocaliser:
@@ -265,10 +271,45 @@ class FullPipeline:
         filter, crop orientation settings, the detector's bone bias: :meth:`PerceptionPipeline.reset`)."""
         self.tracker.reset()
         self._last_box = None
+        self._estimate = self._joints_body = None
         if orientation_config is not None:
             self.orientation.config = orientation_config
         self.orientation.reset()
         self.pipeline.reset(limb_lengths_m, filter_config, bone_lengths_m, bone_bias_limbs)
+
+    def _remember(self, step: PipelineStep, camera_pose: tuple[FloatArray, FloatArray] | None) -> None:
+        """Keep the estimate (in this frame's camera frame) and, when a pose was accepted, its body-frame joints."""
+        self._estimate = step.filtered if step.filtered.valid else None
+        if self._estimate is not None and camera_pose is not None:
+            R, p = (np.asarray(a, dtype=np.float64) for a in camera_pose)
+            f = self._estimate
+            self._estimate = f._replace(rotation=R.T @ f.rotation, translation=R.T @ (f.translation - p),
+                                        velocity=R.T @ f.velocity)  # fmt: skip
+        if step.filtered.accepted and step.solution is not None and step.solution.pnp.valid:
+            self._joints_body = np.array(step.solution.joints_body, dtype=np.float64)
+
+    def _predicted_box(self, dt: float, camera_pose: tuple[FloatArray, FloatArray] | None) -> FloatArray | None:
+        """The box (frame px) of the diver's joints where the valid estimate puts him after ``dt``, or None.
+
+        The localiser misses a diver seen side-on at close range with his legs cut off by the
+        image edge (`full` Table 2, `close` seed 0: 5 s without a box at 2.2–2.7 m, the episode
+        lost); the estimate, still valid for ``max_coast_s``, knows where he is. The last
+        accepted pose's joints are placed at the estimate moved on by its velocity (ignoring the
+        camera's own motion since the last frame) and projected; their box is grown by the
+        tracker's margin.
+        """
+        if self._estimate is None or self._joints_body is None:
+            return None
+        f = self._estimate
+        joints = self._joints_body @ f.rotation.T + f.translation + f.velocity * float(dt)
+        if np.any(joints[:, 2] <= 0.1):
+            return None
+        points = project_to_pixels(joints, self.intrinsics)
+        if not np.all(np.isfinite(points)):
+            return None
+        low, high = points.min(axis=0), points.max(axis=0)
+        grow = self.tracker.config.margin * float(np.max(high - low))
+        return np.concatenate([low - grow, high + grow])
 
     def _moved_elsewhere(self, box: FloatArray) -> bool:
         """Whether a localiser's ``box`` shares no pixel with the previous frame's crop (none: not elsewhere)."""
@@ -301,7 +342,8 @@ class FullPipeline:
         self._localiser.elapsed_ms = 0.0
         started = time.perf_counter()
         featureless = int(frame.max()) - int(frame.min()) <= FEATURELESS_RANGE
-        box = None if featureless else self.tracker.box_for(frame)
+        predicted = None if featureless or self.tracker.has_track else self._predicted_box(dt, camera_pose)
+        box = None if featureless else self.tracker.box_for(frame, predicted)
         boxed = time.perf_counter()
         source = BoxSource.NONE.value if featureless else self.tracker.source.value
         if box is not None and source == BoxSource.LOCALISER.value and self._moved_elsewhere(box):
@@ -326,6 +368,7 @@ class FullPipeline:
             np.nan_to_num(np.asarray(detection.confidence, dtype=np.float64)), 0.0, 1.0)  # a plug-in's scale too
         step = self.pipeline.push(keypoints, dt, camera_pose=camera_pose, keypoint_confidence=confidence)
         self.tracker.confirm(step.filtered.accepted)
+        self._remember(step, camera_pose)
         localiser_ms = self._localiser.elapsed_ms
         stage_ms = {
             "tracker": 1e3 * ((boxed - started) + (tracked - detected)) - localiser_ms,
@@ -341,7 +384,9 @@ class FullPipeline:
         It counts as a frame without a detection (towards the pipeline's new track after
         :data:`~diverfollow.perception.pipeline.RESTART_AFTER_FRAMES`). Arguments as :meth:`push`.
         """
-        return self.pipeline.push(None, dt, camera_pose=camera_pose)
+        step = self.pipeline.push(None, dt, camera_pose=camera_pose)
+        self._remember(step, camera_pose)
+        return step
 
 
 def make_detector(

@@ -166,3 +166,25 @@ def test_bad_settings_are_refused_by_name():
         CropTrackerConfig(min_joints=1)
     with pytest.raises(ValueError, match=r"crop_tracker.beta must be in \[0, 1\], got 1.5"):
         CropTrackerConfig(beta=1.5)
+
+
+def test_a_predicted_box_is_asked_only_when_the_track_and_the_localiser_have_none():
+    localiser = ScriptedLocaliser()
+    tracker = CropTracker(localiser)
+    predicted = np.array([100.0, 120.0, 260.0, 300.0])
+    box = tracker.box_for(FRAME, predicted)  # no track, the localiser finds nothing: the prediction
+    assert tracker.source is BoxSource.PREDICTION and localiser.calls == 1
+    np.testing.assert_allclose(box, predicted)
+    # a prediction mostly outside the image is no box
+    assert tracker.box_for(FRAME, np.array([-900.0, -900.0, -100.0, 100.0])) is None
+    assert tracker.source is BoxSource.NONE
+    # the localiser's box comes first ...
+    localiser.box = np.array([300.0, 100.0, 380.0, 250.0])
+    np.testing.assert_allclose(tracker.box_for(FRAME, predicted), localiser.box)
+    assert tracker.source is BoxSource.LOCALISER
+    # ... and a track's before both (the localiser is not even asked)
+    centre = np.array([340.0, 175.0])
+    tracker.update(detection_at(centre, box=localiser.box))
+    calls = localiser.calls
+    box = tracker.box_for(FRAME, predicted)
+    assert tracker.source is BoxSource.TRACK and localiser.calls == calls and joints_inside(box, centre)

@@ -64,14 +64,15 @@ class _TrueJoints:
 
 
 class _TrueBox:
-    """A localiser that finds the diver when 8 joints or more are in the image."""
+    """A localiser that finds the diver when 8 joints or more are in the image (never, when ``blind``)."""
 
     def __init__(self) -> None:
         self.world: Any = None
+        self.blind = False
 
     def locate(self, frame_rgb: NDArray[np.uint8]) -> LocatedDiver | None:
         truth = self.world.diver_keypoints_2d()
-        if np.count_nonzero(truth.in_image) < 8:
+        if self.blind or np.count_nonzero(truth.in_image) < 8:
             return None
         points = truth.pixels[truth.in_image]
         box = np.concatenate([points.min(axis=0), points.max(axis=0)])
@@ -79,11 +80,16 @@ class _TrueBox:
 
 
 def _truth_env() -> tuple[gym.Env, _TrueJoints]:
+    env, detector, _ = _truth_env_and_localiser()
+    return env, detector
+
+
+def _truth_env_and_localiser() -> tuple[gym.Env, _TrueJoints, _TrueBox]:
     detector, localiser = _TrueJoints(), _TrueBox()
     env = gym.make("diverfollow/Follow-v0", perception=FullPerception(detector=detector, localiser=localiser),
                    scenario="medium")  # fmt: skip
     detector.world = localiser.world = env.unwrapped.world  # type: ignore[attr-defined]
-    return env, detector
+    return env, detector, localiser
 
 
 def _follow(env: gym.Env, seed: int, steps: int, render: bool = False) -> tuple[list[np.ndarray], list[dict]]:
@@ -265,6 +271,30 @@ def test_onnx_backend_runs_the_exported_detector_like_torch(tmp_path: Path) -> N
         difference = np.linalg.norm(by_onnx.keypoints_px - by_torch.keypoints_px, axis=1)  # px
         assert np.median(difference) < 0.01 and difference.max() < 1.0
         np.testing.assert_allclose(by_onnx.confidence, by_torch.confidence, atol=1e-4)
+
+
+@pytest.mark.gl
+@pytest.mark.slow
+def test_without_a_track_or_a_localiser_box_the_estimate_predicts_the_box() -> None:
+    """The localiser misses some close side views: a valid estimate then says where to crop."""
+    env, detector, localiser = _truth_env_and_localiser()
+    observations, infos = _follow(env, seed=0, steps=30)
+    assert infos[-1]["estimate_valid"] and infos[-1]["perception"]["box_source"] == "track"
+    localiser.blind = True
+    env.unwrapped.perception.full.tracker.reset()  # type: ignore[attr-defined]  # the track given up
+    policy = ScriptedFollower.from_scenario(env.unwrapped.scenario)  # type: ignore[attr-defined]
+    _, _, _, _, info = env.step(policy(observations[-1]))
+    assert info["perception"]["box_source"] == "prediction"
+    truth = env.unwrapped.world.diver_keypoints_2d()  # type: ignore[attr-defined]
+    box, inside = info["perception"]["box_px"], truth.pixels[truth.in_image]
+    centre = 0.5 * (inside.min(axis=0) + inside.max(axis=0))
+    assert np.all(centre >= box[:2]) and np.all(centre <= box[2:])  # the crop is on the diver ...
+    assert np.mean(np.all((inside >= box[:2]) & (inside <= box[2:]), axis=1)) >= 0.8  # ... and holds most of his joints
+    assert info["estimate_valid"] and info["perception"]["tracker"] == "tracking"
+    # with no valid estimate there is nothing to predict from: no box
+    env.unwrapped.perception.full.reset()  # type: ignore[attr-defined]
+    _, _, _, _, info = env.step(policy(observations[-1]))
+    assert info["perception"]["box_source"] == "none"
 
 
 def test_a_relocalised_box_elsewhere_starts_a_new_track_and_one_in_place_does_not() -> None:
