@@ -437,7 +437,7 @@ class FullPerception:
 
     After each :meth:`update`, :attr:`frame_info` holds what the env reports in
     ``info["perception"]``: ``tracker`` (tracking / acquiring / lost), ``box_source``
-    (track / localiser / none), ``box_px`` (the cropped box, frame px, or None),
+    (track / localiser / prediction / none), ``box_px`` (the cropped box, frame px, or None),
     ``joints_found``, and with ``stage_timings`` ``stage_ms`` (ms per stage of
     :data:`~diverfollow.perception.full_pipeline.STAGES`; the env adds ``render``).
     Timings are off by default because they differ from run to run, and ``info`` is

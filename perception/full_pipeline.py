@@ -129,7 +129,8 @@ class FullStep(NamedTuple):
     Attributes:
         pipeline: the lifter-to-filter step (``pipeline.filtered`` is the estimate).
         box_px: (x0, y0, x1, y1) the box the detector cropped (frame px), None when no diver was seen.
-        box_source: where the box came from: "track", "localiser" or "none".
+        box_source: where the box came from: "track", "localiser", "prediction" (the estimate's, when
+            neither had one) or "none".
         detection: the detector's answer on that box, None when it did not run.
         joints_found: joints passed to the pipeline (confident and inside the image).
         tracker_state: the crop tracker's state after this frame ("tracking", "acquiring", "lost").
