@@ -287,6 +287,11 @@ def model_card(
             "bone lengths along its bone directions and size its RMS extent across the image (not the paper's: "
             "the log of the depth ratio the pose solver makes of the shape, `losses.image_size_loss`)"
         )
+    if opts.direction_weight > 0.0:
+        loss_text += (
+            f" + γ_d·mean(1 − cos(b̂, b)) over the 15 bones, γ_d = {opts.direction_weight:g} (not the paper's: "
+            "every bone's direction weighed alike, `losses.bone_direction_loss`)"
+        )
     init_note = ""
     if lineage:
         listed = "\n".join(

@@ -4,7 +4,8 @@
 * :func:`lifter_loss` — VideoPose5CH's L = λ·MPJPE(3D) + (1 − λ)·SmoothL1_β(2D) (Wang et al. 2026);
 * :func:`bone_length_loss` — mean absolute bone-length error (m), an optional term this project adds;
 * :func:`image_size_loss` — the error of the pose's size across the image once its bones have the
-  true lengths: the depth error it brings to the pose solver, another optional term of this project.
+  true lengths: the depth error it brings to the pose solver, another optional term of this project;
+* :func:`bone_direction_loss` — the mean angle error of the bones, as 1 − cos: a third optional term.
 
 The numpy metrics reported by the evaluation live in :mod:`diverfollow.perception.metrics`.
 """
@@ -17,8 +18,8 @@ import torch.nn.functional as F
 from diverfollow.skeleton import PARENTS
 
 __all__ = [
-    "PAPER_BETA", "PAPER_LAMBDA", "bone_length_loss", "image_size", "image_size_loss", "lifter_loss", "mpjpe",
-    "with_true_bone_lengths",
+    "PAPER_BETA", "PAPER_LAMBDA", "bone_direction_loss", "bone_length_loss", "image_size", "image_size_loss",
+    "lifter_loss", "mpjpe", "with_true_bone_lengths",
 ]
 
 #: Paper's loss weights (Wang et al. 2026): L = λ·MPJPE + (1 − λ)·SmoothL1_β.
@@ -106,6 +107,33 @@ def bone_length_loss(pred_3d: torch.Tensor, target_3d: torch.Tensor) -> torch.Te
     pred_len = torch.linalg.vector_norm(pred_3d[..., child, :] - pred_3d[..., parent, :], dim=-1)
     true_len = torch.linalg.vector_norm(target_3d[..., child, :] - target_3d[..., parent, :], dim=-1)
     return (pred_len - true_len).abs().mean()
+
+
+def bone_direction_loss(pred_3d: torch.Tensor, target_3d: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Mean 1 − cos of the angle between each of the 15 lifted bones and the true one.
+
+    What the pose solver keeps of the lifted shape is its bone directions (the limb-length
+    scale correction and the shape refinement give the bones their lengths); MPJPE weighs a
+    bone by how far its error carries down the chain, so a wrist's error counts the shoulder's
+    and the elbow's too, and a forearm pointed into the image instead of out of it costs
+    less than the shoulder's small tilt that moves the whole arm. This term weighs every bone
+    alike and is largest for a bone whose sign along the line of sight is wrong, the error
+    that moves a limb's depth (not the paper's; off unless asked for).
+
+    Args:
+        pred_3d, target_3d: (..., 16, 3) joints (m), any root.
+        eps: a bone shorter than this (m) counts with this length.
+    """
+    if pred_3d.shape != target_3d.shape or pred_3d.shape[-2:] != (len(PARENTS), 3):
+        raise ValueError(
+            f"bone_direction_loss takes two (..., {len(PARENTS)}, 3) tensors of one shape, "
+            f"got {tuple(pred_3d.shape)} and {tuple(target_3d.shape)}"
+        )
+    child, parent = _BONES[:, 0], _BONES[:, 1]
+    pred_bone = pred_3d[..., child, :] - pred_3d[..., parent, :]
+    true_bone = target_3d[..., child, :] - target_3d[..., parent, :]
+    cos = F.cosine_similarity(pred_bone, true_bone, dim=-1, eps=eps)
+    return (1.0 - cos).mean()
 
 
 def image_size(joints_3d: torch.Tensor) -> torch.Tensor:

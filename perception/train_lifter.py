@@ -121,7 +121,7 @@ from diverfollow.perception.lifter_weights import (
     weights_payload,
 )
 from diverfollow.perception.lifter_windows import LifterWindows, fill_missing_keypoints, range_balanced_draw, range_bins
-from diverfollow.perception.losses import bone_length_loss, image_size_loss, lifter_loss, mpjpe
+from diverfollow.perception.losses import bone_direction_loss, bone_length_loss, image_size_loss, lifter_loss, mpjpe
 from diverfollow.perception.motion_data import generate_diver_sequences, generate_terrestrial_sequences
 from diverfollow.perception.sequences import CameraSequence
 from diverfollow.perception.virtual_camera import VirtualCamera, make_camera_sequences
@@ -163,7 +163,7 @@ RESUMABLE_CHANGES = ("resume", "max_minutes", "threads", "quiet", "device", "epo
 #: The values of options newer than a checkpoint's run: that run had them so (they did not exist).
 OPTIONS_BEFORE_RECORDED = {
     "range_balance": False, "select_by": "mpjpe", "detector_noise": "", "size_weight": 0.0, "follow_views": 0.0,
-    "station_views": 0.0, "station_motions": 0.0,
+    "station_views": 0.0, "station_motions": 0.0, "direction_weight": 0.0,
 }
 #: ``--select-by``: the validation score that picks the best epoch (lower is better).
 SELECTION_SCORES = ("mpjpe", "translation")
@@ -199,6 +199,9 @@ class TrainLifterOptions:
         0.0, "γ_s of an image-size term γ_s·mean|log(size(p̂′)/size(p))| added to the loss: p̂′ the lifted pose "
         "with the true bone lengths, size its RMS extent across the image, so the term is the log depth-ratio "
         "error it brings to the pose solver (0: off)",
+    )
+    direction_weight: float = option(
+        0.0, "γ_d of a bone-direction term γ_d·mean(1 − cos(b̂, b)) over the 15 bones added to the loss (0: off)"
     )
     train_sequences: int = option(400, "generated training motions (each seen by 4 cameras, before augmentation)")
     frames: int = option(200, "frames per generated sequence (at --camera-rate-hz)")
@@ -277,6 +280,8 @@ class TrainLifterOptions:
             raise ValueError(f"--bone-weight must be >= 0, got {self.bone_weight!r}")
         if not (math.isfinite(self.size_weight) and self.size_weight >= 0.0):
             raise ValueError(f"--size-weight must be >= 0, got {self.size_weight!r}")
+        if not (math.isfinite(self.direction_weight) and self.direction_weight >= 0.0):
+            raise ValueError(f"--direction-weight must be >= 0, got {self.direction_weight!r}")
         if not (0.0 <= self.follow_views <= 1.0):
             raise ValueError(f"--follow-views must be in [0, 1], got {self.follow_views!r}")
         if not (0.0 <= self.station_views <= 1.0 - self.follow_views):
@@ -758,6 +763,8 @@ def train(opts: TrainLifterOptions, command: str | None = None) -> TrainResult:
                 loss = loss + opts.bone_weight * bone_length_loss(pred[..., :3], target_3d)
             if opts.size_weight > 0.0:
                 loss = loss + opts.size_weight * image_size_loss(pred[..., :3], target_3d)
+            if opts.direction_weight > 0.0:
+                loss = loss + opts.direction_weight * bone_direction_loss(pred[..., :3], target_3d)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()

@@ -11,7 +11,14 @@ import torch
 
 from diverfollow.camera import CameraIntrinsics, normalise_pixels, pixels_from_normalised
 from diverfollow.perception.lifter import TemporalLifter, lift_sequence, pad_edges
-from diverfollow.perception.losses import bone_length_loss, image_size_loss, lifter_loss, mpjpe, with_true_bone_lengths
+from diverfollow.perception.losses import (
+    bone_direction_loss,
+    bone_length_loss,
+    image_size_loss,
+    lifter_loss,
+    mpjpe,
+    with_true_bone_lengths,
+)
 from diverfollow.perception.pose_solver import with_bone_lengths
 from diverfollow.perception.streaming import StreamingLifter
 
@@ -306,6 +313,32 @@ def test_bone_length_loss_sees_lengths_not_positions() -> None:
     assert shrunk.grad is not None and shrunk.grad[:, 12].abs().sum() > 0
     with pytest.raises(ValueError, match="16, 3"):
         bone_length_loss(torch.zeros(1, 15, 3), torch.zeros(1, 15, 3))
+
+
+def test_bone_direction_loss_sees_directions_not_lengths_or_places() -> None:
+    rng = np.random.default_rng(5)
+    target = torch.as_tensor(rng.normal(scale=0.3, size=(2, 16, 3)))
+    # Scaled and moved, every bone keeps its direction: no loss.
+    assert bone_direction_loss(2.5 * target + torch.tensor([0.3, 0.1, -2.0], dtype=target.dtype), target).item() < 1e-12
+    # One leaf bone (LElbow -> LWrist) reversed: 1 - cos = 2 for that bone, 0 for the other 14.
+    flipped = target.clone().requires_grad_(True)
+    with torch.no_grad():
+        elbow, wrist = target[:, 11], target[:, 12]
+        flipped[:, 12] = elbow - (wrist - elbow)
+    assert math.isclose(bone_direction_loss(flipped, target).item(), 2.0 / 15, rel_tol=1e-9)
+    # A bone turned by a known angle gives 1 - cos of it.
+    turned = target.clone()
+    bone = target[:, 12] - target[:, 11]
+    normal = torch.linalg.cross(bone, torch.tensor([0.0, 0.0, 1.0], dtype=target.dtype).expand_as(bone))
+    normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True) * torch.linalg.vector_norm(bone, dim=-1,
+                                                                                                      keepdim=True)
+    angle = 0.6
+    turned[:, 12] = target[:, 11] + math.cos(angle) * bone + math.sin(angle) * normal
+    assert math.isclose(bone_direction_loss(turned, target).item(), (1.0 - math.cos(angle)) / 15, rel_tol=1e-9)
+    bone_direction_loss(flipped, target).backward()
+    assert flipped.grad is not None and torch.isfinite(flipped.grad).all()
+    with pytest.raises(ValueError, match="16, 3"):
+        bone_direction_loss(torch.zeros(1, 15, 3), torch.zeros(1, 15, 3))
 
 
 def test_image_size_loss_is_the_log_extent_error_of_the_shape_with_the_true_bones() -> None:
