@@ -52,7 +52,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from diverfollow.camera import CameraIntrinsics, project_to_pixels
-from diverfollow.geometry import FloatArray
+from diverfollow.geometry import FloatArray, world_to_frame
 from diverfollow.perception.crop_orientation import CropOrientation, CropOrientationConfig
 from diverfollow.perception.crop_tracker import BoxSource, CropTracker, CropTrackerConfig, FrameLocaliser
 from diverfollow.perception.kalman import FilterConfig, FilteredPose
@@ -199,9 +199,9 @@ class FullPipeline:
         self.tracker = CropTracker(self._localiser, tracker_config)
         self.orientation = CropOrientation(orientation_config)
         self._last_box: FloatArray | None = None  # the previous frame's crop
-        # The pose estimate after the last frame and the body-frame joints of the last accepted pose: where the
-        # diver should be when neither the track nor the localiser has a box.
-        self._estimate: FilteredPose | None = None
+        # The filter's valid estimate after the last frame with that frame's camera pose, and the body-frame joints
+        # of the last accepted pose: where the diver should be when neither the track nor the localiser has a box.
+        self._estimate: tuple[FilteredPose, tuple[FloatArray, FloatArray] | None] | None = None
         self._joints_body: FloatArray | None = None
 
     @property
@@ -279,13 +279,11 @@ class FullPipeline:
         self.pipeline.reset(limb_lengths_m, filter_config, bone_lengths_m, bone_bias_limbs)
 
     def _remember(self, step: PipelineStep, camera_pose: tuple[FloatArray, FloatArray] | None) -> None:
-        """Keep the estimate (in this frame's camera frame) and, when a pose was accepted, its body-frame joints."""
-        self._estimate = step.filtered if step.filtered.valid else None
-        if self._estimate is not None and camera_pose is not None:
-            R, p = (np.asarray(a, dtype=np.float64) for a in camera_pose)
-            f = self._estimate
-            self._estimate = f._replace(rotation=R.T @ f.rotation, translation=R.T @ (f.translation - p),
-                                        velocity=R.T @ f.velocity)  # fmt: skip
+        """Keep the valid estimate with this frame's camera pose (a copy) and an accepted pose's body-frame joints."""
+        pose = None
+        if camera_pose is not None:
+            pose = (np.array(camera_pose[0], dtype=np.float64), np.array(camera_pose[1], dtype=np.float64))
+        self._estimate = (step.filtered, pose) if step.filtered.valid else None
         if step.filtered.accepted and step.solution is not None and step.solution.pnp.valid:
             self._joints_body = np.array(step.solution.joints_body, dtype=np.float64)
 
@@ -301,8 +299,13 @@ class FullPipeline:
         """
         if self._estimate is None or self._joints_body is None:
             return None
-        f = self._estimate
-        joints = self._joints_body @ f.rotation.T + f.translation + f.velocity * float(dt)
+        f, camera_pose = self._estimate
+        rotation, translation, velocity = f.rotation, f.translation, f.velocity
+        if camera_pose is not None:  # the filter's frame is the navigation frame: into that frame's camera
+            R_nav_cam, p_nav_cam = camera_pose
+            rotation, velocity = R_nav_cam.T @ rotation, R_nav_cam.T @ velocity
+            translation = world_to_frame(translation, R_nav_cam, p_nav_cam)
+        joints = self._joints_body @ rotation.T + translation + velocity * float(dt)
         if np.any(joints[:, 2] <= 0.1):
             return None
         points = project_to_pixels(joints, self.intrinsics)

@@ -85,6 +85,17 @@ def lifter_loss(
 _BONES = torch.tensor([(j, p) for j, p in enumerate(PARENTS) if p >= 0], dtype=torch.long)
 
 
+def _bone_vectors(name: str, pred_3d: torch.Tensor, target_3d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The 15 bones' vectors (child − parent, (..., 15, 3)) of both poses, checked as ``name`` takes them."""
+    if pred_3d.shape != target_3d.shape or pred_3d.shape[-2:] != (len(PARENTS), 3):
+        raise ValueError(
+            f"{name} takes two (..., {len(PARENTS)}, 3) tensors of one shape, "
+            f"got {tuple(pred_3d.shape)} and {tuple(target_3d.shape)}"
+        )
+    child, parent = _BONES[:, 0], _BONES[:, 1]
+    return pred_3d[..., child, :] - pred_3d[..., parent, :], target_3d[..., child, :] - target_3d[..., parent, :]
+
+
 def bone_length_loss(pred_3d: torch.Tensor, target_3d: torch.Tensor) -> torch.Tensor:
     """Mean absolute error (m) of the lengths of the skeleton's 15 bones.
 
@@ -98,14 +109,9 @@ def bone_length_loss(pred_3d: torch.Tensor, target_3d: torch.Tensor) -> torch.Te
     Args:
         pred_3d, target_3d: (..., 16, 3) joints (m), any root.
     """
-    if pred_3d.shape != target_3d.shape or pred_3d.shape[-2:] != (len(PARENTS), 3):
-        raise ValueError(
-            f"bone_length_loss takes two (..., {len(PARENTS)}, 3) tensors of one shape, "
-            f"got {tuple(pred_3d.shape)} and {tuple(target_3d.shape)}"
-        )
-    child, parent = _BONES[:, 0], _BONES[:, 1]
-    pred_len = torch.linalg.vector_norm(pred_3d[..., child, :] - pred_3d[..., parent, :], dim=-1)
-    true_len = torch.linalg.vector_norm(target_3d[..., child, :] - target_3d[..., parent, :], dim=-1)
+    pred_bone, true_bone = _bone_vectors("bone_length_loss", pred_3d, target_3d)
+    pred_len = torch.linalg.vector_norm(pred_bone, dim=-1)
+    true_len = torch.linalg.vector_norm(true_bone, dim=-1)
     return (pred_len - true_len).abs().mean()
 
 
@@ -124,14 +130,7 @@ def bone_direction_loss(pred_3d: torch.Tensor, target_3d: torch.Tensor, eps: flo
         pred_3d, target_3d: (..., 16, 3) joints (m), any root.
         eps: a bone shorter than this (m) counts with this length.
     """
-    if pred_3d.shape != target_3d.shape or pred_3d.shape[-2:] != (len(PARENTS), 3):
-        raise ValueError(
-            f"bone_direction_loss takes two (..., {len(PARENTS)}, 3) tensors of one shape, "
-            f"got {tuple(pred_3d.shape)} and {tuple(target_3d.shape)}"
-        )
-    child, parent = _BONES[:, 0], _BONES[:, 1]
-    pred_bone = pred_3d[..., child, :] - pred_3d[..., parent, :]
-    true_bone = target_3d[..., child, :] - target_3d[..., parent, :]
+    pred_bone, true_bone = _bone_vectors("bone_direction_loss", pred_3d, target_3d)
     cos = F.cosine_similarity(pred_bone, true_bone, dim=-1, eps=eps)
     return (1.0 - cos).mean()
 

@@ -330,8 +330,8 @@ def test_bone_direction_loss_sees_directions_not_lengths_or_places() -> None:
     turned = target.clone()
     bone = target[:, 12] - target[:, 11]
     normal = torch.linalg.cross(bone, torch.tensor([0.0, 0.0, 1.0], dtype=target.dtype).expand_as(bone))
-    normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True) * torch.linalg.vector_norm(bone, dim=-1,
-                                                                                                      keepdim=True)
+    length = torch.linalg.vector_norm(bone, dim=-1, keepdim=True)
+    normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True) * length  # ⟂ the bone, its length
     angle = 0.6
     turned[:, 12] = target[:, 11] + math.cos(angle) * bone + math.sin(angle) * normal
     assert math.isclose(bone_direction_loss(turned, target).item(), (1.0 - math.cos(angle)) / 15, rel_tol=1e-9)
