@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 from typing import Any, TypeVar
 
@@ -105,3 +106,12 @@ def parse_integers(text: str) -> tuple[int, ...]:
         return tuple(int(item) for item in text.split(","))
     except ValueError:
         return ()
+
+
+def parse_floats(text: str) -> tuple[float, ...]:
+    """A comma-separated list of finite numbers (``"1.5,12"``), or ``()`` when it is not one (the caller says why)."""
+    try:
+        values = tuple(float(item) for item in text.split(","))
+    except ValueError:
+        return ()
+    return values if all(math.isfinite(v) for v in values) else ()

@@ -93,7 +93,7 @@ from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
 from diverfollow.camera import normalise_pixels, pixels_from_normalised
-from diverfollow.cli import option, parse_integers, parse_options
+from diverfollow.cli import option, parse_floats, parse_integers, parse_options
 from diverfollow.io import write_atomic
 from diverfollow.perception.augmentation import augment_dataset
 from diverfollow.perception.detector_error_bank import ReplayedDetectorNoise, bank_replay
@@ -163,7 +163,8 @@ RESUMABLE_CHANGES = ("resume", "max_minutes", "threads", "quiet", "device", "epo
 #: The values of options newer than a checkpoint's run: that run had them so (they did not exist).
 OPTIONS_BEFORE_RECORDED = {
     "range_balance": False, "select_by": "mpjpe", "detector_noise": "", "size_weight": 0.0, "follow_views": 0.0,
-    "station_views": 0.0, "station_motions": 0.0, "direction_weight": 0.0,
+    "station_views": 0.0, "station_motions": 0.0, "direction_weight": 0.0, "camera_range": "2,12",
+    "station_range": "2,5",
 }
 #: ``--select-by``: the validation score that picks the best epoch (lower is better).
 SELECTION_SCORES = ("mpjpe", "translation")
@@ -217,8 +218,15 @@ class TrainLifterOptions:
         "sees him (VirtualCamera.follow_share); the validation views stay the fixed-azimuth ones",
     )
     station_views: float = option(
-        0.0, "share of the training views taken from in front of the diver's heading at 2–5 m, as station "
-        "keeping holds them (VirtualCamera.station_share); with --follow-views at most 1 in all",
+        0.0, "share of the training views taken from in front of the diver's heading at --station-range, as "
+        "station keeping holds them (VirtualCamera.station_share); with --follow-views at most 1 in all",
+    )
+    camera_range: str = option(
+        "2,12", "min,max range (m) of the training views' camera from the diver's root, drawn uniformly "
+        "(VirtualCamera.range_m; depth augmentation then moves copies further); the validation views keep 2,12",
+    )
+    station_range: str = option(
+        "2,5", "min,max range (m) of the --station-views (VirtualCamera.station_range_m)"
     )
     station_motions: float = option(
         0.0, "share of the diver (not terrestrial) training motions drawn from StationKeep-v0's behaviours "
@@ -289,6 +297,8 @@ class TrainLifterOptions:
                 f"--station-views must be in [0, 1 - --follow-views = {1.0 - self.follow_views:g}], "
                 f"got {self.station_views!r}"
             )
+        for name in ("camera_range", "station_range"):
+            _ = self.view_range(name)  # raises on a bad range
         if not (0.0 <= self.station_motions <= 1.0):
             raise ValueError(f"--station-motions must be in [0, 1], got {self.station_motions!r}")
         if not (0.0 <= self.terrestrial_fraction <= 1.0):
@@ -311,6 +321,16 @@ class TrainLifterOptions:
                              "replacement cannot change the range bins' shares")  # fmt: skip
         if not re.fullmatch(r"cpu|cuda(:\d+)?|auto", self.device):
             raise ValueError(f"--device must be {DEVICE_FORMS}, got {self.device!r}")
+
+    def view_range(self, name: str) -> tuple[float, float]:
+        """``camera_range`` or ``station_range`` parsed: (min, max) m, 0.5 <= min <= max."""
+        text = getattr(self, name)
+        values = parse_floats(text)
+        if len(values) != 2 or not (0.5 <= values[0] <= values[1]):
+            raise ValueError(
+                f"--{name.replace('_', '-')} must be min,max in m with 0.5 <= min <= max (e.g. 1.5,12), got {text!r}"
+            )
+        return values[0], values[1]
 
     @property
     def widths(self) -> tuple[int, ...]:
@@ -461,7 +481,12 @@ def build_training_views(opts: TrainLifterOptions) -> tuple[list[CameraSequence]
         motions += generate_diver_sequences(
             n_station, opts.frames, rng, opts.camera_rate_hz, behaviours=STATION_BEHAVIOURS, action_prefix="station"
         )
-    camera = VirtualCamera(follow_share=opts.follow_views, station_share=opts.station_views)
+    camera = VirtualCamera(
+        range_m=opts.view_range("camera_range"),
+        follow_share=opts.follow_views,
+        station_share=opts.station_views,
+        station_range_m=opts.view_range("station_range"),
+    )
     noise = training_noise(opts)
     views = make_camera_sequences(motions, rng, VIEWS_PER_ACTION, camera, noise)
     kept = _in_front(views)

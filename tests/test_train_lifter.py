@@ -12,6 +12,7 @@ from diverfollow.perception.lifter import TemporalLifter, lift_sequence
 from diverfollow.perception.lifter_weights import WeightsFileError, load_lifter, read_weights
 from diverfollow.perception.streaming import StreamingLifter
 from diverfollow.perception.train_lifter import TrainLifterOptions
+from diverfollow.skeleton import HIP
 
 TINY = ["--channels", "16", "--filter-widths", "3,3", "--train-sequences", "6", "--frames", "40",
         "--val-sequences", "4", "--batch-size", "256", "--lr", "0.003", "--threads", "1", "--quiet"]  # fmt: skip
@@ -208,6 +209,10 @@ def test_saving_refuses_a_payload_the_loader_would_refuse(tmp_path):
         (["--follow-views", "0.6", "--station-views", "0.5"], r"--station-views must be in \[0, 1 - --follow-views"),
         (["--station-motions", "-0.1"], "--station-motions must be in"),
         (["--range-balance"], "--range-balance needs --samples-per-epoch >= 1"),
+        (["--camera-range", "1.5"], "--camera-range must be min,max in m"),
+        (["--camera-range", "0.2,12"], "--camera-range must be min,max in m"),
+        (["--station-range", "5,2"], "--station-range must be min,max in m"),
+        (["--station-range", "nan,5"], "--station-range must be min,max in m"),
     ],
 )
 def test_bad_options_give_clear_errors(argv, message, capsys):
@@ -659,3 +664,27 @@ def test_a_detector_error_bank_replays_its_errors_on_the_training_views(tmp_path
     assert train_lifter.main([*TINY, "--detector-noise", str(tmp_path / "bad.npz"), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "train_lifter: error:" in err and "bad.npz" in err and err.count("\n") == 1
+
+
+def test_camera_ranges_place_the_training_views_and_the_card_states_them(tmp_path):
+    """--camera-range / --station-range: the views (before augmentation) are drawn within them, the defaults are
+    the 2-12 / 2-5 m of the runs before the options, and the card names the ranges the run used."""
+    tiny: dict[str, Any] = {"channels": 16, "filter_widths": "3,3", "train_sequences": 8, "frames": 40,
+                            "val_sequences": 2, "augment": "none", "station_views": 0.5}  # fmt: skip
+    default_views, recipe = train_lifter.build_training_views(TrainLifterOptions(**tiny))
+    explicit = TrainLifterOptions(**tiny, camera_range="2,12", station_range="2,5")
+    same_views = train_lifter.build_training_views(explicit)[0]
+    np.testing.assert_array_equal(default_views[0].joints_3d, same_views[0].joints_3d)
+    assert (recipe["camera"].range_m, recipe["camera"].station_range_m) == ((2.0, 12.0), (2.0, 5.0))
+
+    close = TrainLifterOptions(**tiny, camera_range="1.2,1.6", station_range="1.2,1.6")
+    views, recipe = train_lifter.build_training_views(close)
+    assert (recipe["camera"].range_m, recipe["camera"].station_range_m) == ((1.2, 1.6), (1.2, 1.6))
+    first_range = np.array([np.linalg.norm(v.joints_3d[0, HIP]) for v in views])  # the root at the rig's first frame
+    assert views and np.all((first_range > 1.2 - 1e-6) & (first_range < 1.6 + 1e-6))
+    default_first = np.array([np.linalg.norm(v.joints_3d[0, HIP]) for v in default_views])
+    assert np.all(default_first > 2.0 - 1e-6)
+
+    out = tmp_path / "w"
+    assert train_lifter.main([*TINY, "--epochs", "1", "--camera-range", "1.5,12", "--out", str(out)]) == 0
+    assert "range (1.5, 12.0) m" in (out / "README.md").read_text()
