@@ -124,7 +124,7 @@ from diverfollow.perception.lifter_windows import LifterWindows, fill_missing_ke
 from diverfollow.perception.losses import bone_direction_loss, bone_length_loss, image_size_loss, lifter_loss, mpjpe
 from diverfollow.perception.motion_data import generate_diver_sequences, generate_terrestrial_sequences
 from diverfollow.perception.sequences import CameraSequence
-from diverfollow.perception.virtual_camera import VirtualCamera, make_camera_sequences
+from diverfollow.perception.virtual_camera import MIN_RANGE_M, VirtualCamera, make_camera_sequences
 from diverfollow.skeleton import limb_lengths
 from diverfollow.world.motion import STATION_BEHAVIOURS
 
@@ -323,12 +323,13 @@ class TrainLifterOptions:
             raise ValueError(f"--device must be {DEVICE_FORMS}, got {self.device!r}")
 
     def view_range(self, name: str) -> tuple[float, float]:
-        """``camera_range`` or ``station_range`` parsed: (min, max) m, 0.5 <= min <= max."""
+        """``camera_range`` or ``station_range`` parsed: (min, max) m, :data:`MIN_RANGE_M` <= min <= max."""
         text = getattr(self, name)
         values = parse_floats(text)
-        if len(values) != 2 or not (0.5 <= values[0] <= values[1]):
+        if len(values) != 2 or not (MIN_RANGE_M <= values[0] <= values[1]):
             raise ValueError(
-                f"--{name.replace('_', '-')} must be min,max in m with 0.5 <= min <= max (e.g. 1.5,12), got {text!r}"
+                f"--{name.replace('_', '-')} must be min,max in m with {MIN_RANGE_M:g} <= min <= max (e.g. 1.5,12), "
+                f"got {text!r}"
             )
         return values[0], values[1]
 

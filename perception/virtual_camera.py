@@ -30,6 +30,8 @@ __all__ = ["VirtualCamera", "make_camera_sequences"]
 
 #: Below this horizontal speed (m/s) of the rig's anchor a follow view keeps its last heading.
 FOLLOW_MIN_SPEED_M_S = 0.05
+#: The nearest a camera range (``range_m``, ``station_range_m``) may start (m).
+MIN_RANGE_M = 0.5
 
 
 def _travel_heading(anchor: FloatArray, rate_hz: float, gain: float, fallback_rad: float) -> FloatArray:
@@ -133,9 +135,10 @@ class VirtualCamera:
     def __post_init__(self) -> None:
         for name in ("range_m", "station_range_m"):
             lo, hi = getattr(self, name)
-            if not (0.5 <= lo <= hi):
+            if not (MIN_RANGE_M <= lo <= hi):
                 raise ValueError(
-                    f"VirtualCamera.{name} must be (min, max) m with 0.5 <= min <= max, got {getattr(self, name)!r}"
+                    f"VirtualCamera.{name} must be (min, max) m with {MIN_RANGE_M:g} <= min <= max, "
+                    f"got {getattr(self, name)!r}"
                 )
         for name in ("elevation_deg", "follow_elevation_deg", "station_elevation_deg"):
             lo, hi = getattr(self, name)
